@@ -1,0 +1,64 @@
+"""Checks that every kernel runs on its inputs before doing any arithmetic."""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+from ._backend import namespace
+
+
+def check_matrix(array, what: str = "M") -> None:
+    """Raise if ``array`` is not a 2-D float32/float64 matrix.
+
+    Raises
+    ------
+    ValueError
+        If ``array`` is not 2-D or is empty.
+    TypeError
+        If its dtype is not float32 or float64.
+    """
+    if getattr(array, "ndim", None) != 2:
+        raise ValueError(f"{what} must be a 2-D matrix, got shape {getattr(array, 'shape', None)}")
+    if 0 in array.shape:
+        raise ValueError(f"{what} is empty (shape {array.shape})")
+    dtype = np.dtype(array.dtype)
+    if dtype not in (np.float32, np.float64):
+        raise TypeError(
+            f"{what} has dtype {dtype}; btfdist needs real float32 or float64 data "
+            "(convert with .astype(numpy.float32))"
+        )
+
+
+def check_finite(array, what: str = "M", column_offset: int = 0) -> None:
+    """Raise ``ValueError`` naming the first non-finite entry of a 2-D ``array``.
+
+    ``column_offset`` is added to the reported column so that a block's error names the column of the whole
+    matrix.
+    """
+    xp = namespace(array)
+    finite = xp.isfinite(array)
+    if bool(finite.all()):
+        return
+    count = int(array.size - int(xp.count_nonzero(finite)))
+    first = int(xp.argmin(finite.ravel()))  # index of the first False
+    row, col = np.unravel_index(first, array.shape)
+    value = float(array[row, col])
+    kind = "NaN" if np.isnan(value) else ("+Inf" if value > 0 else "-Inf")
+    raise ValueError(
+        f"{what} contains {count} non-finite value(s); the first is {kind} at row {row}, "
+        f"column {col + column_offset}"
+    )
+
+
+def check_rank(k, m: int, n: int, name: str = "k") -> int:
+    """Return ``k`` as an int after checking 1 <= k <= min(m, n)."""
+    if isinstance(k, bool) or not isinstance(k, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {k!r}")
+    k = int(k)
+    if k < 1:
+        raise ValueError(f"{name} must be at least 1, got {k}")
+    if k > min(m, n):
+        raise ValueError(f"{name}={k} is larger than min(m, n) = min({m}, {n}) = {min(m, n)}")
+    return k

@@ -1,0 +1,110 @@
+"""Merging two eigenspaces: Brand's SVD update generalized to two SVDs, with exact mean bookkeeping."""
+
+from __future__ import annotations
+
+import math
+
+from ._backend import eps, namespace
+from .eigenspace import Eigenspace
+
+
+def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
+    """Eigenspace of the union of the columns behind ``a`` and ``b``, about the union's mean.
+
+    Parameters
+    ----------
+    a, b : Eigenspace
+        Eigenspaces of two disjoint sets of columns, each about its own mean.
+    keep : int, optional
+        Number of leading components to keep (all of them when None).
+
+    Returns
+    -------
+    Eigenspace
+        ``n = n_a + n_b``, ``mean = (n_a mean_a + n_b mean_b) / n``, and the leading ``keep`` components of
+        the scatter of the union, which is the two scatters plus the rank-one term
+        ``(n_a n_b / n) d d^T`` with ``d = mean_b - mean_a`` (as in incremental PCA). ``energy`` is exact.
+
+    Notes
+    -----
+    With B = [U_b S_b, sqrt(n_a n_b / n) d], the union's centred factor is [U_a S_a, B]. Write
+    B = U_a L + H with H orthogonal to U_a (Gram-Schmidt twice: "twice is enough"), H = Q R, and take the SVD
+    of the small K = [[S_a, L], [0, R]]: U = [U_a Q] U_K. Directions of H at rounding level (relative to the
+    larger of the two spectra) are dropped, and the kept Q is projected off U_a once more after normalizing,
+    since normalizing a small H magnifies what is left of its overlap with U_a; that remainder is moved into
+    L, so B = U_a L + Q R holds exactly and [U_a Q] stays orthonormal.
+    """
+    xp = namespace(a.U, b.U)
+    if a.U.shape[0] != b.U.shape[0]:
+        raise ValueError(f"cannot merge eigenspaces of {a.U.shape[0]} and {b.U.shape[0]} rows")
+    n = a.n + b.n
+    m = a.U.shape[0]
+    weight = a.n * b.n / n
+    delta = b.mean - a.mean
+    mean = a.mean + (b.n / n) * delta
+    energy = a.energy + b.energy + weight * xp.sum(xp.square(delta))
+
+    u1, s1 = a.U, a.S
+    c1 = s1.shape[0]
+    factor = xp.concatenate([b.U * b.S[None, :], math.sqrt(weight) * delta[:, None]], axis=1)
+    c2 = factor.shape[1]
+
+    coef = u1.T @ factor
+    h = factor - u1 @ coef
+    again = u1.T @ h
+    h -= u1 @ again
+    coef += again
+
+    qh, rh = xp.linalg.qr(h)
+    ur, sh, vht = xp.linalg.svd(rh, full_matrices=False)
+    # ||[U_a S_a, B]||_2 is at least the larger of S_a[0] and a bound on ||B||_2; no m-sized SVD needed.
+    b_top = float(b.S[0]) if b.S.shape[0] else 0.0
+    scale = max(float(s1[0]) if c1 else 0.0, math.sqrt(b_top**2 + weight * float(xp.sum(xp.square(delta)))))
+    tol = eps(xp.float64) * max(m, c1 + c2) * scale
+    r = int(xp.count_nonzero(sh > tol))
+    q = qh @ ur[:, :r]
+    rfac = sh[:r, None] * vht[:r]
+    overlap = u1.T @ q
+    q, rq = xp.linalg.qr(q - u1 @ overlap)
+    coef += overlap @ rfac
+    rfac = rq @ rfac
+
+    k_mat = xp.zeros((c1 + r, c1 + c2), dtype=xp.float64)
+    k_mat[:c1, :c1] = xp.diag(s1)
+    k_mat[:c1, c1:] = coef
+    k_mat[c1:, c1:] = rfac
+    uk, sk, _ = xp.linalg.svd(k_mat, full_matrices=False)
+    c = sk.shape[0] if keep is None else min(int(keep), sk.shape[0])
+    u = xp.concatenate([u1, q], axis=1) @ uk[:, :c]
+    return Eigenspace(n=n, mean=mean, U=u, S=sk[:c], energy=energy)
+
+
+def merge_all(spaces, keep: int | None = None) -> Eigenspace:
+    """Merge a sequence of eigenspaces left to right (one node of the merge tree, or the seed's sequential
+    order)."""
+    spaces = list(spaces)
+    if not spaces:
+        raise ValueError("nothing to merge")
+    out = spaces[0]
+    for other in spaces[1:]:
+        out = merge(out, other, keep)
+    return out
+
+
+def tree_reduce(items, combine, split_every: int = 2):
+    """Reduce ``items`` with a tree of ``combine`` calls, ``split_every`` children per node.
+
+    ``combine`` takes a list of items; a group of one passes up unchanged. Works on plain values and on
+    ``dask.delayed`` values alike (this module imports no dask).
+    """
+    if isinstance(split_every, bool) or int(split_every) != split_every or split_every < 2:
+        raise ValueError(f"split_every must be an integer >= 2, got {split_every!r}")
+    level = list(items)
+    if not level:
+        raise ValueError("nothing to reduce")
+    while len(level) > 1:
+        level = [
+            level[i] if i + 1 == min(i + split_every, len(level)) else combine(level[i:i + split_every])
+            for i in range(0, len(level), int(split_every))
+        ]
+    return level[0]

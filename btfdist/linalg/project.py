@@ -1,0 +1,118 @@
+"""Pass 2: project every block on the merged U, then turn the projections into S and V."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ._backend import eps, namespace
+from ._validation import check_matrix
+
+
+def project(block, mean, U, *, block_index: int = 0):
+    """Coordinates of a block's centred columns in the basis ``U``.
+
+    Parameters
+    ----------
+    block : array of shape (m, s)
+        Whole columns of M (not modified).
+    mean : array of shape (m,)
+        The global mean.
+    U : array of shape (m, k)
+        Orthonormal basis.
+
+    Returns
+    -------
+    W : array of shape (s, k), in the block's dtype
+        ``(block - mean)^T U``: the block's rows of V S before the final rotation.
+    """
+    # Finiteness was checked when pass 1 read the same block; only the shape and dtype are checked here.
+    check_matrix(block, f"block {block_index}")
+    dtype = block.dtype
+    centred = block - mean.astype(dtype)[:, None]
+    return centred.T @ U.astype(dtype)
+
+
+def r_factor(W):
+    """R factor (float64) of a block's projection W, so that stacked blocks combine as one tall QR (TSQR)."""
+    xp = namespace(W)
+    return xp.linalg.qr(W.astype(xp.float64), mode="r")
+
+
+def stack_r(factors):
+    """Combine R factors of row blocks into the R factor of their stack."""
+    factors = list(factors)
+    xp = namespace(*factors)
+    if len(factors) == 1:
+        return factors[0]
+    return xp.linalg.qr(xp.concatenate(factors, axis=0), mode="r")
+
+
+@dataclass(frozen=True)
+class Projection:
+    """The finishing step of pass 2.
+
+    Attributes
+    ----------
+    U : array (m, k), float64
+        Final left singular vectors, ``U_merged @ Z`` with deterministic signs.
+    S : array (k,), float64
+        Singular values of the projected data, descending; those at rounding level are exactly 0.
+    rotation : array (k, k), float64
+        Maps a block's ``W`` to its rows of V: ``V_block = W @ rotation`` (columns for S = 0 are zero).
+    """
+
+    U: Any
+    S: Any
+    rotation: Any
+
+
+def finish_projection(R, U, n_columns: int, dtype) -> Projection:
+    """Exact SVD of the projected data ``W = A^T U`` from its R factor.
+
+    The seed paper takes S as the column norms of W and V = W / S, which is exact only if U were the exact
+    singular basis. Here W = Q_W R and R = U_R S V_R^T give A^T U = (Q_W U_R) S V_R^T, so with Z = V_R the
+    final U is ``U Z``, V is ``W Z / S`` (orthonormal) and ``U S V^T = U U^T A`` exactly: the best
+    approximation of the data within span(U). Singular values at or below the rounding level of ``dtype``
+    (``eps * sqrt(max(m, n)) * S[0]``) are set to 0 and their V columns to zero, so rank-deficient data
+    gives zeros, never NaN.
+    """
+    xp = namespace(R, U)
+    m, k = U.shape
+    _, s, vt = xp.linalg.svd(R, full_matrices=False)
+    z = vt.T
+    if s.shape[0] < k:  # fewer rows than components: complete with zero singular values
+        z = _complete(z, k)
+        s = xp.concatenate([s, xp.zeros(k - s.shape[0], dtype=s.dtype)])
+    tol = eps(dtype) * np.sqrt(max(m, n_columns)) * float(s[0])
+    s = xp.where(s > tol, s, 0.0)
+    u = U @ z
+    signs = _signs(u)
+    u *= signs
+    inv = xp.where(s > 0, 1.0 / xp.where(s > 0, s, 1.0), 0.0)
+    return Projection(U=u, S=s, rotation=z * (signs * inv)[None, :])
+
+
+def rotate(W, rotation):
+    """A block's rows of V from its projection ``W`` (in W's dtype)."""
+    return W @ rotation.astype(W.dtype)
+
+
+def _signs(u):
+    """+-1 per column so that each column's largest-magnitude entry is positive (deterministic signs)."""
+    xp = namespace(u)
+    idx = xp.argmax(xp.abs(u), axis=0)
+    signs = xp.sign(u[idx, xp.arange(u.shape[1])])
+    return xp.where(signs == 0, 1.0, signs)
+
+
+def _complete(z, k):
+    """Extend the orthonormal columns of ``z`` (k x c) to an orthonormal k x k matrix."""
+    xp = namespace(z)
+    q, _ = xp.linalg.qr(xp.concatenate([z, xp.eye(k, dtype=z.dtype)], axis=1))
+    # QR of [z, I] spans R^k; its first c columns equal z up to sign, the rest complete it.
+    q = q[:, :k]
+    q[:, : z.shape[1]] = z
+    return q
