@@ -127,8 +127,9 @@ def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None 
     u = leading_basis(root, k, seed)
 
     projections = [project(M[:, a:b], root.mean, u, block_index=i) for i, (a, b) in enumerate(bounds)]
-    final = finish_projection(stack_r([r_factor(w) for w in projections]), u, n, M.dtype)
     xp = namespace(M)
+    data_norm = math.sqrt(float(root.energy) + n * float(xp.sum(xp.square(root.mean))))
+    final = finish_projection(stack_r([r_factor(w) for w in projections]), u, data_norm, M.dtype)
     V = xp.concatenate([rotate(w, final.rotation) for w in projections], axis=0)
     return PCAResult(mean=root.mean.astype(M.dtype), U=final.U.astype(M.dtype), S=final.S.astype(M.dtype),
                      V=V, energy=float(root.energy))

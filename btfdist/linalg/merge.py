@@ -28,11 +28,12 @@ def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
     Notes
     -----
     With B = [U_b S_b, sqrt(n_a n_b / n) d], the union's centred factor is [U_a S_a, B]. Write
-    B = U_a L + H with H orthogonal to U_a (Gram-Schmidt twice: "twice is enough"), H = Q R, and take the SVD
-    of the small K = [[S_a, L], [0, R]]: U = [U_a Q] U_K. Directions of H at rounding level (relative to the
-    larger of the two spectra) are dropped, and the kept Q is projected off U_a once more after normalizing,
-    since normalizing a small H magnifies what is left of its overlap with U_a; that remainder is moved into
-    L, so B = U_a L + Q R holds exactly and [U_a Q] stays orthonormal.
+    B = U_a L + H with H orthogonal to U_a, H = Q R, and take the SVD
+    of the small K = [[S_a, L], [0, R]]: U = [U_a Q] U_K. H is small wherever U_b already lies in span(U_a):
+    its directions at rounding level (relative to the larger of the two spectra) are dropped, and the kept
+    Q is projected off U_a a second time after normalizing ("twice is enough"), since normalizing a small H
+    magnifies what is left of its overlap with U_a. That remainder is moved into L, so B = U_a L + Q R holds
+    to rounding and [U_a Q] stays orthonormal.
     """
     xp = namespace(a.U, b.U)
     if a.U.shape[0] != b.U.shape[0]:
@@ -51,9 +52,6 @@ def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
 
     coef = u1.T @ factor
     h = factor - u1 @ coef
-    again = u1.T @ h
-    h -= u1 @ again
-    coef += again
 
     qh, rh = xp.linalg.qr(h)
     ur, sh, vht = xp.linalg.svd(rh, full_matrices=False)

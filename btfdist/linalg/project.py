@@ -5,8 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from ._backend import eps, namespace
 from ._validation import check_matrix
 
@@ -50,6 +48,9 @@ def stack_r(factors):
     return xp.linalg.qr(xp.concatenate(factors, axis=0), mode="r")
 
 
+RANK_TOL = 8.0
+
+
 @dataclass(frozen=True)
 class Projection:
     """The finishing step of pass 2.
@@ -69,15 +70,18 @@ class Projection:
     rotation: Any
 
 
-def finish_projection(R, U, n_columns: int, dtype) -> Projection:
+def finish_projection(R, U, data_norm: float, dtype) -> Projection:
     """Exact SVD of the projected data ``W = A^T U`` from its R factor.
 
     The seed paper takes S as the column norms of W and V = W / S, which is exact only if U were the exact
     singular basis. Here W = Q_W R and R = U_R S V_R^T give A^T U = (Q_W U_R) S V_R^T, so with Z = V_R the
     final U is ``U Z``, V is ``W Z / S`` (orthonormal) and ``U S V^T = U U^T A`` exactly: the best
-    approximation of the data within span(U). Singular values at or below the rounding level of ``dtype``
-    (``eps * sqrt(max(m, n)) * S[0]``) are set to 0 and their V columns to zero, so rank-deficient data
-    gives zeros, never NaN.
+    approximation of the data within span(U).
+
+    Singular values at or below ``RANK_TOL * eps(dtype) * data_norm`` are set to 0 and their V columns to
+    zero, so rank-deficient data gives zeros, never NaN. ``data_norm`` is ``||M||_F`` (uncentred): storing M
+    in ``dtype`` perturbs it by up to ``eps / 2 * ||M||_F`` in norm, so by Weyl's theorem smaller singular
+    values are not determined by the stored data at all; the factor covers centring and product rounding.
     """
     xp = namespace(R, U)
     m, k = U.shape
@@ -86,7 +90,7 @@ def finish_projection(R, U, n_columns: int, dtype) -> Projection:
     if s.shape[0] < k:  # fewer rows than components: complete with zero singular values
         z = _complete(z, k)
         s = xp.concatenate([s, xp.zeros(k - s.shape[0], dtype=s.dtype)])
-    tol = eps(dtype) * np.sqrt(max(m, n_columns)) * float(s[0])
+    tol = RANK_TOL * eps(dtype) * float(data_norm)
     s = xp.where(s > tol, s, 0.0)
     u = U @ z
     signs = _signs(u)

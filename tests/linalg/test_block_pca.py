@@ -1,0 +1,230 @@
+"""block_pca end to end against float64 dense SVDs, at ordinary settings and at the extremes."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from _reference import (dense_pca, matrix_with_spectrum, orthonormality_error, rounding_factor, seed_block_pca,
+                        sine_angle, tol)
+from btfdist.linalg import abrdf_rmse, block_pca, column_blocks, reconstruct
+from btfdist.linalg._backend import to_numpy
+
+
+def host(result):
+    return tuple(to_numpy(a).astype(np.float64) for a in (result.mean, result.U, result.S, result.V))
+
+
+def check_exact_low_rank(M, spectrum, U0, result, dtype):
+    """The checks every exactly-low-rank case must pass, with tolerances from eps and the spectrum."""
+    m, n = M.shape
+    mean, U, S, V = host(result)
+    k = U.shape[1]
+    r = spectrum.size
+    scale = max(spectrum[0], np.abs(M).max())
+    bound = tol(dtype, rounding_factor(m, n), scale)          # ||E||_2 for rounding M and the products
+    np.testing.assert_allclose(S[: min(r, k)], spectrum[: min(r, k)], rtol=0, atol=bound)
+    assert np.all(S[r:] <= bound)
+    assert np.all(np.diff(S) <= 0)
+    assert orthonormality_error(U) <= tol(dtype, rounding_factor(m, k))
+    nonzero = S > 0
+    assert orthonormality_error(V[:, nonzero]) <= tol(dtype, rounding_factor(n, k), scale / S[nonzero].min())
+    assert np.all(V[:, ~nonzero] == 0)
+    j = min(r, k)
+    gap = spectrum[j - 1] - (spectrum[j] if j < r else 0.0)
+    assert sine_angle(U[:, :j], U0[:, :j]) <= bound / gap
+    resid = np.abs(M.astype(np.float64) - reconstruct(mean, U, S, V)).max()
+    assert resid <= bound + (spectrum[k] if k < r else 0.0) * 1.0001
+
+
+# Shapes and splits; each row is one situation the issue names.
+CASES = [
+    # m,   n,    k,  r, n_blocks, block_cols
+    (60,  500,   8,  5, 4,    None),   # m < n, rank < k
+    (300, 80,    6,  6, 3,    None),   # m > n
+    (40,  400,   1,  1, 5,    None),   # k = 1
+    (50,  333,   5,  4, None, 100),    # n not divisible by the block width
+    (45,  210,  12,  8, 30,   None),   # blocks (7 columns) narrower than k
+    (30,  90,   30, 20, 2,    None),   # k = min(m, n)
+]
+
+
+@pytest.mark.parametrize("m, n, k, r, n_blocks, block_cols", CASES)
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_prescribed_spectra(xp, rng, m, n, k, r, n_blocks, block_cols, dtype):
+    spectrum = np.logspace(1, -1, r)
+    M, mu, U0, _, _ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(0, 4, m), dtype=dtype)
+    result = block_pca(xp.asarray(M), k, n_blocks=n_blocks, block_cols=block_cols)
+    for a in (result.mean, result.U, result.S, result.V):
+        assert a.dtype == dtype
+    assert result.U.shape == (m, k) and result.V.shape == (n, k) and result.S.shape == (k,)
+    check_exact_low_rank(M, spectrum, U0, result, dtype)
+
+
+def test_abrdf_rmse_within_the_seed_bound_at_defaults(rng):
+    # A slowly decaying spectrum (1/i) plus noise: the hard case for 15 EM iterations.
+    m, n, k = 400, 6000, 20
+    spectrum = 100.0 / np.arange(1, m)
+    M, *_ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(0.5, 2, m))
+    M = (M + 0.02 * rng.standard_normal((m, n))).astype(np.float32)
+    mean, U, S, V = dense_pca(M)
+    exact = abrdf_rmse(M, reconstruct(mean, U[:, :k], S[:k], V[:, :k]))
+    for n_blocks in (1, 4):
+        got = abrdf_rmse(M, reconstruct(*host(block_pca(M, k, n_blocks=n_blocks))))
+        assert exact <= got * (1 + tol(np.float32, 100)), "no rank-k approximation beats the SVD"
+        assert got <= exact * 1.0011
+
+
+def test_agrees_with_the_seed_papers_global_mean_variant(rng):
+    m, n, k, n_blocks = 80, 1200, 6, 5
+    spectrum = np.concatenate([np.linspace(20, 10, k), np.linspace(1e-3, 1e-4, 30)])
+    M, *_ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(0, 50, m))
+    _, U_d, S_d, _ = dense_pca(M)
+    seed = seed_block_pca(M, k, n_blocks=n_blocks)
+    ours = host(block_pca(M, k, n_blocks=n_blocks))
+    np.testing.assert_allclose(ours[0], seed[0], rtol=tol(np.float64, 64))
+    # Truncating every block at k drops at most sqrt(blocks) * sigma_{k+1} (interlacing): by Wedin both
+    # subspaces are within that over the gap of the dense one, and S within sigma_1 times its square.
+    ratio = math.sqrt(n_blocks) * spectrum[k] / (spectrum[k - 1] - spectrum[k])
+    rounding = tol(np.float64, rounding_factor(m, n), spectrum[0])
+    for mean, U, S, V in (seed, ours):
+        assert sine_angle(U, U_d[:, :k]) <= ratio + rounding
+        np.testing.assert_allclose(S, S_d[:k], rtol=0, atol=spectrum[0] * ratio**2 + rounding)
+
+
+@pytest.mark.parametrize("n_blocks, block_cols", [(1, None), (2, None), (5, None), (None, 37), (None, 256)])
+def test_result_does_not_depend_on_the_split(rng, n_blocks, block_cols):
+    m, n, k = 70, 512, 7
+    spectrum = np.concatenate([np.linspace(9, 4, k), 0.05 * np.linspace(1, 0.1, 40)])
+    M, *_ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(0, 5, m))
+    ref = host(block_pca(M, k, n_blocks=1))
+    got = host(block_pca(M, k, n_blocks=n_blocks, block_cols=block_cols))
+    # Blocks truncate at k: the tail (<= 0.05) bounds the difference, divided by the gap at k.
+    gap = spectrum[k - 1] - spectrum[k]
+    assert sine_angle(got[1], ref[1]) <= 0.05 / gap
+    np.testing.assert_allclose(got[2], ref[2], rtol=0, atol=0.05**2 / gap + tol(np.float64, 1e3, spectrum[0]))
+    # Signs are deterministic, so V agrees column by column too.
+    np.testing.assert_allclose(got[3], ref[3], rtol=0, atol=0.05 / gap)
+
+
+def test_reruns_are_identical(xp, rng):
+    M = xp.asarray(rng.standard_normal((64, 300)).astype(np.float32))
+    a = host(block_pca(M, 5, n_blocks=3, seed=11))
+    b = host(block_pca(M, 5, n_blocks=3, seed=11))
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+
+
+def test_sequential_merge_equals_tree(rng):
+    M, *_ = matrix_with_spectrum(rng, 40, 700, np.logspace(0, -1, 6), mean=np.arange(40.0))
+    t = host(block_pca(M, 6, n_blocks=7, merge="tree"))
+    s = host(block_pca(M, 6, n_blocks=7, merge="sequential"))
+    w = host(block_pca(M, 6, n_blocks=7, split_every=3))
+    for other in (s, w):
+        np.testing.assert_allclose(other[2], t[2], rtol=0, atol=tol(np.float64, rounding_factor(40, 700)))
+        assert sine_angle(other[1], t[1]) <= tol(np.float64, rounding_factor(40, 700), 10)
+
+
+# ---- extremes --------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("dtype, condition", [(np.float64, 1e12), (np.float64, 1e8), (np.float32, 1e6),
+                                              (np.float32, 1e3)])
+def test_ill_conditioned(xp, rng, dtype, condition):
+    m, n, k = 80, 600, 10
+    spectrum = np.logspace(0, -math.log10(condition), k)
+    M, mu, U0, _, _ = matrix_with_spectrum(rng, m, n, spectrum, dtype=dtype)
+    result = block_pca(xp.asarray(M), k, n_blocks=3)
+    mean, U, S, V = host(result)
+    bound = tol(dtype, rounding_factor(m, n), spectrum[0])
+    # Singular values: absolute accuracy ||E|| (Weyl); the smallest may be zeroed when below it.
+    np.testing.assert_allclose(S, spectrum, rtol=0, atol=bound)
+    # Each leading subspace with a relative gap is determined to ||E|| / gap (Wedin).
+    for j in range(1, k):
+        gap = spectrum[j - 1] - spectrum[j]
+        if bound / gap < 0.1:
+            assert sine_angle(U[:, :j], U0[:, :j]) <= bound / gap
+    assert orthonormality_error(U) <= tol(dtype, rounding_factor(m, k))
+    assert np.abs(M - reconstruct(mean, U, S, V)).max() <= bound
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_rank_deficient_gives_true_components_and_zeros(xp, rng, dtype):
+    m, n, k, r = 60, 400, 10, 3
+    spectrum = np.array([5.0, 2.0, 1.0])
+    M, mu, U0, _, _ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(1, 2, m), dtype=dtype)
+    result = block_pca(xp.asarray(M), k, n_blocks=4)
+    mean, U, S, V = host(result)
+    assert np.all(np.isfinite(U)) and np.all(np.isfinite(V)) and np.all(np.isfinite(S))
+    assert np.all(S[r:] == 0), "components beyond the rank are exactly zero"
+    check_exact_low_rank(M, spectrum, U0, result, dtype)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_zero_matrix_and_constant_columns(xp, rng, dtype):
+    for M in (np.zeros((30, 100), dtype), np.repeat(rng.uniform(1, 9, (30, 1)), 100, axis=1).astype(dtype)):
+        mean, U, S, V = host(block_pca(xp.asarray(M), 4, n_blocks=3))
+        assert np.all(S == 0) and np.all(V == 0)
+        assert orthonormality_error(U) <= tol(dtype, rounding_factor(30, 4))
+        np.testing.assert_allclose(mean, M.astype(np.float64).mean(axis=1), rtol=tol(dtype, 8))
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1e-3, 1e3, 1e6])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_scale_invariance(xp, rng, scale, dtype):
+    M, *_ = matrix_with_spectrum(rng, 50, 300, np.logspace(1, -1, 8), mean=rng.uniform(0, 3, 50), dtype=dtype)
+    base = host(block_pca(xp.asarray(M), 5, n_blocks=3))
+    scaled = host(block_pca(xp.asarray((M * dtype(scale)).astype(dtype)), 5, n_blocks=3))
+    bound = tol(dtype, rounding_factor(50, 300), 10)
+    np.testing.assert_allclose(scaled[0] / scale, base[0], rtol=0, atol=bound * 3)
+    np.testing.assert_allclose(scaled[2] / scale, base[2], rtol=0, atol=bound)
+    gap = base[2][4] - base[2][5] if base[2].size > 5 else base[2][4]
+    np.testing.assert_allclose(scaled[1], base[1], rtol=0, atol=bound / 0.1)
+    np.testing.assert_allclose(scaled[3], base[3], rtol=0, atol=bound / 0.1)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_input_raises_naming_the_place(xp, bad):
+    M = np.ones((10, 50))
+    M[3, 27] = bad
+    with pytest.raises(ValueError, match=r"block 2 contains 1 non-finite value\(s\).* at row 3, column 27"):
+        block_pca(xp.asarray(M), 2, block_cols=10)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(k=0), "at least 1"),
+    (dict(k=11), r"larger than min\(m, n\)"),
+    (dict(k=2.5), "integer"),
+    (dict(k=3, keep=2), "at least k"),
+    (dict(k=3, merge="zigzag"), "merge must be"),
+    (dict(k=3, split_every=1), "split_every"),
+    (dict(k=3, n_blocks=0), "n_blocks"),
+    (dict(k=3, block_cols=-4), "block_cols"),
+    (dict(k=3, n_blocks=2, block_cols=4), "not both"),
+])
+def test_bad_options(kwargs, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        block_pca(np.ones((10, 40)), **kwargs)
+
+
+def test_column_blocks_cover_exactly():
+    assert column_blocks(10, n_blocks=3) == [(0, 3), (3, 7), (7, 10)]
+    assert column_blocks(10, block_cols=4) == [(0, 4), (4, 8), (8, 10)]
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(m=st.integers(2, 40), n=st.integers(2, 120), data=st.data())
+def test_property_low_rank_shapes(m, n, data):
+    r = data.draw(st.integers(1, min(m, n) - 1), label="rank")
+    k = data.draw(st.integers(r, min(m, n)), label="k")
+    n_blocks = data.draw(st.integers(1, n), label="n_blocks")
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1), label="seed"))
+    spectrum = np.sort(rng.uniform(0.5, 3.0, r))[::-1]
+    M, mu, U0, _, _ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(-2, 2, m))
+    result = block_pca(M, k, n_blocks=n_blocks)
+    mean, U, S, V = host(result)
+    assert orthonormality_error(U) <= tol(np.float64, rounding_factor(m, k))
+    bound = tol(np.float64, rounding_factor(m, n), 3 * max(1, n))
+    np.testing.assert_allclose(S[:r], spectrum, rtol=0, atol=bound)
+    assert np.abs(M - reconstruct(mean, U, S, V)).max() <= bound
