@@ -1,0 +1,1 @@
+"""Benchmarks (run as scripts under jobs/; never as timed tests)."""

@@ -1,0 +1,127 @@
+"""BlockPCA: the block method behind the scikit-learn transformer API."""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+from sklearn.base import BaseEstimator, ClassNamePrefixFeaturesOutMixin, TransformerMixin
+from sklearn.utils import check_random_state
+from sklearn.utils._param_validation import Interval, StrOptions
+from sklearn.utils.validation import check_array, check_is_fitted, validate_data
+
+from .linalg import block_pca
+
+
+class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
+    """Truncated PCA by block EM-PCA and eigenspace merging (Ruiters, Rump, Klein 2009).
+
+    The samples (rows of ``X``) are cut into blocks; each block's eigenspace is computed about its own mean by
+    EM-PCA, the eigenspaces are merged by a tree, and a second pass projects the data on the result. ``X`` is
+    the transpose of btfdist's BTF matrix M: rows are texels, columns are (view, light, channel).
+
+    Parameters
+    ----------
+    n_components : int, default=None
+        Number of components; None keeps ``min(n_samples, n_features)``.
+    iters : int, default=15
+        EM-PCA iterations per block.
+    n_blocks : int, default=None
+        Number of sample blocks (None: blocks of ``block_size`` samples).
+    block_size : int, default=None
+        Samples per block (None: btfdist's default width).
+    keep : int, default=None
+        Components kept by each merge (None: ``2 * n_components``).
+    merge : {"tree", "sequential"}, default="tree"
+        Merge order.
+    split_every : int, default=2
+        Children per node of the merge tree.
+    random_state : int, RandomState instance or None, default=None
+        Seeds the EM-PCA starts (each block's start is drawn from this seed and the block index).
+
+    Attributes
+    ----------
+    components_ : ndarray of shape (n_components, n_features)
+        Principal axes (rows orthonormal), sorted by decreasing singular value.
+    singular_values_ : ndarray of shape (n_components,)
+    mean_ : ndarray of shape (n_features,)
+    explained_variance_ : ndarray of shape (n_components,)
+        ``singular_values_**2 / (n_samples - 1)``.
+    explained_variance_ratio_ : ndarray of shape (n_components,)
+        Share of the total variance, which the merges carry exactly (no extra pass).
+    n_components_ : int
+    n_samples_ : int
+    n_features_in_ : int
+    feature_names_in_ : ndarray of shape (n_features_in_,)
+        Only when ``X`` has string column names.
+    """
+
+    _parameter_constraints: dict = {
+        "n_components": [Interval(numbers.Integral, 1, None, closed="left"), None],
+        "iters": [Interval(numbers.Integral, 0, None, closed="left")],
+        "n_blocks": [Interval(numbers.Integral, 1, None, closed="left"), None],
+        "block_size": [Interval(numbers.Integral, 1, None, closed="left"), None],
+        "keep": [Interval(numbers.Integral, 1, None, closed="left"), None],
+        "merge": [StrOptions({"tree", "sequential"})],
+        "split_every": [Interval(numbers.Integral, 2, None, closed="left")],
+        "random_state": ["random_state"],
+    }
+
+    def __init__(self, n_components=None, *, iters=15, n_blocks=None, block_size=None, keep=None,
+                 merge="tree", split_every=2, random_state=None):
+        self.n_components = n_components
+        self.iters = iters
+        self.n_blocks = n_blocks
+        self.block_size = block_size
+        self.keep = keep
+        self.merge = merge
+        self.split_every = split_every
+        self.random_state = random_state
+
+    def fit(self, X, y=None):
+        """Fit the model on ``X`` of shape (n_samples, n_features). ``y`` is ignored."""
+        self._validate_params()
+        X = validate_data(self, X, dtype=[np.float64, np.float32], ensure_min_samples=1)
+        n_samples, n_features = X.shape
+        k = min(n_samples, n_features) if self.n_components is None else self.n_components
+        if k > min(n_samples, n_features):
+            raise ValueError(f"n_components={k} must be between 1 and min(n_samples, n_features)="
+                             f"{min(n_samples, n_features)}")
+        seed = int(check_random_state(self.random_state).randint(np.iinfo(np.int32).max))
+        n_blocks = None if self.n_blocks is None else min(self.n_blocks, n_samples)
+        result = block_pca(X.T, k, n_blocks=n_blocks, block_cols=self.block_size, iters=self.iters,
+                           keep=self.keep, merge=self.merge, split_every=self.split_every, seed=seed)
+        self.components_ = np.ascontiguousarray(result.U.T)
+        self.singular_values_ = result.S
+        self.mean_ = result.mean
+        ddof = max(n_samples - 1, 1)
+        self.explained_variance_ = (result.S.astype(np.float64) ** 2 / ddof).astype(X.dtype)
+        total = result.energy / ddof
+        ratio = self.explained_variance_.astype(np.float64) / total if total > 0 else np.zeros(k)
+        self.explained_variance_ratio_ = ratio.astype(X.dtype)
+        self.n_components_ = k
+        self.n_samples_ = n_samples
+        return self
+
+    def transform(self, X):
+        """Project ``X`` on the components: ``(X - mean_) @ components_.T``."""
+        check_is_fitted(self)
+        X = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
+        return (X - self.mean_) @ self.components_.T
+
+    def inverse_transform(self, X):
+        """Map component scores back to feature space: ``X @ components_ + mean_``."""
+        check_is_fitted(self)
+        X = check_array(X, dtype=[np.float64, np.float32])
+        if X.shape[1] != self.n_components_:
+            raise ValueError(f"X has {X.shape[1]} columns; this BlockPCA has {self.n_components_} components")
+        return X @ self.components_ + self.mean_
+
+    @property
+    def _n_features_out(self):
+        return self.components_.shape[0]
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.transformer_tags.preserves_dtype = ["float64", "float32"]
+        return tags
