@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from ._backend import namespace
-from ._validation import check_finite, check_matrix
+from ._validation import check_finite as _check_finite
+from ._validation import check_matrix
 from .eigenspace import Eigenspace
 
 
@@ -40,7 +41,7 @@ def left_singular(p):
 
 
 def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index: int = 0,
-                     *, column_offset: int = 0) -> Eigenspace:
+                     *, column_offset: int = 0, check_finite: bool = True) -> Eigenspace:
     """Leading eigenspace of one column block, about the block's own mean.
 
     Parameters
@@ -55,6 +56,9 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
         Together they seed the random start (:func:`random_start`).
     column_offset : int
         Column of M where the block starts; used only in error messages.
+    check_finite : bool, default True
+        Raise ``ValueError`` naming the first NaN or Inf. A caller that has already checked (with a message
+        in its own terms) may pass False to save a pass over the block.
 
     Returns
     -------
@@ -73,7 +77,8 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
     everything of size k x k, k x s or m x k in float64.
     """
     check_matrix(block, "block")
-    check_finite(block, f"block {block_index}", column_offset=column_offset)
+    if check_finite:
+        _check_finite(block, f"block {block_index}", column_offset=column_offset)
     if isinstance(iters, bool) or int(iters) != iters or iters < 0:
         raise ValueError(f"iters must be a non-negative integer, got {iters!r}")
     xp = namespace(block)

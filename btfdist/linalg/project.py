@@ -7,6 +7,8 @@ from typing import Any
 
 from ._backend import eps, namespace
 from ._validation import check_matrix
+from .metrics import ErrorTerms
+from .metrics import ErrorTerms
 
 
 def project(block, mean, U, *, block_index: int = 0):
@@ -28,9 +30,37 @@ def project(block, mean, U, *, block_index: int = 0):
     """
     # Finiteness was checked when pass 1 read the same block; only the shape and dtype are checked here.
     check_matrix(block, f"block {block_index}")
-    dtype = block.dtype
-    centred = block - mean.astype(dtype)[:, None]
-    return centred.T @ U.astype(dtype)
+    return _centred(block, mean).T @ U.astype(block.dtype)
+
+
+def _centred(block, mean):
+    return block - mean.astype(block.dtype)[:, None]
+
+
+def project_and_measure(block, mean, U, *, block_index: int = 0):
+    """:func:`project`, plus the block's :class:`~btfdist.linalg.metrics.ErrorTerms` for the approximation
+    ``mean + U U^T (block - mean)``, which is what the final factors reconstruct.
+
+    The residual of column j comes from Pythagoras, ``||a_j||^2 - ||U^T a_j||^2`` (U orthonormal), in
+    float64, so the error report costs no extra pass over the data. Its relative accuracy is about
+    ``eps(dtype) * ||a_j||^2 / residual_j``: ample for a report; ``btfdist evaluate`` recomputes the error
+    from the stored factors exactly.
+    """
+    check_matrix(block, f"block {block_index}")
+    xp = namespace(block, U)
+    a = _centred(block, mean)
+    W = a.T @ U.astype(block.dtype)
+    col_sq = xp.sum(xp.square(a), axis=0, dtype=xp.float64)
+    resid = xp.maximum(col_sq - xp.sum(xp.square(W.astype(xp.float64)), axis=1), 0.0)
+    terms = ErrorTerms(
+        n_columns=int(block.shape[1]), n_rows=int(block.shape[0]),
+        sum_column_rmse=float(xp.sum(xp.sqrt(resid / block.shape[0]))),
+        residual_sq=float(xp.sum(resid)),
+        data_sq=float(xp.sum(xp.square(block), dtype=xp.float64)),
+        centred_sq=float(xp.sum(col_sq)),
+        peak=float(xp.max(xp.abs(block))),
+    )
+    return W, terms
 
 
 def r_factor(W):

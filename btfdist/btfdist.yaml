@@ -1,0 +1,22 @@
+# btfdist defaults, read through dask.config (keys under `btfdist:`). Override with `--config FILE`
+# (same layout), configs/*.yaml, or environment variables BTFDIST_<SECTION>__<KEY>, e.g.
+# BTFDIST_COMPRESS__K=64.
+btfdist:
+  compress:
+    k: 120              # components
+    iters: 15           # EM-PCA iterations per block
+    keep: null          # components kept by each merge; null = 2k
+    split-every: 2      # children per node of the merge tree
+    seed: 0             # seeds each block's random start with the block index
+    block-cols: null    # texel columns per block; null = chosen from worker memory and k
+    dtype: float32      # compute dtype of the large products (float32 or float64)
+    overwrite: false    # replace an existing output store
+  cluster:
+    workers: null       # LocalCluster worker processes; null = sized to the machine
+    threads-per-worker: null
+    memory-limit: auto  # per worker, e.g. "4GiB"; auto = machine memory / workers
+    scheduler: null     # address of a running scheduler, e.g. tcp://10.0.0.5:8786
+    scheduler-file: null
+    gpu: false          # LocalCUDACluster, one worker per GPU, CuPy blocks
+    timeout: 10         # seconds to wait for a scheduler before giving up
+    progress: true      # text progress bars on stderr

@@ -1,0 +1,83 @@
+"""Make a Dask client: a LocalCluster of NumPy workers (default), a LocalCUDACluster with one worker per
+GPU, or a connection to a running scheduler (by address or scheduler file)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from distributed import Client, LocalCluster
+
+
+class ClusterError(RuntimeError):
+    """No cluster could be made or reached."""
+
+
+def make_client(*, workers: int | None = None, threads_per_worker: int | None = None,
+                memory_limit="auto", scheduler: str | None = None, scheduler_file: str | None = None,
+                gpu: bool = False, timeout: float = 10, dashboard: bool = True) -> Client:
+    """Start or connect to a cluster and return a client.
+
+    Parameters
+    ----------
+    workers, threads_per_worker, memory_limit
+        Sizing of a LocalCluster (ignored when connecting). ``workers=None`` lets Dask size it to the machine.
+    scheduler : str, optional
+        Address of a running scheduler (``tcp://host:8786``).
+    scheduler_file : str, optional
+        Scheduler file written by ``dask scheduler --scheduler-file``.
+    gpu : bool
+        Start a ``dask_cuda.LocalCUDACluster`` (one worker per visible GPU).
+    timeout : float
+        Seconds to wait for a scheduler: a dead address fails fast instead of hanging.
+    dashboard : bool
+        Serve the dashboard of a local cluster (on a free port).
+    """
+    if scheduler and scheduler_file:
+        raise ClusterError("give --scheduler or --scheduler-file, not both")
+    if scheduler or scheduler_file:
+        if scheduler_file and not Path(scheduler_file).is_file():
+            raise ClusterError(f"scheduler file {scheduler_file} does not exist")
+        target = scheduler or None
+        try:
+            return Client(target, scheduler_file=scheduler_file, timeout=f"{timeout}s")
+        except (OSError, TimeoutError) as exc:
+            where = scheduler or f"the address in {scheduler_file}"
+            raise ClusterError(f"no Dask scheduler answered at {where} within {timeout:g} s ({type(exc).__name__})") from None
+    address = ":0" if dashboard else None
+    if gpu:
+        try:
+            from dask_cuda import LocalCUDACluster
+        except ImportError:
+            raise ClusterError("--gpu needs dask-cuda and CuPy: pip install 'btfdist[gpu]'") from None
+        cluster = LocalCUDACluster(memory_limit=memory_limit, dashboard_address=address,
+                                   threads_per_worker=threads_per_worker or 1)
+    else:
+        kwargs = {}
+        if workers is not None:
+            kwargs["n_workers"] = workers
+        if threads_per_worker is not None:
+            kwargs["threads_per_worker"] = threads_per_worker
+        elif workers is not None:
+            kwargs["threads_per_worker"] = max(1, (os.cpu_count() or 1) // workers)
+        cluster = LocalCluster(memory_limit=memory_limit, dashboard_address=address, processes=True, **kwargs)
+    return Client(cluster)
+
+
+def worker_memory(client: Client) -> tuple[int, int | None]:
+    """(smallest host memory limit of a worker, smallest GPU memory of a worker or None) in bytes."""
+    info = client.scheduler_info(n_workers=-1)["workers"]
+    if not info:
+        raise ClusterError("the cluster has no workers")
+    host = min(w.get("memory_limit") or 0 for w in info.values()) or None
+    gpus = [w.get("gpu", {}).get("memory-total") for w in info.values() if w.get("gpu")]
+    gpu = min(g for g in gpus if g) if any(gpus) else None
+    return host, gpu
+
+
+def dashboard_link(client: Client) -> str | None:
+    """The dashboard URL, if the scheduler serves one."""
+    try:
+        return client.dashboard_link
+    except Exception:  # no bokeh or no dashboard: not an error for the job
+        return None

@@ -1,0 +1,134 @@
+"""The two passes as Dask graphs over a (m, ny, nx) cube of whole-direction chunks."""
+
+from __future__ import annotations
+
+import itertools
+from functools import reduce
+from operator import add, itemgetter
+
+import dask
+import dask.array as da
+import numpy as np
+from dask.base import tokenize
+
+from ..linalg import block_eigenspace, merge_all, project_and_measure, r_factor, rotate, stack_r, tree_reduce
+from ..linalg._backend import namespace, to_numpy
+from ..linalg.eigenspace import Eigenspace
+from .blocks import Block, block_grid
+
+BACKENDS = ("numpy", "cupy")
+
+
+def _load(data, backend: str, dtype):
+    """A block's (m, by, bx) chunk data as an (m, by*bx) matrix of ``dtype`` on the backend's device."""
+    block = np.ascontiguousarray(data.reshape(data.shape[0], -1), dtype=dtype)
+    if backend == "cupy":
+        import cupy
+
+        return cupy.asarray(block)
+    return block
+
+
+def check_block_finite(data, block: Block, row_shape) -> None:
+    """Raise ValueError naming the first NaN/Inf of a block by view, light, channel and texel."""
+    finite = np.isfinite(data)
+    if finite.all():
+        return
+    count = int(finite.size - np.count_nonzero(finite))
+    row, yy, xx = np.unravel_index(int(np.argmin(finite.ravel())), data.shape)
+    view, light, channel = np.unravel_index(row, row_shape)
+    value = float(data[row, yy, xx])
+    kind = "NaN" if np.isnan(value) else ("+Inf" if value > 0 else "-Inf")
+    raise ValueError(
+        f"{block.label()} contains {count} non-finite value(s); the first is {kind} at view {view}, "
+        f"light {light}, channel {channel}, texel y={block.y.start + yy}, x={block.x.start + xx}"
+    )
+
+
+def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype):
+    check_block_finite(data, block, row_shape)
+    return block_eigenspace(_load(data, backend, dtype), k, iters, seed, block.index, check_finite=False)
+
+
+def _merge_task(group, keep):
+    return merge_all(group, keep)
+
+
+def _to_host(space: Eigenspace) -> Eigenspace:
+    return Eigenspace(space.n, to_numpy(space.mean), to_numpy(space.U), to_numpy(space.S),
+                      float(to_numpy(space.energy)))
+
+
+def _named_tree(items, func, prefix: str, split_every: int, *args):
+    """tree_reduce over delayed values with readable, unique task keys ``prefix-<level>-<j>``."""
+    counter = itertools.count()
+
+    def combine(group):
+        return dask.delayed(func, pure=True)(list(group), *args, dask_key_name=f"{prefix}-{next(counter)}")
+
+    return tree_reduce(items, combine, split_every)
+
+
+def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, keep: int | None = None,
+              split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32):
+    """Pass 1: one ``empca-block`` task per block and a ``merge`` tree over them.
+
+    Returns a delayed host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean. Building it
+    computes nothing.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    keep = 2 * k if keep is None else keep
+    token = tokenize(cube, [(b.y, b.x) for b in blocks], k, iters, keep, split_every, seed, backend,
+                     np.dtype(dtype).str)
+    spaces = [
+        dask.delayed(_eigenspace_task, pure=True)(
+            cube[:, b.y, b.x], b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype),
+            dask_key_name=f"empca-block-{token}-{b.index}")
+        for b in blocks
+    ]
+    root = _named_tree(spaces, _merge_task, f"merge-{token}", split_every, keep)
+    return dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
+
+
+def _project_task(data, block, mean, U, backend, dtype):
+    m = _load(data, backend, dtype)
+    xp = namespace(m)
+    W, terms = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index)
+    R = r_factor(W)
+    shape = (block.y.stop - block.y.start, block.x.stop - block.x.start, W.shape[1])
+    return to_numpy(W).reshape(shape), to_numpy(R), terms
+
+
+def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2, backend: str = "numpy",
+                     dtype=np.float32):
+    """Pass 2: one ``project`` task per block against the shared delayed ``mean`` and ``U``.
+
+    Returns ``(W, R, terms)``: W, a dask array (ny, nx, k) of the projections (V S before the final
+    rotation); R, the delayed R factor of all of W (a tree of small QRs); terms, the delayed summed
+    :class:`~btfdist.linalg.ErrorTerms`. Compute them together so each block is read once.
+    """
+    k = U.shape[1]
+    token = tokenize(cube, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str)
+    mean_d = dask.delayed(mean, name=f"global-mean-{token}")
+    u_d = dask.delayed(U, name=f"merged-basis-{token}")
+    outputs = {
+        b.index: dask.delayed(_project_task, pure=True, nout=3)(
+            cube[:, b.y, b.x], b, mean_d, u_d, backend, np.dtype(dtype), dask_key_name=f"project-{token}-{b.index}")
+        for b in blocks
+    }
+    tiles = [[da.from_delayed(dask.delayed(itemgetter(0))(outputs[b.index], dask_key_name=f"w-{token}-{b.index}"),
+                              shape=(b.y.stop - b.y.start, b.x.stop - b.x.start, k), dtype=np.dtype(dtype))
+              for b in row] for row in block_grid(blocks)]
+    W = da.block(tiles)
+    rs = [dask.delayed(itemgetter(1))(outputs[b.index], dask_key_name=f"r-{token}-{b.index}") for b in blocks]
+    R = _named_tree(rs, stack_r, f"r-merge-{token}", split_every)
+    terms = [dask.delayed(itemgetter(2))(outputs[b.index], dask_key_name=f"terms-{token}-{b.index}") for b in blocks]
+    total = dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"error-terms-{token}")
+    return W, R, total
+
+
+def rotate_store(W, rotation):
+    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data)."""
+    rotation = np.asarray(rotation)
+    return W.map_blocks(rotate, rotation, dtype=W.dtype, name="rotate-v")
