@@ -64,15 +64,33 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
     return Client(cluster)
 
 
-def worker_memory(client: Client) -> tuple[int, int | None]:
-    """(smallest host memory limit of a worker, smallest GPU memory of a worker or None) in bytes."""
+def worker_memory(client: Client) -> tuple[int | None, int | None]:
+    """(smallest host memory limit of a worker, smallest total GPU memory of a worker or None) in bytes.
+
+    GPU memory is asked of the workers themselves (CuPy on each), so it is None on NumPy-only workers.
+    """
     info = client.scheduler_info(n_workers=-1)["workers"]
     if not info:
         raise ClusterError("the cluster has no workers")
-    host = min(w.get("memory_limit") or 0 for w in info.values()) or None
-    gpus = [w.get("gpu", {}).get("memory-total") for w in info.values() if w.get("gpu")]
-    gpu = min(g for g in gpus if g) if any(gpus) else None
-    return host, gpu
+    host = min((w.get("memory_limit") or 0) for w in info.values()) or None
+    gpus = [g for g in client.run(_gpu_memory).values() if g]
+    return host, (min(gpus) if gpus else None)
+
+
+def _gpu_memory():
+    """Total memory of this worker's GPU, or None if the worker has no CuPy or no GPU."""
+    try:
+        import cupy
+
+        return int(cupy.cuda.runtime.memGetInfo()[1]) if cupy.cuda.runtime.getDeviceCount() else None
+    except Exception:  # no cupy, no driver: a CPU worker
+        return None
+
+
+def worker_threads(client: Client) -> int:
+    """Largest number of threads of a worker (tasks a worker runs at once)."""
+    info = client.scheduler_info(n_workers=-1)["workers"]
+    return max((w.get("nthreads") or 1) for w in info.values()) if info else 1
 
 
 def dashboard_link(client: Client) -> str | None:

@@ -11,7 +11,8 @@ import dask.array as da
 import numpy as np
 from dask.base import tokenize
 
-from ..linalg import block_eigenspace, merge_all, project_and_measure, r_factor, rotate, stack_r, tree_reduce
+from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, rotate, stack_r,
+                      tree_reduce)
 from ..linalg._backend import namespace, to_numpy
 from ..linalg.eigenspace import Eigenspace
 from .blocks import Block, block_grid
@@ -117,8 +118,9 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
             cube[:, b.y, b.x], b, mean_d, u_d, backend, np.dtype(dtype), dask_key_name=f"project-{token}-{b.index}")
         for b in blocks
     }
-    tiles = [[da.from_delayed(dask.delayed(itemgetter(0))(outputs[b.index], dask_key_name=f"w-{token}-{b.index}"),
-                              shape=(b.y.stop - b.y.start, b.x.stop - b.x.start, k), dtype=np.dtype(dtype))
+    # da.block nests lists per axis (y, x, component): the innermost list holds the one component chunk.
+    tiles = [[[da.from_delayed(dask.delayed(itemgetter(0))(outputs[b.index], dask_key_name=f"w-{token}-{b.index}"),
+                               shape=(b.y.stop - b.y.start, b.x.stop - b.x.start, k), dtype=np.dtype(dtype))]
               for b in row] for row in block_grid(blocks)]
     W = da.block(tiles)
     rs = [dask.delayed(itemgetter(1))(outputs[b.index], dask_key_name=f"r-{token}-{b.index}") for b in blocks]
@@ -132,3 +134,23 @@ def rotate_store(W, rotation):
     """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data)."""
     rotation = np.asarray(rotation)
     return W.map_blocks(rotate, rotation, dtype=W.dtype, name="rotate-v")
+
+
+def _evaluate_task(data, V, mean, US, block):
+    m = data.reshape(data.shape[0], -1)
+    approx = mean[:, None] + US @ V.reshape(-1, V.shape[-1]).T
+    return error_terms(m, approx, mean)
+
+
+def build_evaluate(cube, blocks: list[Block], mean, U, S, V):
+    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + U S V^T`` against the cube, one
+    ``evaluate-block`` task per block (V: a dask array (ny, nx, k))."""
+    token = tokenize(cube, [(b.y, b.x) for b in blocks], mean, U, S)
+    mean_d = dask.delayed(np.asarray(mean, dtype=np.float64), name=f"eval-mean-{token}")
+    us_d = dask.delayed(np.asarray(U, dtype=np.float64) * np.asarray(S, dtype=np.float64), name=f"eval-us-{token}")
+    terms = [
+        dask.delayed(_evaluate_task, pure=True)(cube[:, b.y, b.x], V[b.y, b.x], mean_d, us_d, b,
+                                                dask_key_name=f"evaluate-block-{token}-{b.index}")
+        for b in blocks
+    ]
+    return dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"evaluate-total-{token}")

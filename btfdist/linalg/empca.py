@@ -11,13 +11,17 @@ from .eigenspace import Eigenspace
 
 
 def random_start(m: int, k: int, seed: int, block_index: int, xp=np):
-    """The seeded random m x k start of EM-PCA for one block, float64.
+    """The seeded random m x k start of EM-PCA for one block, float64, on the namespace's device.
 
-    Drawn on the host from ``SeedSequence([seed, block_index])`` so that a rerun, a retry or another worker,
-    NumPy or CuPy, starts from the same matrix.
+    Seeded from ``SeedSequence([seed, block_index])``, so a rerun, a retry or another worker of the same
+    backend starts from the same matrix. CuPy draws on the device (a host draw of m x k normals costs more
+    than an EM iteration there), so NumPy and CuPy starts differ; both converge to the same subspace.
     """
-    rng = np.random.default_rng([int(seed), int(block_index)])
-    return xp.asarray(rng.standard_normal((m, k)))
+    sequence = np.random.SeedSequence([int(seed), int(block_index)])
+    if xp is np:
+        return np.random.default_rng(sequence).standard_normal((m, k))
+    state = int(sequence.generate_state(1, np.uint32)[0])
+    return xp.random.RandomState(state).standard_normal((m, k), dtype=xp.float64)
 
 
 def orthonormal_basis(a):

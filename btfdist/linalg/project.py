@@ -41,17 +41,18 @@ def project_and_measure(block, mean, U, *, block_index: int = 0):
     """:func:`project`, plus the block's :class:`~btfdist.linalg.metrics.ErrorTerms` for the approximation
     ``mean + U U^T (block - mean)``, which is what the final factors reconstruct.
 
-    The residual of column j comes from Pythagoras, ``||a_j||^2 - ||U^T a_j||^2`` (U orthonormal), in
-    float64, so the error report costs no extra pass over the data. Its relative accuracy is about
-    ``eps(dtype) * ||a_j||^2 / residual_j``: ample for a report; ``btfdist evaluate`` recomputes the error
-    from the stored factors exactly.
+    The residual ``a - U W^T`` costs one more m x s x k product, a few percent of pass 1's work, and no
+    extra pass over the data; its column norms are summed in float64. (Pythagoras,
+    ``||a||^2 - ||W||^2``, would save the product but loses everything below ``eps * ||a||^2``.)
     """
     check_matrix(block, f"block {block_index}")
     xp = namespace(block, U)
     a = _centred(block, mean)
-    W = a.T @ U.astype(block.dtype)
+    u = U.astype(block.dtype)
+    W = a.T @ u
     col_sq = xp.sum(xp.square(a), axis=0, dtype=xp.float64)
-    resid = xp.maximum(col_sq - xp.sum(xp.square(W.astype(xp.float64)), axis=1), 0.0)
+    a -= u @ W.T
+    resid = xp.sum(xp.square(a), axis=0, dtype=xp.float64)
     terms = ErrorTerms(
         n_columns=int(block.shape[1]), n_rows=int(block.shape[0]),
         sum_column_rmse=float(xp.sum(xp.sqrt(resid / block.shape[0]))),

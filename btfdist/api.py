@@ -1,0 +1,333 @@
+"""The Python entry points: open, compress and evaluate BTFs on a Dask cluster."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import shutil
+import time
+import uuid
+from pathlib import Path
+
+import dask
+import dask.array as da
+import numpy as np
+import xarray as xr
+
+from . import __version__
+from . import progress as _progress
+from .btf.layout import (BTFFormatError, ROW_DIMS, is_zarr_store, open_btf, validate_dataset)
+from .config import resolve
+from .graph import build_fit, build_projection, plan_blocks, rotate_store
+from .graph.compress import build_evaluate
+from .linalg import finish_projection, leading_basis
+from .linalg._validation import check_rank
+
+__all__ = ["compress", "evaluate", "open_btf", "auto_block_columns"]
+
+# Per-task working set, in copies of the block: the chunks dask holds, their concatenation, the compute
+# dtype copy and the centred block (host); on a GPU the block, the centred block and one temporary.
+HOST_COPIES = 5
+GPU_COPIES = 3
+MEMORY_FRACTION = 0.5
+
+
+def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None, threads: int = 1,
+                       gpu_memory: float | None = None) -> int:
+    """Texel columns per block so that ``threads`` concurrent blocks fit a worker's memory.
+
+    Uses half of each memory (the rest is Dask's headroom, the merges' m x 2k factors and the network
+    buffers); never fewer than 2k columns, where the EM-PCA costs would be dominated by overheads.
+    """
+    budgets = []
+    if host_memory:
+        budgets.append(MEMORY_FRACTION * host_memory / max(threads, 1) / (HOST_COPIES * m * itemsize))
+    if gpu_memory:
+        budgets.append(MEMORY_FRACTION * gpu_memory / (GPU_COPIES * m * itemsize))
+    cols = int(min(budgets)) if budgets else 65536
+    return max(cols, 2 * k)
+
+
+def _as_btf(source) -> tuple[xr.Dataset, str]:
+    if isinstance(source, (str, Path)):
+        return open_btf(source), str(source)
+    if isinstance(source, xr.DataArray):
+        source = source.to_dataset(name="btf")
+    if not isinstance(source, xr.Dataset):
+        raise TypeError(f"source must be a path, an xarray Dataset or DataArray; got {type(source).__name__}")
+    validate_dataset(source)
+    return source, "<in-memory dataset>"
+
+
+def _cube(ds: xr.Dataset):
+    data = ds["btf"].data
+    if not isinstance(data, da.Array):
+        from .btf.layout import as_matrix
+
+        data = as_matrix(ds).reshape(-1, ds.sizes["y"], ds.sizes["x"])
+    if data.dtype == np.float16:
+        data = data.astype(np.float32)
+    n_view, n_light, n_channel, ny, nx = ds["btf"].shape
+    return data.reshape(n_view * n_light * n_channel, ny, nx), (n_view, n_light, n_channel)
+
+
+@contextlib.contextmanager
+def _client_for(client, cluster_options):
+    if client is not None:
+        yield client
+        return
+    from distributed import get_client
+
+    with contextlib.suppress(ValueError):
+        yield get_client()
+        return
+    from .cluster import make_client
+
+    options = cluster_options or {}
+    made = make_client(**options)
+    try:
+        yield made
+    finally:
+        cluster = made.cluster
+        made.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _check_output(out: Path, overwrite: bool) -> None:
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise FileExistsError(f"{out} already exists; pass overwrite=True (CLI: --overwrite) to replace it")
+        if not is_zarr_store(out):
+            raise FileExistsError(f"refusing to overwrite {out}: it is not a Zarr store")
+    parent = out.parent if str(out.parent) else Path(".")
+    if parent.exists() and not parent.is_dir():
+        raise NotADirectoryError(f"cannot write {out}: {parent} is not a directory")
+
+
+def _versions(backend: str) -> dict:
+    import dask as _dask
+    import distributed
+    import zarr
+
+    v = {"btfdist": __version__, "dask": _dask.__version__, "distributed": distributed.__version__,
+         "numpy": np.__version__, "xarray": xr.__version__, "zarr": zarr.__version__}
+    if backend == "cupy":
+        import cupy
+
+        v["cupy"] = cupy.__version__
+    return v
+
+
+def compress(source, out=None, *, k: int | None = None, iters: int | None = None, keep: int | None = None,
+             split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
+             dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
+             client=None, cluster: dict | None = None, progress: bool = False, config_file=None) -> xr.Dataset:
+    """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
+
+    Parameters
+    ----------
+    source : path, xarray.Dataset or xarray.DataArray
+        The raw BTF (see :func:`btfdist.open_btf`).
+    out : path, optional
+        Zarr store to write the compressed BTF to (atomically: a temporary sibling renamed into place).
+        Without it the result is computed into memory.
+    k, iters, keep, split_every, seed, block_cols, dtype, overwrite
+        As in ``btfdist.yaml`` (section ``compress``); None takes the configured default.
+    backend : {"numpy", "cupy"}, optional
+        Array library of the workers' blocks (default: CuPy on a ``gpu`` cluster, else NumPy).
+    client : distributed.Client, optional
+        Cluster to run on; default the current client, else a new one from ``cluster`` options (section
+        ``cluster`` of the config: workers, memory_limit, scheduler, gpu, ...).
+    progress : bool
+        Draw progress bars on stderr.
+
+    Returns
+    -------
+    xarray.Dataset
+        ``U[view, light, channel, component]``, ``S[component]``, ``V[y, x, component]``,
+        ``mean[view, light, channel]``, the raw coordinates and attrs with every parameter, the versions,
+        timings per pass, bytes read and the error report. Lazily opened from ``out`` when given.
+    """
+    opts = resolve("compress", dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed,
+                                    block_cols=block_cols, dtype=dtype, overwrite=overwrite),
+                   config_file=config_file)
+    ds, source_name = _as_btf(source)
+    cube, row_shape = _cube(ds)
+    m, ny, nx = cube.shape
+    n = ny * nx
+    k = check_rank(opts["k"], m, n)
+    keep = 2 * k if opts["keep"] is None else opts["keep"]
+    if keep < k:
+        raise ValueError(f"keep={keep} must be at least k={k}")
+    compute_dtype = np.dtype(opts["dtype"])
+    if compute_dtype not in (np.float32, np.float64):
+        raise ValueError(f"dtype must be float32 or float64, got {opts['dtype']}")
+    out = None if out is None else Path(out)
+    if out is not None:
+        _check_output(out, opts["overwrite"])
+
+    cluster_opts = None
+    if client is None:
+        c = resolve("cluster", {k_.replace("-", "_"): v for k_, v in (cluster or {}).items()},
+                    config_file=config_file)
+        cluster_opts = dict(workers=c["workers"], threads_per_worker=c["threads-per-worker"],
+                            memory_limit=c["memory-limit"], scheduler=c["scheduler"],
+                            scheduler_file=c["scheduler-file"], gpu=c["gpu"], timeout=c["timeout"])
+    with _client_for(client, cluster_opts) as cl:
+        from .cluster import worker_memory, worker_threads
+
+        host_mem, gpu_mem = worker_memory(cl)
+        if backend is None:
+            backend = "cupy" if gpu_mem else "numpy"
+        max_cols = opts["block-cols"] or auto_block_columns(m, k, compute_dtype.itemsize, host_mem,
+                                                            worker_threads(cl), gpu_mem)
+        blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
+        block_bytes = n * m * cube.dtype.itemsize / len(blocks)
+        params = dict(k=k, iters=opts["iters"], keep=keep, split_every=opts["split-every"], seed=opts["seed"],
+                      block_cols=max_cols, n_blocks=len(blocks), dtype=compute_dtype.name, backend=backend)
+
+        t0 = time.perf_counter()
+        fit = build_fit(cube, blocks, row_shape, k=k, iters=opts["iters"], keep=keep,
+                        split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype)
+        (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block",
+                                           n_blocks=len(blocks), block_bytes=block_bytes, show=progress)
+        u = leading_basis(root, k, opts["seed"])
+        W, R, terms = build_projection(cube, blocks, root.mean, u, split_every=opts["split-every"],
+                                       backend=backend, dtype=compute_dtype)
+        scratch = None if out is None else out.with_name(f".{out.name}.scratch-{uuid.uuid4().hex[:12]}")
+        partial = None if out is None else out.with_name(f".{out.name}.partial-{uuid.uuid4().hex[:12]}")
+        try:
+            if scratch is None:
+                W = W.persist()
+                (R_val, terms_val), t_proj = _progress.compute(cl, [R, terms], label="pass 2", prefix="project",
+                                                               n_blocks=len(blocks), block_bytes=block_bytes,
+                                                               show=progress)
+            else:
+                out.parent.mkdir(parents=True, exist_ok=True)
+                store = W.to_zarr(str(scratch), compute=False, zarr_format=3)
+                (_, R_val, terms_val), t_proj = _progress.compute(
+                    cl, [store, R, terms], label="pass 2", prefix="project", n_blocks=len(blocks),
+                    block_bytes=block_bytes, show=progress)
+                W = da.from_zarr(str(scratch))
+            data_norm = math.sqrt(terms_val.data_sq)
+            final = finish_projection(R_val, u, data_norm, compute_dtype)
+            V = rotate_store(W, final.rotation)
+            report = terms_val.report()
+            report["computed_in"] = "pass 2 (residual of the projection on U, per block)"
+            attrs = {
+                "title": "btfdist compressed BTF",
+                "btfdist_version": __version__,
+                "parameters": params,
+                "versions": _versions(backend),
+                "timings_s": {"pass1_fit": t_fit, "pass2_project": t_proj},
+                "passes_over_data": 2,
+                "bytes_read": int(2 * cube.nbytes),
+                "source": source_name,
+                "error_report": report,
+                "raw_attrs": {k_: v for k_, v in ds.attrs.items() if isinstance(v, (str, int, float, bool))},
+                "row_order": "view,light,channel", "column_order": "y,x",
+                "model": "btf = mean + sum_c U[..., c] * S[c] * V[y, x, c]",
+            }
+            result = _compressed_dataset(ds, final, root.mean, V, row_shape, compute_dtype, attrs)
+            t2 = time.perf_counter()
+            if out is None:
+                result = result.compute()
+                result.attrs["timings_s"]["finish"] = time.perf_counter() - t2
+                result.attrs["timings_s"]["total"] = time.perf_counter() - t0
+                return result
+            result.attrs["timings_s"]["total"] = None  # filled in after the write below
+            result.to_zarr(str(partial), mode="w-", zarr_format=3, consolidated=False)
+            _finish_attrs(partial, t2, t0)
+            _commit(partial, out, opts["overwrite"])
+        finally:
+            for p in (scratch, partial):
+                if p is not None:
+                    shutil.rmtree(p, ignore_errors=True)
+    return xr.open_zarr(out, consolidated=False)
+
+
+def _compressed_dataset(ds, final, mean, V, row_shape, dtype, attrs) -> xr.Dataset:
+    k = final.S.shape[0]
+    comp = np.arange(k)
+    coords = {name: ds[name] for name in ("view_theta", "view_phi", "light_theta", "light_phi", "channel", "y", "x")
+              if name in ds.coords}
+    U = np.asarray(final.U, dtype=dtype).reshape(*row_shape, k)
+    return xr.Dataset(
+        {
+            "U": (ROW_DIMS + ("component",), U),
+            "S": (("component",), np.asarray(final.S, dtype=dtype)),
+            "V": (("y", "x", "component"), V.astype(dtype)),
+            "mean": (ROW_DIMS, np.asarray(mean, dtype=dtype).reshape(row_shape)),
+        },
+        coords={**coords, "component": comp},
+        attrs=attrs,
+    )
+
+
+def _finish_attrs(path: Path, t_write_start: float, t0: float) -> None:
+    import zarr
+
+    group = zarr.open_group(str(path), mode="r+")
+    timings = dict(group.attrs["timings_s"])
+    timings["finish_write"] = time.perf_counter() - t_write_start
+    timings["total"] = time.perf_counter() - t0
+    group.attrs["timings_s"] = timings
+
+
+def _commit(tmp: Path, path: Path, overwrite: bool) -> None:
+    from .btf.layout import _commit as commit
+
+    commit(tmp, path, overwrite)
+
+
+def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block_cols: int | None = None,
+             progress: bool = False) -> dict:
+    """Error report of a compressed BTF against its raw data, computed out-of-core block by block.
+
+    Returns a dict with ``abrdf_rmse`` (the seed paper's eq. 7), ``relative_frobenius_error``, ``psnr_db``
+    (peak = max |raw|), ``captured_energy`` (1 - residual / centred energy) and the sizes.
+    """
+    ds, _ = _as_btf(raw)
+    comp = compressed if isinstance(compressed, xr.Dataset) else _open_compressed(compressed)
+    cube, row_shape = _cube(ds)
+    m, ny, nx = cube.shape
+    for name, shape in {"U": (*row_shape, None), "V": (ny, nx, None), "mean": row_shape}.items():
+        if name not in comp:
+            raise BTFFormatError(f"compressed BTF has no {name}; is it a `btfdist compress` output?")
+        got = comp[name].shape
+        if tuple(s for s, e in zip(got, shape) if e is not None) != tuple(e for e in shape if e is not None):
+            raise BTFFormatError(f"compressed {name} has shape {got}, which does not match the raw BTF {ds['btf'].shape}")
+    U = np.asarray(comp["U"].values, dtype=np.float64).reshape(m, -1)
+    S = np.asarray(comp["S"].values, dtype=np.float64)
+    mean = np.asarray(comp["mean"].values, dtype=np.float64).reshape(m)
+    V = comp["V"].data if isinstance(comp["V"].data, da.Array) else da.from_array(comp["V"].values)
+    cluster_opts = None
+    if client is None:
+        c = resolve("cluster", {k_.replace("-", "_"): v for k_, v in (cluster or {}).items()})
+        cluster_opts = dict(workers=c["workers"], threads_per_worker=c["threads-per-worker"],
+                            memory_limit=c["memory-limit"], scheduler=c["scheduler"],
+                            scheduler_file=c["scheduler-file"], gpu=False, timeout=c["timeout"])
+    with _client_for(client, cluster_opts) as cl:
+        from .cluster import worker_memory, worker_threads
+
+        host_mem, _ = worker_memory(cl)
+        max_cols = block_cols or auto_block_columns(m, U.shape[1], 8, host_mem, worker_threads(cl))
+        blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
+        terms = build_evaluate(cube, blocks, mean, U, S, V)
+        (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix="evaluate-block",
+                                              n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
+                                              show=progress)
+    report = total.report()
+    report["seconds"] = seconds
+    report["n_components"] = int(S.shape[0])
+    return report
+
+
+def _open_compressed(path) -> xr.Dataset:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    if not is_zarr_store(path):
+        raise BTFFormatError(f"{path} is not a Zarr store; expected a `btfdist compress` output")
+    return xr.open_zarr(path, consolidated=False)

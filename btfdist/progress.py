@@ -1,0 +1,54 @@
+"""Text progress for the passes: blocks done / total and GB/s on stderr, from the scheduler's task counts."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from dask.utils import format_time, key_split
+from distributed.diagnostics.progressbar import MultiProgressBar
+from distributed.utils import LoopRunner
+
+
+class PassProgressBar(MultiProgressBar):
+    """One line per pass: ``pass 1 [####    ] 12/64 empca-block | 3.1 GB/s | 12.0s``."""
+
+    def __init__(self, futures, *, label: str, prefix: str, block_bytes: float, stream=None, **kwargs):
+        super().__init__(futures, group_by=key_split, complete=True, **kwargs)
+        self.label, self.prefix, self.block_bytes = label, prefix, block_bytes
+        self.stream = stream or sys.stderr
+        self.width = 30
+
+    def _draw_bar(self, remaining, all, status, **kwargs):
+        total = all.get(self.prefix, 0)
+        done = total - remaining.get(self.prefix, 0)
+        frac = done / total if total else 1.0
+        rate = done * self.block_bytes / max(self.elapsed, 1e-9) / 1e9
+        bar = "#" * int(self.width * frac)
+        self.stream.write(f"\r{self.label} [{bar:<{self.width}}] {done}/{total} {self.prefix} | "
+                          f"{rate:.2f} GB/s | {format_time(self.elapsed)}")
+        self.stream.flush()
+
+    def _draw_stop(self, **kwargs):
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+def compute(client, collections, *, label: str, prefix: str, n_blocks: int, block_bytes: float,
+            show: bool = True):
+    """Compute ``collections`` on ``client`` and return their values, drawing a :class:`PassProgressBar`.
+
+    ``prefix`` is the key prefix of the per-block tasks whose completion the bar counts.
+    """
+    start = time.perf_counter()
+    futures = client.compute(list(collections))
+    try:
+        if show:
+            bar = PassProgressBar(futures, label=label, prefix=prefix, block_bytes=block_bytes,
+                                  scheduler=client.scheduler.address)
+            LoopRunner(loop=client.loop).run_sync(bar.listen)
+        values = client.gather(futures)
+    finally:
+        for f in futures:
+            f.release()
+    return values, time.perf_counter() - start
