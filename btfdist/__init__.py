@@ -3,7 +3,7 @@
 from ._version import __version__
 from .linalg import block_pca
 
-__all__ = ["__version__", "block_pca", "BlockPCA"]
+__all__ = ["__version__", "block_pca", "BlockPCA", "compress", "evaluate", "open_btf"]
 
 
 def __getattr__(name):
@@ -12,4 +12,12 @@ def __getattr__(name):
         from .estimator import BlockPCA
 
         return BlockPCA
+    if name == "open_btf":  # xarray and dask load only when the data model is used
+        from .btf.layout import open_btf
+
+        return open_btf
+    if name in ("compress", "evaluate"):
+        from . import api
+
+        return getattr(api, name)
     raise AttributeError(f"module 'btfdist' has no attribute {name!r}")

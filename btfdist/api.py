@@ -25,9 +25,10 @@ from .linalg._validation import check_rank
 
 __all__ = ["compress", "evaluate", "open_btf", "auto_block_columns"]
 
-# Per-task working set, in copies of the block: the chunks dask holds, their concatenation, the compute
-# dtype copy and the centred block (host); on a GPU the block, the centred block and one temporary.
-HOST_COPIES = 5
+# Per-task working set, in copies of the block: the chunks dask holds, their concatenation and the
+# centred block, plus a copy's worth of slack for float16 stores and small temporaries (host); on a GPU the
+# block, the centred block and a slack copy.
+HOST_COPIES = 4
 GPU_COPIES = 3
 MEMORY_FRACTION = 0.5
 

@@ -9,8 +9,8 @@ from pathlib import Path
 from distributed import Client, LocalCluster
 
 
-class ClusterError(RuntimeError):
-    """No cluster could be made or reached."""
+class ClusterError(ConnectionError):
+    """No cluster could be made or reached (a ConnectionError, so callers treat it as bad input)."""
 
 
 def make_client(*, workers: int | None = None, threads_per_worker: int | None = None,
@@ -34,7 +34,7 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
         Serve the dashboard of a local cluster (on a free port).
     """
     if scheduler and scheduler_file:
-        raise ClusterError("give --scheduler or --scheduler-file, not both")
+        raise ValueError("give --scheduler or --scheduler-file, not both")
     if scheduler or scheduler_file:
         if scheduler_file and not Path(scheduler_file).is_file():
             raise ClusterError(f"scheduler file {scheduler_file} does not exist")

@@ -24,6 +24,12 @@ def random_start(m: int, k: int, seed: int, block_index: int, xp=np):
     return xp.random.RandomState(state).standard_normal((m, k), dtype=xp.float64)
 
 
+def sum_of_squares(a, width: int = 4096):
+    """||a||_F^2 in float64, a slab of columns at a time so the temporary stays small."""
+    xp = namespace(a)
+    return sum(xp.sum(xp.square(a[:, j:j + width]), dtype=xp.float64) for j in range(0, a.shape[1], width))
+
+
 def orthonormal_basis(a):
     """Orthonormal basis (Householder QR, float64) of the columns of a tall ``a``; never NaN, even for a
     rank-deficient or zero ``a`` (the extra columns are then arbitrary but orthonormal)."""
@@ -91,7 +97,7 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
 
     mean = xp.mean(block, axis=1, dtype=xp.float64)
     a = block - mean.astype(dtype)[:, None]
-    energy = xp.sum(xp.square(a), dtype=xp.float64)
+    energy = sum_of_squares(a)
 
     if min(m, s) <= k:
         # The block's whole column space fits in k components: take it exactly.

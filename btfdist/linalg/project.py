@@ -7,7 +7,9 @@ from typing import Any
 
 from ._backend import eps, namespace
 from ._validation import check_matrix
+from .empca import sum_of_squares
 from .metrics import ErrorTerms
+from .empca import sum_of_squares
 from .metrics import ErrorTerms
 
 
@@ -50,14 +52,18 @@ def project_and_measure(block, mean, U, *, block_index: int = 0):
     a = _centred(block, mean)
     u = U.astype(block.dtype)
     W = a.T @ u
-    col_sq = xp.sum(xp.square(a), axis=0, dtype=xp.float64)
-    a -= u @ W.T
-    resid = xp.sum(xp.square(a), axis=0, dtype=xp.float64)
+    # Slabs of columns keep the temporaries small (the block itself dominates a worker's memory).
+    col_sq = xp.empty(block.shape[1], dtype=xp.float64)
+    resid = xp.empty(block.shape[1], dtype=xp.float64)
+    for j in range(0, block.shape[1], SLAB):
+        slab = a[:, j:j + SLAB]
+        col_sq[j:j + SLAB] = xp.sum(xp.square(slab), axis=0, dtype=xp.float64)
+        resid[j:j + SLAB] = xp.sum(xp.square(slab - u @ W[j:j + SLAB].T), axis=0, dtype=xp.float64)
     terms = ErrorTerms(
         n_columns=int(block.shape[1]), n_rows=int(block.shape[0]),
         sum_column_rmse=float(xp.sum(xp.sqrt(resid / block.shape[0]))),
         residual_sq=float(xp.sum(resid)),
-        data_sq=float(xp.sum(xp.square(block), dtype=xp.float64)),
+        data_sq=float(sum_of_squares(block)),
         centred_sq=float(xp.sum(col_sq)),
         peak=float(xp.max(xp.abs(block))),
     )
@@ -80,6 +86,7 @@ def stack_r(factors):
 
 
 RANK_TOL = 8.0
+SLAB = 4096  # columns per slab when temporaries would otherwise be the size of a block
 
 
 @dataclass(frozen=True)

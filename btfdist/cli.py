@@ -1,0 +1,232 @@
+"""``btfdist`` command line: a thin click layer over the library.
+
+Contract: ``--help`` on every command; exit 0 on success; bad input exits non-zero with one line
+``error: ...`` on stderr and no traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+# Errors that mean "bad input" (a missing file, an invalid store, a bad option value); anything else is a bug
+# and keeps its traceback.
+_INPUT_ERRORS = (ValueError, OSError)
+
+
+class _Group(click.Group):
+    """A click group that reports every usage or input error as a single ``error: ...`` line."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.Exit as stop:
+            sys.exit(stop.exit_code)
+        except click.ClickException as err:
+            message = " ".join(err.format_message().split())
+            hint = ""
+            ctx = getattr(err, "ctx", None)
+            if isinstance(err, click.UsageError) and ctx is not None:
+                hint = f" (see '{ctx.command_path} --help')"
+            click.echo(f"error: {message}{hint}", err=True)
+            sys.exit(err.exit_code)
+        except click.exceptions.Abort:
+            click.echo("error: aborted", err=True)
+            sys.exit(1)
+        except _INPUT_ERRORS as err:
+            click.echo(f"error: {' '.join(str(err).split())}", err=True)
+            sys.exit(1)
+        # --help and friends return an exit code; commands return None on success.
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="btfdist")
+def main():
+    """btfdist: distributed block PCA compression of Bidirectional Texture Functions."""
+
+
+@main.command()
+@click.argument("out", type=click.Path(dir_okay=True, file_okay=False))
+# The choices repeat btfdist.btf.synth.MATERIALS (a test keeps them equal) so that --help need not import
+# scikit-image.
+@click.option("--material", type=click.Choice(["brick", "grass", "gravel", "lambert", "mosaic"]), default="brick",
+              show_default=True, help="Surface: a texture photograph shipped by scikit-image, or a test material.")
+@click.option("--size", type=click.IntRange(min=1), default=64, show_default=True, help="Texels along y and x.")
+@click.option("--sampling", type=click.Choice(["ubo2003", "ubo2014"]), default="ubo2003", show_default=True,
+              help="View and light direction set (81 or 151 directions).")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seeds the colour palette, the window into the photograph and the noise.")
+@click.option("--noise", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
+              help="Relative standard deviation of multiplicative sensor noise.")
+@click.option("--shadows/--no-shadows", default=True, show_default=True, help="Mesoscale self-shadowing.")
+@click.option("--masking/--no-masking", default=True, show_default=True, help="Mesoscale masking.")
+@click.option("--parallax/--no-parallax", default=True, show_default=True, help="Parallax offset of the lookup.")
+@click.option("--float16", "half", is_flag=True, help="Store float16 on disk (default float32).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing store at OUT.")
+def synth(out, material, size, sampling, seed, noise, shadows, masking, parallax, half, overwrite):
+    """Write a synthetic BTF to the Zarr store OUT (rendered chunk by chunk, flat memory)."""
+    from .btf.synth import write_synthetic
+
+    path = write_synthetic(out, material, size, sampling, seed, noise=noise, shadows=shadows, masking=masking,
+                           parallax=parallax, dtype="float16" if half else None, overwrite=overwrite)
+    click.echo(f"wrote {path}")
+
+
+@main.command()
+@click.argument("raw", type=click.Path())
+@click.argument("out_png", type=click.Path(dir_okay=False))
+@click.option("--max-texels", type=click.IntRange(min=8), default=256, show_default=True,
+              help="Decimate images to at most this many texels per side.")
+@click.option("--exposure", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="Linear scale before sRGB encoding (default: from the data).")
+def show(raw, out_png, max_texels, exposure):
+    """Write a contact sheet of the raw BTF store RAW (view/light pairs and direction sets) to OUT_PNG."""
+    from .btf.show import contact_sheet
+
+    path = contact_sheet(raw, out_png, max_texels=max_texels, exposure=exposure)
+    click.echo(f"wrote {path}")
+
+
+def cluster_options(func):
+    """Options that choose the cluster (shared by every command that runs on one)."""
+    options = [
+        click.option("--workers", type=click.IntRange(min=1), default=None,
+                     help="LocalCluster worker processes (default: sized to the machine)."),
+        click.option("--threads-per-worker", type=click.IntRange(min=1), default=None,
+                     help="Threads per LocalCluster worker."),
+        click.option("--memory-limit", default=None, help="Memory limit per LocalCluster worker, e.g. 4GiB."),
+        click.option("--scheduler", default=None, metavar="ADDRESS",
+                     help="Use the running scheduler at ADDRESS (tcp://host:8786)."),
+        click.option("--scheduler-file", type=click.Path(dir_okay=False), default=None,
+                     help="Use the running scheduler named in this scheduler file."),
+        click.option("--gpu", is_flag=True, default=None,
+                     help="LocalCUDACluster: one worker per GPU, CuPy blocks (needs btfdist[gpu])."),
+        click.option("--timeout", type=click.FloatRange(min=0, min_open=True), default=None,
+                     help="Seconds to wait for a scheduler before failing."),
+        click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
+                     help="YAML file of options (sections compress, cluster; see btfdist/btfdist.yaml)."),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def _client(config_file, **given):
+    from .cluster import dashboard_link, make_client
+    from .config import resolve
+
+    c = resolve("cluster", given, config_file=config_file)
+    client = make_client(workers=c["workers"], threads_per_worker=c["threads-per-worker"],
+                         memory_limit=c["memory-limit"], scheduler=c["scheduler"],
+                         scheduler_file=c["scheduler-file"], gpu=c["gpu"], timeout=c["timeout"])
+    link = dashboard_link(client)
+    if link:
+        click.echo(f"dashboard: {link}", err=True)
+    return client, c["progress"]
+
+
+def _close(client):
+    cluster = client.cluster
+    client.close()
+    if cluster is not None:
+        cluster.close()
+
+
+@main.command()
+@click.argument("raw", type=click.Path())
+@click.argument("out", type=click.Path(file_okay=False))
+@click.option("-k", "--components", "k", type=click.IntRange(min=1), default=None,
+              help="Number of components (default from the config: 120).")
+@click.option("--iters", type=click.IntRange(min=0), default=None, help="EM-PCA iterations per block [15].")
+@click.option("--keep", type=click.IntRange(min=1), default=None, help="Components kept by each merge [2k].")
+@click.option("--block-cols", type=click.IntRange(min=1), default=None,
+              help="Texels per block, rounded to whole chunks [from worker memory].")
+@click.option("--split-every", type=click.IntRange(min=2), default=None, help="Children per merge node [2].")
+@click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed of the EM-PCA starts [0].")
+@click.option("--dtype", type=click.Choice(["float32", "float64"]), default=None,
+              help="Dtype of the large products [float32].")
+@click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
+@click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
+@cluster_options
+def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, overwrite, as_json, config_file,
+             **cluster):
+    """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
+    import json
+
+    from .api import compress as run
+    from .btf.layout import open_btf
+
+    from .config import resolve
+    from .linalg._validation import check_rank
+
+    # Validate the input and k before starting a cluster.
+    ds = open_btf(raw)
+    n_view, n_light, n_channel, ny, nx = ds["btf"].shape
+    check_rank(resolve("compress", {"k": k}, config_file=config_file)["k"], n_view * n_light * n_channel, ny * nx)
+    client, progress = _client(config_file, **cluster)
+    try:
+        ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
+                 seed=seed, dtype=dtype, overwrite=overwrite, client=client, progress=progress,
+                 config_file=config_file)
+    finally:
+        _close(client)
+    summary = {"out": str(out), "parameters": ds.attrs["parameters"], "timings_s": ds.attrs["timings_s"],
+               "bytes_read": ds.attrs["bytes_read"], "error_report": ds.attrs["error_report"]}
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+        return
+    p, e, t = summary["parameters"], summary["error_report"], summary["timings_s"]
+    click.echo(f"wrote {out}: k={p['k']}, {p['n_blocks']} blocks of <= {p['block_cols']} texels, "
+               f"{p['backend']}; pass 1 {t['pass1_fit']:.1f} s, pass 2 {t['pass2_project']:.1f} s, "
+               f"total {t['total']:.1f} s; ABRDF RMSE {e['abrdf_rmse']:.4g}, "
+               f"relative Frobenius error {e['relative_frobenius_error']:.4g}")
+
+
+@main.command()
+@click.argument("raw", type=click.Path())
+@click.argument("compressed", type=click.Path())
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@cluster_options
+def evaluate(raw, compressed, as_json, config_file, **cluster):
+    """Error report of COMPRESSED against RAW: ABRDF RMSE, relative Frobenius error, PSNR, captured energy."""
+    import json
+
+    from .api import _open_compressed, evaluate as run
+    from .btf.layout import open_btf
+
+    open_btf(raw)
+    _open_compressed(compressed)
+    client, progress = _client(config_file, **cluster)
+    try:
+        report = run(raw, compressed, client=client, progress=progress)
+    finally:
+        _close(client)
+    if as_json:
+        click.echo(json.dumps(report, indent=2))
+        return
+    for key in ("abrdf_rmse", "relative_frobenius_error", "psnr_db", "captured_energy", "n_components",
+                "n_rows", "n_columns", "seconds"):
+        click.echo(f"{key:<26} {report[key]:.6g}" if isinstance(report[key], float) else f"{key:<26} {report[key]}")
+
+
+@main.command()
+@click.option("--dir", "workdir", type=click.Path(file_okay=False), default="btfdist-demo", show_default=True,
+              help="Where the demo's stores go.")
+@click.option("--material", type=click.Choice(["brick", "grass", "gravel"]), default="brick", show_default=True)
+@click.option("--size", type=click.IntRange(min=4), default=32, show_default=True, help="Texels along y and x.")
+@click.option("--sampling", type=click.Choice(["ubo2003", "ubo2014"]), default="ubo2003", show_default=True)
+@click.option("-k", "--components", "k", type=click.IntRange(min=1), default=16, show_default=True)
+@click.option("--workers", type=click.IntRange(min=1), default=None, help="LocalCluster workers.")
+def demo(workdir, material, size, sampling, k, workers):
+    """Synthesize a small BTF, compress it on a LocalCluster with NumPy, evaluate it, print a summary."""
+    from .demo import run_demo
+
+    run_demo(workdir, material=material, size=size, sampling=sampling, k=k, workers=workers, echo=click.echo)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,95 @@
+"""The Dask graphs: block planning, task names, shared inputs, and that building them computes nothing."""
+
+import contextlib
+
+import dask
+import dask.array as da
+import numpy as np
+import pytest
+from dask.utils import key_split
+
+from _reference import matrix_with_spectrum, rounding_factor, sine_angle, tol
+from btfdist.graph import build_fit, build_projection, plan_blocks, rotate_store
+from btfdist.graph.blocks import block_grid
+from btfdist.linalg import block_pca, finish_projection, leading_basis
+
+
+@contextlib.contextmanager
+def raise_if_dask_computes():
+    """Fail the test if anything is computed (the idea of xarray's test helper of that name)."""
+    def scheduler(dsk, keys, **kwargs):
+        raise AssertionError("building the graph computed something")
+
+    with dask.config.set(scheduler=scheduler):
+        yield
+
+
+@pytest.mark.parametrize("y_chunks, x_chunks, max_cols, expected", [
+    # whole image rows, grouped while they fit
+    ((2, 2, 2, 1), (8,), 32, [(0, 4, 0, 8), (4, 7, 0, 8)]),
+    # one band already too wide: each band cut into the same x groups
+    ((2, 2), (4, 4, 4), 16, [(0, 2, 0, 8), (0, 2, 8, 12), (2, 4, 0, 8), (2, 4, 8, 12)]),
+    # a chunk larger than the budget is still one whole block (never half a chunk)
+    ((4,), (10,), 5, [(0, 4, 0, 10)]),
+])
+def test_plan_blocks(y_chunks, x_chunks, max_cols, expected):
+    blocks = plan_blocks(y_chunks, x_chunks, max_cols)
+    assert [(b.y.start, b.y.stop, b.x.start, b.x.stop) for b in blocks] == expected
+    assert sum(b.n_columns for b in blocks) == sum(y_chunks) * sum(x_chunks)
+    assert [b.index for b in blocks] == list(range(len(blocks)))
+    grid = block_grid(blocks)
+    assert sum(len(row) for row in grid) == len(blocks)
+
+
+def make_cube(rng, m=30, ny=12, nx=10, chunks=(3, 10)):
+    M, *_ = matrix_with_spectrum(rng, m, ny * nx, np.logspace(1, -1, 5), mean=rng.uniform(1, 2, m),
+                                 dtype=np.float64)
+    return M, da.from_array(M.reshape(m, ny, nx), chunks=(m, *chunks))
+
+
+def test_building_computes_nothing_and_names_tasks(rng):
+    M, cube = make_cube(rng)
+    blocks = plan_blocks(cube.chunks[1], cube.chunks[2], 60)
+    with raise_if_dask_computes():
+        fit = build_fit(cube, blocks, (2, 5, 3), k=4, dtype=np.float64)
+        W, R, terms = build_projection(cube, blocks, np.zeros(30), np.eye(30)[:, :4], dtype=np.float64)
+        V = rotate_store(W, np.eye(4))
+    prefixes = {key_split(k) for k in dict(fit.__dask_graph__())}
+    assert {"empca-block", "merge", "eigenspace"} <= prefixes
+    graph = dict(dask.base.collections_to_expr([W, R, terms]).__dask_graph__())
+    names = {key_split(k) for k in graph}
+    assert {"project", "global-mean", "merged-basis"} <= names
+    # U and the mean are one key each, shared by every projection task, not copied into them.
+    assert sum(key_split(k) == "merged-basis" for k in graph) == 1
+    assert sum(key_split(k) == "project" for k in graph) == len(blocks)
+    assert V.shape == (12, 10, 4)
+
+
+def test_graph_passes_equal_in_memory_block_pca(rng):
+    M, cube = make_cube(rng)
+    blocks = plan_blocks(cube.chunks[1], cube.chunks[2], 30)
+    with dask.config.set(scheduler="sync"):
+        root = build_fit(cube, blocks, (2, 5, 3), k=5, dtype=np.float64).compute()
+        u = leading_basis(root, 5)
+        W, R, terms = build_projection(cube, blocks, root.mean, u, dtype=np.float64)
+        W, R, terms = dask.compute(W, R, terms)
+    final = finish_projection(R, u, np.sqrt(terms.data_sq), np.float64)
+    V = rotate_store(da.from_array(W), final.rotation).compute().reshape(-1, 5)
+    ref = block_pca(M, 5, n_blocks=len(blocks))
+    bound = tol(np.float64, rounding_factor(*M.shape), 10)
+    np.testing.assert_allclose(final.S, ref.S, rtol=0, atol=bound)
+    assert sine_angle(final.U, ref.U) <= bound / 0.1
+    np.testing.assert_allclose(V, ref.V, atol=bound / 0.01)
+    np.testing.assert_allclose(root.mean, M.mean(axis=1), rtol=tol(np.float64, 16))
+
+
+def test_nan_is_named_by_view_light_channel_and_texel(rng):
+    M, _ = make_cube(rng)
+    cube_np = M.reshape(30, 12, 10).copy()
+    cube_np[17, 7, 3] = np.nan  # row 17 = view 1, light 0, channel 2 for row_shape (2, 5, 3)
+    cube = da.from_array(cube_np, chunks=(30, 3, 10))
+    blocks = plan_blocks(cube.chunks[1], cube.chunks[2], 30)
+    with dask.config.set(scheduler="sync"), pytest.raises(
+            ValueError, match=r"block 2 \(y 6:9, x 0:10\) contains 1 non-finite value\(s\); the first is NaN at "
+                              r"view 1, light 0, channel 2, texel y=7, x=3"):
+        build_fit(cube, blocks, (2, 5, 3), k=3, dtype=np.float64).compute()

@@ -1,0 +1,168 @@
+"""compress() and evaluate() end to end on real LocalClusters and real Zarr stores."""
+
+import hashlib
+import os
+from pathlib import Path
+
+import dask
+import dask.array as da
+import numpy as np
+import pytest
+import xarray as xr
+from distributed import Client, LocalCluster
+
+import btfdist
+from _reference import matrix_with_spectrum, orthonormality_error, rounding_factor, sine_angle, tol
+from btfdist.btf.layout import make_dataset, write_btf
+from btfdist.linalg import abrdf_rmse, block_pca, reconstruct
+
+SHAPE = (4, 5, 3, 24, 20)   # view, light, channel, y, x: m = 60, n = 480
+
+
+def tree_hash(path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(Path(path).rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(path)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def low_rank_btf(rng, shape=SHAPE, spectrum=np.logspace(1, -1, 6)):
+    nv, nl, nc, ny, nx = shape
+    M, *_ = matrix_with_spectrum(rng, nv * nl * nc, ny * nx, spectrum, mean=rng.uniform(1, 2, nv * nl * nc),
+                                 dtype=np.float32)
+    ds = make_dataset(M.reshape(shape), np.linspace(0, 60, nv), np.zeros(nv), np.linspace(0, 70, nl),
+                      np.linspace(-90, 90, nl), source="test: low rank")
+    return M, ds
+
+
+@pytest.fixture(scope="module")
+def client():
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as c:
+        yield c
+
+
+@pytest.fixture
+def raw_store(tmp_path, rng):
+    M, ds = low_rank_btf(rng)
+    path = write_btf(ds, tmp_path / "raw.zarr", tile=(4, 20))
+    return M, path
+
+
+def test_compress_equals_in_memory_block_pca(client, raw_store, tmp_path):
+    M, raw = raw_store
+    before = tree_hash(raw)
+    out = btfdist.compress(raw, tmp_path / "c.zarr", k=6, client=client, block_cols=160)
+    assert tree_hash(raw) == before, "the input store must not change"
+    m, n = M.shape
+    U = out.U.values.reshape(m, 6)
+    V = out.V.values.reshape(n, 6)
+    S, mean = out.S.values, out["mean"].values.reshape(m)
+    ref = block_pca(M, 6, block_cols=160)
+    bound = tol(np.float32, rounding_factor(m, n), np.abs(M).max())
+    np.testing.assert_allclose(S, ref.S, rtol=0, atol=bound)
+    assert sine_angle(U, ref.U) <= bound / 0.1
+    assert orthonormality_error(U) <= tol(np.float32, rounding_factor(m, 6))
+    assert orthonormality_error(V) <= tol(np.float32, rounding_factor(n, 6), 10 / S.min())
+    approx = reconstruct(mean.astype(np.float64), U.astype(np.float64), S.astype(np.float64), V.astype(np.float64))
+    assert np.abs(M - approx).max() <= bound * 4
+    attrs = out.attrs
+    assert attrs["parameters"]["k"] == 6 and attrs["parameters"]["n_blocks"] == 3
+    assert attrs["passes_over_data"] == 2 and attrs["bytes_read"] == 2 * M.nbytes
+    assert set(attrs["timings_s"]) >= {"pass1_fit", "pass2_project", "total"}
+    assert attrs["error_report"]["abrdf_rmse"] == pytest.approx(abrdf_rmse(M, approx), rel=0.05, abs=1e-6)
+    assert out.U.dims == ("view", "light", "channel", "component") and out.V.dims == ("y", "x", "component")
+    # evaluate recomputes the error from the stored factors, out of core
+    report = btfdist.evaluate(raw, tmp_path / "c.zarr", client=client)
+    assert report["abrdf_rmse"] == pytest.approx(abrdf_rmse(M, approx), rel=1e-3, abs=1e-7)
+    assert report["captured_energy"] > 1 - 1e-9
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".c.zarr")], "no temporaries left"
+
+
+def test_in_memory_result_without_output_path(client, raw_store):
+    M, raw = raw_store
+    out = btfdist.compress(xr.open_zarr(raw, consolidated=False), k=4, client=client)
+    assert out.V.shape == (24, 20, 4) and isinstance(out.V.data, np.ndarray)
+
+
+def test_existing_output_is_refused_and_kept(client, raw_store, tmp_path):
+    _, raw = raw_store
+    target = tmp_path / "exists.zarr"
+    btfdist.compress(raw, target, k=3, client=client)
+    before = tree_hash(target)
+    with pytest.raises(FileExistsError, match="already exists; pass overwrite=True"):
+        btfdist.compress(raw, target, k=3, client=client)
+    assert tree_hash(target) == before
+    btfdist.compress(raw, target, k=4, client=client, overwrite=True)
+    assert xr.open_zarr(target, consolidated=False).S.size == 4
+
+
+@pytest.mark.parametrize("k, match", [(0, "at least 1"), (61, r"larger than min\(m, n\)")])
+def test_bad_k(client, raw_store, tmp_path, k, match):
+    _, raw = raw_store
+    with pytest.raises(ValueError, match=match):
+        btfdist.compress(raw, tmp_path / "bad.zarr", k=k, client=client)
+    assert not (tmp_path / "bad.zarr").exists()
+
+
+def test_failure_in_a_task_leaves_no_output(client, tmp_path, rng):
+    M, ds = low_rank_btf(rng)
+    data = ds["btf"].values.copy()
+    data[1, 2, 0, 13, 7] = np.inf
+    raw = write_btf(ds.assign(btf=(ds["btf"].dims, data)), tmp_path / "inf.zarr", tile=(4, 20))
+    with pytest.raises(ValueError, match=r"\+Inf at view 1, light 2, channel 0, texel y=13, x=7"):
+        btfdist.compress(raw, tmp_path / "out.zarr", k=3, client=client)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["inf.zarr"]
+
+
+def _peak_rss():
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="peak RSS read from /proc (Linux)")
+def test_out_of_core_store_four_times_a_workers_memory(tmp_path):
+    limit = 600 * 2**20
+    m, ny, nx = 600, 1664, 640          # 600 x 1064960 float32 = 2.56 GB: 4.07 times one worker's limit
+    rank = 8
+    rng = np.random.default_rng(5)
+    basis = np.linalg.qr(rng.standard_normal((m, rank)))[0] * np.logspace(1, 0, rank)
+    mean = rng.uniform(1, 2, m)
+
+    def tile(block_info=None):
+        (y0, y1), (x0, x1) = block_info[None]["array-location"][3:]
+        r = np.random.default_rng([y0, x0])
+        coef = r.standard_normal((rank, (y1 - y0) * (x1 - x0)))
+        cols = mean[:, None] + basis @ coef + 0.01 * r.standard_normal((m, coef.shape[1]))
+        return cols.astype(np.float32).reshape(1, 1, m, y1 - y0, x1 - x0)
+
+    data = da.map_blocks(tile, dtype=np.float32, chunks=((1,), (1,), (m,), (16,) * (ny // 16), (nx,)))
+    ds = make_dataset(data, [0.0], [0.0], [0.0], [0.0], channels=[f"c{i}" for i in range(m)])
+    with dask.config.set(scheduler="threads", num_workers=2):
+        raw = write_btf(ds, tmp_path / "big.zarr", tile=(16, nx))   # 24.6 MB chunks
+    nbytes = m * ny * nx * 4
+    assert nbytes >= 4 * limit
+    # No spilling and no pausing: a worker that outgrows its limit is killed, and the job fails at once.
+    config = {"distributed.worker.memory.target": False, "distributed.worker.memory.spill": False,
+              "distributed.worker.memory.pause": False, "distributed.worker.memory.terminate": 0.98,
+              "distributed.scheduler.allowed-failures": 0}
+    with dask.config.set(config), LocalCluster(n_workers=2, threads_per_worker=1, memory_limit=limit,
+                                               processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as c:
+        baseline = c.run(_peak_rss)
+        out = btfdist.compress(raw, tmp_path / "c.zarr", k=rank, client=c)
+        peaks = c.run(_peak_rss)
+        restarts = [w for w in cluster.workers.values() if w.status.name != "running"]
+    assert not restarts
+    for addr, peak in peaks.items():
+        assert peak < limit, f"worker {addr} peaked at {peak / 2**20:.0f} MiB over its {limit / 2**20:.0f} MiB limit"
+    assert out.attrs["parameters"]["n_blocks"] >= 4
+    assert out.attrs["error_report"]["relative_frobenius_error"] < 0.02
+    print("peak RSS per worker (MiB):", {a: round(p / 2**20) for a, p in peaks.items()},
+          "baseline:", {a: round(p / 2**20) for a, p in baseline.items()})
