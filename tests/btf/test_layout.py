@@ -1,0 +1,317 @@
+"""The raw BTF layout: building, validating, Zarr round trips, atomic writes, the matrix view, bad input."""
+
+import json
+import os
+
+import dask.array as da
+import numpy as np
+import pytest
+import xarray as xr
+
+from btfdist.btf.layout import (DIMS, MAX_CHUNK_BYTES, BTFFormatError, as_matrix, choose_tile, columns_to_image,
+                                from_matrix, make_dataset, open_btf, rows_to_directions, validate_dataset,
+                                write_btf)
+
+SHAPE = (13, 13, 3, 6, 10)  # small_set views x lights, RGB, 6 x 10 texels
+
+
+@pytest.fixture
+def data():
+    return np.random.default_rng(7).random(SHAPE, dtype=np.float32)
+
+
+@pytest.fixture
+def ds(data, small_set):
+    return make_dataset(data, small_set.theta, small_set.phi, small_set.theta, small_set.phi,
+                        sampling="test-13", source="unit test", attrs={"note": "kept"})
+
+
+@pytest.fixture
+def store(ds, tmp_path):
+    return write_btf(ds, tmp_path / "raw.zarr", tile=(2, 10))
+
+
+def _siblings(tmp_path):
+    return sorted(p.name for p in tmp_path.iterdir())
+
+
+def _chunk_shape(store, var="btf"):
+    return tuple(json.loads((store / var / "zarr.json").read_text())["chunk_grid"]["configuration"]["chunk_shape"])
+
+
+# --------------------------------------------------------------------------------------------------------
+# building and round trips
+
+
+def test_make_dataset_layout(ds, data, small_set):
+    assert ds["btf"].dims == DIMS
+    assert ds.attrs == {"note": "kept", "sampling": "test-13", "color_space": "linear sRGB",
+                        "cosine_in_data": False, "units": "relative radiance", "source": "unit test",
+                        "row_order": "view,light,channel", "column_order": "y,x"}
+    np.testing.assert_array_equal(ds["view_theta"], small_set.theta)
+    np.testing.assert_array_equal(ds["light_phi"], small_set.phi)
+    assert ds["channel"].values.tolist() == ["R", "G", "B"]
+    assert ds["y"].values.tolist() == list(range(6)) and ds["x"].values.tolist() == list(range(10))
+    assert ds["btf"].data is data  # no copy
+
+
+def test_round_trip(store, ds, data):
+    opened = open_btf(store)
+    assert isinstance(opened["btf"].data, da.Array)  # lazy
+    assert opened["btf"].dtype == np.float32
+    np.testing.assert_array_equal(opened["btf"].values, data)
+    xr.testing.assert_identical(opened.drop_vars("btf").compute(), ds.drop_vars("btf"))
+    assert opened.attrs == ds.attrs and opened.attrs["cosine_in_data"] is False
+    # dask chunks are exactly the store's chunks
+    assert _chunk_shape(store) == (13, 13, 3, 2, 10)
+    assert opened["btf"].data.chunks == ((13,), (13,), (3,), (2, 2, 2), (10,))
+
+
+def test_float16_on_disk(ds, data, tmp_path):
+    path = write_btf(ds, tmp_path / "half.zarr", dtype="float16")
+    meta = json.loads((path / "btf" / "zarr.json").read_text())
+    assert meta["data_type"] == "float16"
+    opened = open_btf(path)
+    assert opened["btf"].dtype == np.float16
+    np.testing.assert_array_equal(opened["btf"].values, data.astype(np.float16))
+    assert as_matrix(opened).dtype == np.float32  # the linear algebra needs at least float32
+
+
+def test_write_from_dask_keeps_chunks_lazy(ds, data, tmp_path):
+    calls = []
+
+    def block(x):
+        if x.size:  # dask calls it once on an empty array to learn the output type
+            calls.append(x.shape)
+        return x
+
+    lazy = ds.copy()
+    lazy["btf"] = (DIMS, da.from_array(data, chunks=(13, 13, 3, 3, 10)).map_blocks(block, dtype=np.float32))
+    path = write_btf(lazy, tmp_path / "lazy.zarr", tile=(3, 10))
+    assert sorted(calls) == [(13, 13, 3, 3, 10)] * 2  # one call per chunk, never the whole array
+    np.testing.assert_array_equal(open_btf(path)["btf"].values, data)
+
+
+def test_overwrite_replaces_atomically(store, ds, tmp_path, tree_digest):
+    before = tree_digest(store)
+    with pytest.raises(FileExistsError, match="already exists; pass overwrite=True"):
+        write_btf(ds, store)
+    assert tree_digest(store) == before
+    new = ds.copy()
+    new["btf"] = ds["btf"] * 2
+    write_btf(new, store, overwrite=True)
+    np.testing.assert_array_equal(open_btf(store)["btf"].values, ds["btf"].values * 2)
+    assert _siblings(tmp_path) == ["raw.zarr"]  # no temporary or old copy left behind
+
+
+def test_overwrite_refuses_what_is_not_a_store(ds, tmp_path):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    (folder / "keep.txt").write_text("precious")
+    with pytest.raises(FileExistsError, match="not a Zarr store"):
+        write_btf(ds, folder, overwrite=True)
+    assert (folder / "keep.txt").read_text() == "precious"
+
+
+def test_failed_write_leaves_nothing(ds, store, tmp_path, tree_digest):
+    def explode(x, block_info=None):
+        if block_info[None]["chunk-location"][3] == 1:
+            raise RuntimeError("disk on fire")
+        return x
+
+    broken = ds.copy()
+    broken["btf"] = (DIMS, da.from_array(ds["btf"].values, chunks=(13, 13, 3, 2, 10)).map_blocks(
+        explode, dtype=np.float32))
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        write_btf(broken, tmp_path / "new.zarr", tile=(2, 10))
+    assert _siblings(tmp_path) == ["raw.zarr"]
+    before = tree_digest(store)
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        write_btf(broken, store, tile=(2, 10), overwrite=True)
+    assert tree_digest(store) == before  # the old store survives a failed overwrite
+    assert _siblings(tmp_path) == ["raw.zarr"]
+
+
+def test_delayed_write(ds, tmp_path):
+    target = tmp_path / "later.zarr"
+    delayed = write_btf(ds, target, compute=False)
+    assert not target.exists()
+    assert delayed.compute() == target
+    np.testing.assert_array_equal(open_btf(target)["btf"].values, ds["btf"].values)
+    assert _siblings(tmp_path) == ["later.zarr"]
+
+
+# --------------------------------------------------------------------------------------------------------
+# chunks and the matrix view
+
+
+@pytest.mark.parametrize("shape, itemsize, expected", [
+    ((81, 81, 3, 256, 256), 4, (5, 256)),       # row 20.2 MB: 5 rows make ~96 MiB
+    ((151, 151, 3, 1024, 1024), 4, (1, 368)),   # row 280 MB > 128 MiB: a piece of one row
+    ((151, 151, 3, 1024, 1024), 2, (1, 736)),   # float16: twice the columns
+    ((13, 13, 3, 6, 10), 4, (6, 10)),           # tiny: one chunk
+    ((81, 81, 3, 2, 1700), 4, (1, 1700)),       # one row of 127.6 MiB: just under the limit, whole
+    ((81, 81, 3, 2, 1800), 4, (1, 1279)),       # one row of 135 MiB: over the limit, split
+])
+def test_choose_tile_known(shape, itemsize, expected):
+    assert choose_tile(shape, itemsize) == expected
+
+
+@pytest.mark.parametrize("shape", [(81, 81, 3, 512, 512), (151, 151, 3, 800, 600), (81, 81, 3, 64, 3000),
+                                   (13, 13, 3, 4000, 4000), (151, 151, 1, 300, 7)])
+def test_choose_tile_sizes(shape):
+    ty, tx = choose_tile(shape)
+    nbytes = np.prod(shape[:3]) * ty * tx * 4
+    assert 64 * 2**20 <= nbytes <= MAX_CHUNK_BYTES or (ty, tx) == shape[3:]
+    assert tx == shape[4] or ty == 1  # a chunk is a contiguous range of matrix columns
+
+
+def test_as_matrix_c_order(store, data):
+    M = as_matrix(open_btf(store))
+    assert M.shape == (13 * 13 * 3, 60)
+    assert M.chunks[1] == (20, 20, 20)  # one column block per store chunk: no regrouping
+    np.testing.assert_array_equal(M.compute(), data.reshape(507, 60))
+    # spot-check the convention: row (v, l, c), column (y, x)
+    v, l, c, y, x = 4, 7, 2, 5, 3
+    assert M[(v * 13 + l) * 3 + c, y * 10 + x].compute() == data[v, l, c, y, x]
+
+
+def test_as_matrix_row_piece_tiles(ds, data, tmp_path):
+    path = write_btf(ds, tmp_path / "pieces.zarr", tile=(1, 4))  # pieces of rows: still contiguous columns
+    M = as_matrix(open_btf(path))
+    assert M.chunks[1] == (4, 4, 2) * 6
+    np.testing.assert_array_equal(M.compute(), data.reshape(507, 60))
+
+
+def test_as_matrix_square_tiles_still_c_order(ds, data, tmp_path):
+    path = write_btf(ds, tmp_path / "square.zarr", tile=(3, 5))  # not contiguous: dask regroups them
+    np.testing.assert_array_equal(as_matrix(open_btf(path)).compute(), data.reshape(507, 60))
+
+
+def test_as_matrix_numpy_dataset_and_dataarray(ds, data):
+    np.testing.assert_array_equal(as_matrix(ds).compute(), data.reshape(507, 60))
+    np.testing.assert_array_equal(as_matrix(ds["btf"]).compute(), data.reshape(507, 60))
+
+
+def test_inverse_helpers(store, data):
+    opened = open_btf(store)
+    back = from_matrix(as_matrix(opened), opened)
+    assert back.dims == DIMS
+    np.testing.assert_array_equal(back.values, data)
+    np.testing.assert_array_equal(back["view_theta"], opened["view_theta"])
+    rng = np.random.default_rng(3)
+    V = rng.random((60, 4))
+    image = columns_to_image(V, opened)
+    assert image.dims == ("y", "x", "component") and image.shape == (6, 10, 4)
+    assert image[5, 3, 2] == V[5 * 10 + 3, 2]
+    U = rng.random((507, 4))
+    dirs = rows_to_directions(U, opened)
+    assert dirs.dims == ("view", "light", "channel", "component")
+    assert dirs[4, 7, 2, 1] == U[(4 * 13 + 7) * 3 + 2, 1]
+    assert dirs["light_theta"].values.tolist() == opened["light_theta"].values.tolist()
+    mean = rows_to_directions(U[:, 0], opened, name="mean")
+    assert mean.dims == ("view", "light", "channel")
+    with pytest.raises(ValueError, match="expected shape"):
+        columns_to_image(V[:59], opened)
+    with pytest.raises(ValueError, match=r"expected \(m, n\) = \(507, 60\)"):
+        from_matrix(U, opened)
+
+
+# --------------------------------------------------------------------------------------------------------
+# bad input: one clear error each, nothing written, input unchanged
+
+
+def _without_attr(ds, key):
+    out = ds.copy()
+    out.attrs = {k: v for k, v in ds.attrs.items() if k != key}
+    return out
+
+
+BAD_DATASETS = [
+    # (id, how to break a good dataset, the message)
+    ("renamed variable", lambda d: d.rename({"btf": "data"}), r"no data variable 'btf' \(found: data\); rename"),
+    ("transposed", lambda d: d.transpose("light", "view", "channel", "y", "x"), "reorder with ds.transpose"),
+    ("renamed dim", lambda d: d.rename({"channel": "band"}), "expected .*rename the axes"),
+    ("missing coordinate", lambda d: d.drop_vars("view_phi"), "missing coordinate 'view_phi'"),
+    ("coordinate on the wrong dim",
+     lambda d: d.drop_vars("light_theta").assign_coords(light_theta=("view", d["view_theta"].values)),
+     r"'light_theta' is on dims \('view',\), expected \('light',\)"),
+    ("NaN angle", lambda d: d.assign_coords(light_phi=d["light_phi"].where(d["light_phi"] < 300)),
+     r"light directions: phi\[12\] is nan"),
+    ("radians by mistake", lambda d: d.assign_coords(view_theta=d["view_theta"] + 100), r"outside \[0, 90\]"),
+    ("int dtype", lambda d: d.assign(btf=d["btf"].astype("int16")), "dtype int16.*astype"),
+    ("complex dtype", lambda d: d.assign(btf=d["btf"].astype("complex64")), "dtype complex64"),
+    ("missing attribute", lambda d: _without_attr(d, "sampling"), "missing attribute 'sampling'"),
+    ("wrong row order", lambda d: d.assign_attrs(row_order="light,view,channel"), "row_order='light,view,channel'"),
+    ("duplicate channels", lambda d: d.assign_coords(channel=["R", "R", "B"]), "must be unique"),
+    ("split light chunks", lambda d: d.chunk({"light": 4}),
+     r"chunks split the light axis \(4 chunks\).*rechunk_to_columns"),
+]
+
+
+@pytest.mark.parametrize("name, breaker, message", BAD_DATASETS, ids=[b[0] for b in BAD_DATASETS])
+def test_bad_dataset(ds, tmp_path, name, breaker, message):
+    bad = breaker(ds)
+    with pytest.raises(BTFFormatError, match=message) as info:
+        validate_dataset(bad)
+    assert "\n" not in str(info.value)
+    if name != "split light chunks":  # write_btf rechunks any chunking; everything else it refuses
+        with pytest.raises(BTFFormatError, match=message):
+            write_btf(bad, tmp_path / "out.zarr")
+        assert not (tmp_path / "out.zarr").exists()
+    assert _siblings(tmp_path) == []  # nothing written, not even a temporary directory
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(view_theta=np.zeros(12), view_phi=np.zeros(12)), "12 view directions were given but the data has 13 views"),
+    (dict(light_theta=np.zeros(14), light_phi=np.zeros(14)), "14 light directions .* 13 lights"),
+    (dict(light_phi=np.full(13, np.nan)), r"light directions: phi\[0\] is nan"),
+    (dict(channels=("R", "G")), r"2 channel names \['R', 'G'\] .* 3 channels"),
+    (dict(attrs={"row_order": "x"}), "btfdist's convention is 'view,light,channel'"),
+])
+def test_make_dataset_bad_input(data, small_set, kwargs, message):
+    args = dict(view_theta=small_set.theta, view_phi=small_set.phi, light_theta=small_set.theta,
+                light_phi=small_set.phi)
+    args.update(kwargs)
+    with pytest.raises(BTFFormatError, match=message):
+        make_dataset(data, **args)
+
+
+def test_make_dataset_bad_data(small_set):
+    t, p = small_set.theta, small_set.phi
+    with pytest.raises(BTFFormatError, match=r"5 axes .* got shape \(13, 13, 3, 6\)"):
+        make_dataset(np.zeros((13, 13, 3, 6), np.float32), t, p, t, p)
+    with pytest.raises(BTFFormatError, match="dtype int32"):
+        make_dataset(np.zeros((13, 13, 3, 2, 2), np.int32), t, p, t, p)
+
+
+def test_open_missing_path(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.zarr does not exist"):
+        open_btf(tmp_path / "nope.zarr")
+
+
+def test_open_not_a_store(tmp_path):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "file.zarr").write_text("hello")
+    for path in (tmp_path / "empty", tmp_path / "file.zarr"):
+        with pytest.raises(BTFFormatError, match="is not a Zarr store"):
+            open_btf(path)
+
+
+def test_open_wrong_layout_names_path_and_leaves_store(ds, tmp_path, tree_digest):
+    path = tmp_path / "other.zarr"
+    ds.rename({"btf": "radiance"}).to_zarr(path, zarr_format=3, consolidated=False)
+    before = tree_digest(path)
+    with pytest.raises(BTFFormatError, match=r"other.zarr: no data variable 'btf' \(found: radiance\)"):
+        open_btf(path)
+    assert tree_digest(path) == before
+
+
+def test_open_does_not_modify(store, tree_digest):
+    before = tree_digest(store)
+    stat = os.stat(store)
+    opened = open_btf(store)
+    opened["btf"].values  # read everything
+    as_matrix(opened).sum().compute()
+    assert tree_digest(store) == before
+    assert os.stat(store).st_mtime_ns == stat.st_mtime_ns

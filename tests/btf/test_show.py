@@ -1,0 +1,54 @@
+"""Contact sheets: tone mapping with known values, panel choice, a real PNG from a real store."""
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from btfdist.btf import UBO2003, write_synthetic
+from btfdist.btf.show import contact_sheet, default_pairs, srgb_encode, tone_map
+from btfdist.btf.synth import synthesize
+
+
+def test_srgb_encode_known_values():
+    np.testing.assert_allclose(srgb_encode(np.array([0.0, 0.0031308, 0.18, 1.0, 2.0, -1.0])),
+                               [0.0, 0.04045, 0.46135, 1.0, 1.0, 0.0], atol=2e-5)
+
+
+def test_tone_map_common_exposure():
+    images = np.linspace(0, 2, 1001)
+    encoded, exposure = tone_map(images)
+    assert exposure == pytest.approx(0.9 / np.percentile(images, 99.5))  # the 99.5th percentile -> 0.9
+    np.testing.assert_array_equal(encoded, srgb_encode(images * exposure))
+    _, fixed = tone_map(images, exposure=0.5)
+    assert fixed == 0.5
+    assert tone_map(np.zeros(4))[1] == 1.0  # an all-black BTF does not divide by zero
+
+
+def test_default_pairs_on_ubo2003():
+    ds = synthesize("brick", 4, "ubo2003")
+    pairs = default_pairs(ds)
+    assert len(pairs) == 8
+    assert pairs[0][:2] == (0, 0)  # frontal view, frontal light
+    view, light, _ = pairs[7]  # the mirror configuration: view (60, 180), light (60, 0)
+    assert (UBO2003.theta[view], UBO2003.phi[view]) == (60, 180)
+    assert (UBO2003.theta[light], UBO2003.phi[light]) == (60, 0)
+
+
+def test_contact_sheet_from_store(tmp_path, tree_digest):
+    store = write_synthetic(tmp_path / "b.zarr", "brick", 24, "ubo2003")
+    before = tree_digest(store)
+    out = contact_sheet(store, tmp_path / "sheet.png")
+    image = iio.imread(out)
+    assert image.shape[0] > 600 and image.shape[1] > 900
+    assert tree_digest(store) == before
+    # panels differ: lighting changes what the camera sees
+    assert image[..., :3].std() > 20
+
+
+def test_contact_sheet_custom_pairs_and_bad_pair(small_set, tmp_path):
+    ds = synthesize("gravel", 8, small_set)
+    contact_sheet(ds, tmp_path / "two.png", pairs=[(0, 0), (0, 5, "side")])
+    assert (tmp_path / "two.png").stat().st_size > 0
+    with pytest.raises(ValueError, match=r"pair \(0, 13\) is outside 13 views x 13 lights"):
+        contact_sheet(ds, tmp_path / "bad.png", pairs=[(0, 13)])
+    assert not (tmp_path / "bad.png").exists()
