@@ -55,6 +55,7 @@ def run_one(size: int, args, workdir: Path) -> dict:
     out = workdir / f"synth-{size}.zarr"
     command = [sys.executable, __file__, "--child", "--size", str(size), "--out", str(out),
                "--material", args.material, "--sampling", args.sampling]
+    load_before = os.getloadavg()[0]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sampled = 0
     ps = psutil.Process(proc.pid)
@@ -70,6 +71,8 @@ def run_one(size: int, args, workdir: Path) -> dict:
         raise RuntimeError(f"child for size {size} failed:\n{stderr}")
     result = json.loads(stdout.strip().splitlines()[-1])
     result["sampled_peak_rss_bytes"] = sampled
+    # The machine may be shared: the load average tells how much of the wall time was ours.
+    result["load_avg_1min"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
     return result
 
 
@@ -136,19 +139,21 @@ def markdown(report: dict) -> str:
         f"NumPy {m['numpy']}, dask {m['dask']}, zarr {m['zarr']}, xarray {m['xarray']}.",
         "",
         "| texels | shape (view, light, channel, y, x) | data (GB) | on disk (GB) | chunks x MiB | wall (s) "
-        "| RSS after imports (MiB) | peak RSS (MiB) | sampled peak (MiB) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| RSS after imports (MiB) | peak RSS (MiB) | sampled peak (MiB) | load avg before/after |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in report["runs"]:
         lines.append(
             f"| {r['size']}² | {tuple(r['shape'])} | {r['nbytes'] / 1e9:.2f} | {r['on_disk_bytes'] / 1e9:.2f} "
             f"| {r['n_chunks']} x {r['chunk_bytes'] / 2**20:.0f} | {r['wall_s']:.1f} "
             f"| {r['rss_after_imports_bytes'] / 2**20:.0f} | {r['peak_rss_bytes'] / 2**20:.0f} "
-            f"| {r['sampled_peak_rss_bytes'] / 2**20:.0f} |"
+            f"| {r['sampled_peak_rss_bytes'] / 2**20:.0f} | {r['load_avg_1min'][0]:.1f} / {r['load_avg_1min'][1]:.1f} |"
         )
     lines += ["", "Peak RSS is the child's `getrusage` maximum (imports included); the sampled peak is the parent's "
               "psutil reading every 50 ms. Each chunk is rendered by its own task and written as it is done, so the "
-              "peak follows the chunk size and the number of threads, not the store size.", ""]
+              "peak follows the chunk size and the number of threads, not the store size. Wall times are only "
+              "indicative: the 1-minute load average shows other work sharing the cores; the cost of a chunk also "
+              "grows with the relief in texels (fixed in photo pixels, so larger below 256 texels per side).", ""]
     return "\n".join(lines)
 
 

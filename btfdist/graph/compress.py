@@ -31,14 +31,18 @@ def _load(data, backend: str, dtype):
 
 
 def check_block_finite(data, block: Block, row_shape) -> None:
-    """Raise ValueError naming the first NaN/Inf of a block by view, light, channel and texel."""
-    finite = np.isfinite(data)
-    if finite.all():
+    """Raise ValueError naming the first NaN/Inf of a block (an (m, by, bx) or (m, by*bx) array, NumPy or
+    CuPy) by view, light, channel and texel."""
+    xp = namespace(data)
+    finite = xp.isfinite(data)
+    if bool(finite.all()):
         return
-    count = int(finite.size - np.count_nonzero(finite))
-    row, yy, xx = np.unravel_index(int(np.argmin(finite.ravel())), data.shape)
+    count = int(finite.size - int(xp.count_nonzero(finite)))
+    width = block.x.stop - block.x.start
+    row, col = np.unravel_index(int(xp.argmin(finite.ravel())), (data.shape[0], finite.size // data.shape[0]))
+    yy, xx = divmod(int(col), width)
     view, light, channel = np.unravel_index(row, row_shape)
-    value = float(data[row, yy, xx])
+    value = float(data.reshape(data.shape[0], -1)[row, col])
     kind = "NaN" if np.isnan(value) else ("+Inf" if value > 0 else "-Inf")
     raise ValueError(
         f"{block.label()} contains {count} non-finite value(s); the first is {kind} at view {view}, "
@@ -47,8 +51,9 @@ def check_block_finite(data, block: Block, row_shape) -> None:
 
 
 def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype):
-    check_block_finite(data, block, row_shape)
-    return block_eigenspace(_load(data, backend, dtype), k, iters, seed, block.index, check_finite=False)
+    matrix = _load(data, backend, dtype)
+    check_block_finite(matrix, block, row_shape)   # on the device: a host pass would cost more than EM-PCA
+    return block_eigenspace(matrix, k, iters, seed, block.index, check_finite=False)
 
 
 def _merge_task(group, keep):

@@ -65,6 +65,16 @@ def reconstruct(mean, U, S, V):
     return mean[:, None] + (U * S[None, :]) @ V.T
 
 
+def abrdf_rmse_columns(M, approx, width: int = 4096) -> float:
+    """:func:`abrdf_rmse` a slab of columns at a time (no full-size float64 temporaries)."""
+    xp = namespace(M, approx)
+    total = 0.0
+    for j in range(0, M.shape[1], width):
+        d = M[:, j:j + width].astype(xp.float64) - approx[:, j:j + width].astype(xp.float64)
+        total += float(xp.sum(xp.sqrt(xp.sum(xp.square(d), axis=0) / M.shape[0])))
+    return total / M.shape[1]
+
+
 def abrdf_rmse(M, approx) -> float:
     """ABRDF RMSE (seed paper eq. 7): mean over columns j of sqrt(||M_j - M~_j||^2 / m)."""
     xp = namespace(M, approx)
