@@ -36,6 +36,8 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
     if scheduler and scheduler_file:
         raise ValueError("give --scheduler or --scheduler-file, not both")
     if scheduler or scheduler_file:
+        if scheduler_file:
+            scheduler_file = str(Path(scheduler_file).expanduser())
         if scheduler_file and not Path(scheduler_file).is_file():
             raise ClusterError(f"scheduler file {scheduler_file} does not exist")
         target = scheduler or None
