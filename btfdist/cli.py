@@ -12,7 +12,7 @@ import click
 
 # Errors that mean "bad input" (a missing file, an invalid store, a bad option value); anything else is a bug
 # and keeps its traceback.
-_INPUT_ERRORS = (ValueError, OSError)
+_INPUT_ERRORS = (ValueError, OSError, IndexError)
 
 
 class _Group(click.Group):
@@ -226,6 +226,48 @@ def demo(workdir, material, size, sampling, k, workers):
     from .demo import run_demo
 
     run_demo(workdir, material=material, size=size, sampling=sampling, k=k, workers=workers, echo=click.echo)
+
+
+def _range(text):
+    """``"5"`` -> 5, ``"2:10"`` -> slice(2, 10), None -> None."""
+    if text is None:
+        return None
+    try:
+        if ":" in text:
+            a, b = text.split(":", 1)
+            return slice(int(a) if a else None, int(b) if b else None)
+        return int(text)
+    except ValueError:
+        raise click.BadParameter(f"{text!r} is not an index or a range A:B") from None
+
+
+@main.command()
+@click.argument("compressed", type=click.Path())
+@click.argument("out", type=click.Path(dir_okay=False))
+@click.option("--view", "view", default=None, help="View index or range A:B [all].")
+@click.option("--light", "light", default=None, help="Light index or range A:B [all].")
+@click.option("--view-dir", type=(float, float), default=None, metavar="THETA PHI",
+              help="The view nearest to this direction (degrees), instead of --view.")
+@click.option("--light-dir", type=(float, float), default=None, metavar="THETA PHI",
+              help="The light nearest to this direction (degrees), instead of --light.")
+@click.option("--y", "y", default=None, help="Texel rows, index or range A:B [all].")
+@click.option("--x", "x", default=None, help="Texel columns, index or range A:B [all].")
+@click.option("--exposure", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="PNG only: linear scale before sRGB encoding [from the data].")
+@click.option("--overwrite", is_flag=True, help="Replace an existing OUT.")
+def decode(compressed, out, view, light, view_dir, light_dir, y, x, exposure, overwrite):
+    """Decode part of the compressed BTF COMPRESSED into OUT (.png for one view/light pair, or .npy)."""
+    from .api import _open_compressed
+    from .btf.decode import decode as run, nearest_direction, write_decoded
+
+    if view is not None and view_dir is not None or light is not None and light_dir is not None:
+        raise click.UsageError("give an index or a direction for view and light, not both")
+    ds = _open_compressed(compressed)
+    v = nearest_direction(ds, "view", *view_dir) if view_dir else _range(view)
+    l_ = nearest_direction(ds, "light", *light_dir) if light_dir else _range(light)
+    decoded = run(ds, view=v, light=l_, y=_range(y), x=_range(x))
+    path = write_decoded(decoded, out, exposure=exposure, overwrite=overwrite)
+    click.echo(f"wrote {path} ({' x '.join(str(n) for n in decoded.shape)} values)")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,15 @@
 """Shared fixtures: the array backend (NumPy always, CuPy on a GPU machine) and a seeded generator."""
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# CI runs the same examples every time (a red CI should be reproducible); local runs keep exploring.
+settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 
 def _gpu_available() -> bool:

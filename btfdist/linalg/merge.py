@@ -33,7 +33,8 @@ def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
     its directions at rounding level (relative to the larger of the two spectra) are dropped, and the kept
     Q is projected off U_a a second time after normalizing ("twice is enough"), since normalizing a small H
     magnifies what is left of its overlap with U_a. That remainder is moved into L, so B = U_a L + Q R holds
-    to rounding and [U_a Q] stays orthonormal.
+    to rounding; directions that do not survive the second projection (noise inside span(U_a)) are dropped,
+    so [U_a Q] stays orthonormal even when U_a already spans every row.
     """
     xp = namespace(a.U, b.U)
     if a.U.shape[0] != b.U.shape[0]:
@@ -63,9 +64,15 @@ def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
     q = qh @ ur[:, :r]
     rfac = sh[:r, None] * vht[:r]
     overlap = u1.T @ q
-    q, rq = xp.linalg.qr(q - u1 @ overlap)
+    uq, sq, vqt = xp.linalg.svd(q - u1 @ overlap, full_matrices=False)
+    # A direction that was genuinely new keeps norm ~1 after the second projection; one that shrinks was
+    # rounding noise in span(U_a) (always so when U_a already spans all m rows) and is dropped with its
+    # part of R, which is at the rank tolerance.
+    new = sq > 0.5
+    q = uq[:, new]
     coef += overlap @ rfac
-    rfac = rq @ rfac
+    rfac = (sq[new, None] * vqt[new]) @ rfac
+    r = int(q.shape[1])
 
     k_mat = xp.zeros((c1 + r, c1 + c2), dtype=xp.float64)
     k_mat[:c1, :c1] = xp.diag(s1)

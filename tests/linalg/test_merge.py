@@ -92,3 +92,15 @@ def test_tree_equals_sequential(xp, rng, n_blocks):
         np.testing.assert_allclose(to_numpy(out.mean), M.mean(axis=1), rtol=tol(np.float64, 16))
     np.testing.assert_allclose(to_numpy(tree.S)[:k], to_numpy(seq.S)[:k], rtol=0, atol=bound)
     assert sine_angle(to_numpy(tree.U)[:, :k], to_numpy(seq.U)[:, :k]) <= bound / Sref[k - 1]
+
+
+def test_merges_when_the_merged_space_spans_every_row(xp):
+    # keep = 2k = m: after a few merges U_a is all of R^m, so nothing in H is new. Keeping a rounding
+    # direction would make [U_a Q] m x (m + 1) and U lose orthonormality (found by hypothesis).
+    from btfdist.linalg import block_pca
+
+    rng = np.random.default_rng(0)
+    spectrum = np.sort(rng.uniform(0.5, 3.0, 2))[::-1]
+    M, *_ = matrix_with_spectrum(rng, 6, 88, spectrum, mean=rng.uniform(-2, 2, 6))
+    result = block_pca(xp.asarray(M), 3, n_blocks=43)
+    assert orthonormality_error(result.U) <= tol(np.float64, rounding_factor(6, 3))

@@ -1,0 +1,118 @@
+"""Decoding only what is asked for: a sub-block of ``btf[view, light, channel, y, x]`` from a compressed BTF."""
+
+from __future__ import annotations
+
+import os
+import uuid
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from .directions import to_vectors
+
+SELECTABLE = ("view", "light", "channel", "y", "x")
+
+
+def _indices(selector, size: int, dim: str) -> np.ndarray:
+    """Indices along ``dim`` for None (all), an int, a slice or a sequence of ints; IndexError if out of range."""
+    if selector is None:
+        return np.arange(size)
+    if isinstance(selector, slice):
+        start, stop, step = selector.start, selector.stop, selector.step
+        for bound in (start, stop):
+            if bound is not None and not -size <= bound <= size:
+                raise IndexError(f"{dim} range {start}:{stop} is out of range [0, {size})")
+        idx = np.arange(size)[selector]
+        if idx.size == 0:
+            raise IndexError(f"{dim} range {start}:{stop} selects nothing (size {size})")
+        return idx
+    idx = np.atleast_1d(np.asarray(selector))
+    if idx.dtype.kind not in "iu":
+        raise TypeError(f"{dim} must be given by integer indices, got {selector!r}")
+    bad = idx[(idx < 0) | (idx >= size)]
+    if bad.size:
+        raise IndexError(f"{dim} {int(bad[0])} is out of range [0, {size})")
+    return idx
+
+
+def nearest_direction(ds: xr.Dataset, which: str, theta: float, phi: float) -> int:
+    """Index of the view (``which="view"``) or light closest in angle to (theta, phi), in degrees."""
+    if which not in ("view", "light"):
+        raise ValueError(f"which must be 'view' or 'light', got {which!r}")
+    if not (0 <= theta <= 90 and np.isfinite(phi)):
+        raise ValueError(f"{which} direction theta={theta}, phi={phi} is not on the upper hemisphere")
+    vectors = to_vectors(ds[f"{which}_theta"].values, ds[f"{which}_phi"].values)
+    return int(np.argmax(vectors @ to_vectors(np.array([theta]), np.array([phi]))[0]))
+
+
+def decode(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=None, x=None) -> xr.DataArray:
+    """Reconstruct ``btf = mean + sum_c U S V`` on the selected indices only.
+
+    Parameters
+    ----------
+    compressed : xarray.Dataset
+        A compressed BTF (``U``, ``S``, ``V``, ``mean``), e.g. ``xarray.open_zarr("out.zarr")``; V is read
+        only where selected.
+    view, light, channel, y, x : None, int, slice or sequence of int
+        What to decode along each axis (None: all of it).
+
+    Returns
+    -------
+    xarray.DataArray ``btf[view, light, channel, y, x]`` (all five dims kept), float32.
+
+    Raises
+    ------
+    IndexError
+        A selector out of range, naming the axis and its size.
+    """
+    for name in ("U", "S", "V", "mean"):
+        if name not in compressed:
+            raise ValueError(f"not a compressed BTF: no variable {name!r}")
+    sizes = {d: compressed["U"].sizes[d] for d in ("view", "light", "channel")}
+    sizes.update({d: compressed["V"].sizes[d] for d in ("y", "x")})
+    sel = {d: _indices(s, sizes[d], d) for d, s in zip(SELECTABLE, (view, light, channel, y, x))}
+    U = compressed["U"].isel(view=sel["view"], light=sel["light"], channel=sel["channel"]).values
+    mean = compressed["mean"].isel(view=sel["view"], light=sel["light"], channel=sel["channel"]).values
+    S = compressed["S"].values
+    V = compressed["V"].isel(y=sel["y"], x=sel["x"]).values
+    values = mean[..., None, None] + np.einsum("vlck,yxk->vlcyx", U * S, V, optimize=True)
+    coords = {d: compressed[d].values[sel[d]] for d in SELECTABLE if d in compressed.coords}
+    for name, dim in (("view_theta", "view"), ("view_phi", "view"), ("light_theta", "light"),
+                      ("light_phi", "light")):
+        if name in compressed.coords:
+            coords[name] = (dim, compressed[name].values[sel[dim]])
+    return xr.DataArray(values.astype(np.float32), dims=SELECTABLE, coords=coords, name="btf")
+
+
+def write_decoded(decoded: xr.DataArray, path, *, exposure: float | None = None, overwrite: bool = False) -> Path:
+    """Write a decoded selection: ``.npy`` (the array as is) or ``.png`` (one view/light pair, RGB channels,
+    tone-mapped to sRGB). Written to a temporary sibling and renamed into place."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} already exists; pass --overwrite to replace it")
+    suffix = path.suffix.lower()
+    if suffix not in (".npy", ".png"):
+        raise ValueError(f"output must end in .npy or .png, got {path.name}")
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}{suffix}")
+    try:
+        if suffix == ".npy":
+            np.save(tmp, decoded.values)
+        else:
+            if decoded.sizes["view"] != 1 or decoded.sizes["light"] != 1 or decoded.sizes["channel"] not in (1, 3):
+                raise ValueError("a PNG holds one view/light pair with 1 or 3 channels; select one --view and "
+                                 "one --light, or write .npy")
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+
+            from .show import tone_map
+
+            image = np.moveaxis(decoded.values[0, 0], 0, -1)
+            encoded, _ = tone_map(image, exposure)
+            plt.imsave(tmp, encoded[..., 0] if encoded.shape[-1] == 1 else encoded, cmap="gray")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
