@@ -16,7 +16,8 @@ import xarray as xr
 
 from . import __version__
 from . import progress as _progress
-from .btf.layout import (BTFFormatError, ROW_DIMS, is_zarr_store, open_btf, validate_dataset)
+from .btf.layout import BTFFormatError, ROW_DIMS, is_zarr_store, open_btf, validate_dataset
+from .btf.reader import checked_variable
 from .config import resolve
 from .graph import build_fit, build_projection, plan_blocks, rotate_store
 from .graph.compress import build_evaluate
@@ -51,7 +52,10 @@ def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None,
 
 def _as_btf(source) -> tuple[xr.Dataset, str]:
     if isinstance(source, (str, Path)):
-        return open_btf(source), str(source)
+        ds = open_btf(source)
+        # Read through the checked reader, so a damaged chunk is a one-line StoreReadError, not a codec's.
+        ds["btf"] = (ds["btf"].dims, checked_variable(source, "btf"), ds["btf"].attrs)
+        return ds, str(source)
     if isinstance(source, xr.DataArray):
         source = source.to_dataset(name="btf")
     if not isinstance(source, xr.Dataset):
@@ -274,6 +278,20 @@ def _finish_attrs(path: Path, t_write_start: float, t0: float) -> None:
     timings["finish_write"] = time.perf_counter() - t_write_start
     timings["total"] = time.perf_counter() - t0
     group.attrs["timings_s"] = timings
+
+
+def write_compressed(ds: xr.Dataset, out, *, overwrite: bool = False) -> Path:
+    """Write a compressed BTF Dataset to a Zarr store atomically (temporary sibling, then rename)."""
+    out = Path(out)
+    _check_output(out, overwrite)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(f".{out.name}.partial-{uuid.uuid4().hex[:12]}")
+    try:
+        ds.to_zarr(str(partial), mode="w-", zarr_format=3, consolidated=False)
+        _commit(partial, out, overwrite)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+    return out
 
 
 def _commit(tmp: Path, path: Path, overwrite: bool) -> None:

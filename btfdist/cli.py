@@ -270,5 +270,46 @@ def decode(compressed, out, view, light, view_dir, light_dir, y, x, exposure, ov
     click.echo(f"wrote {path} ({' x '.join(str(n) for n in decoded.shape)} values)")
 
 
+@main.command("import-images")
+@click.argument("src", type=click.Path())
+@click.argument("out", type=click.Path(file_okay=False))
+@click.option("--layout", type=click.Choice(["auto", "ubo2003", "utia"]), default="auto", show_default=True,
+              help="File naming: UBO2003 tl{t}_pl{p}_tv{t}_pv{p}.* or UTIA tv{t}_pv{p}/tl..._pv{p}.*.")
+@click.option("--transfer", type=click.Choice(["auto", "srgb", "linear"]), default="auto", show_default=True,
+              help="8-bit images are sRGB by default; float images are linear.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing store at OUT.")
+def import_images(src, out, layout, transfer, overwrite):
+    """Import a measured BTF stored as images (a folder or zip SRC) into the raw Zarr store OUT."""
+    from .btf.images import import_images as run
+
+    click.echo(f"wrote {run(src, out, layout=layout, transfer=transfer, overwrite=overwrite)}")
+
+
+@main.command("export-dfmf")
+@click.argument("compressed", type=click.Path())
+@click.argument("out", type=click.Path(dir_okay=False))
+@click.option("--scalar", type=click.Choice(["float16", "float32"]), default="float32", show_default=True)
+@click.option("--overwrite", is_flag=True, help="Replace an existing file at OUT.")
+def export_dfmf(compressed, out, scalar, overwrite):
+    """Write the compressed BTF COMPRESSED as a Bonn DFMF file OUT (readable by btflib and pysmtb)."""
+    from .api import _open_compressed
+    from .btf.dfmf import export_dfmf as run
+
+    click.echo(f"wrote {run(_open_compressed(compressed), out, scalar=scalar, overwrite=overwrite)}")
+
+
+@main.command("import-dfmf")
+@click.argument("src", type=click.Path(dir_okay=False))
+@click.argument("out", type=click.Path(file_okay=False))
+@click.option("--orthonormalize", is_flag=True, help="Re-factor so U and V are orthonormal in float64.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing store at OUT.")
+def import_dfmf(src, out, orthonormalize, overwrite):
+    """Read the Bonn DFMF file SRC into a compressed-BTF Zarr store OUT."""
+    from .api import write_compressed
+    from .btf.dfmf import import_dfmf as run
+
+    click.echo(f"wrote {write_compressed(run(src, orthonormalize=orthonormalize), out, overwrite=overwrite)}")
+
+
 if __name__ == "__main__":
     main()
