@@ -307,16 +307,9 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     Returns a dict with ``abrdf_rmse`` (the seed paper's eq. 7), ``relative_frobenius_error``, ``psnr_db``
     (peak = max |raw|), ``captured_energy`` (1 - residual / centred energy) and the sizes.
     """
-    ds, _ = _as_btf(raw)
-    comp = compressed if isinstance(compressed, xr.Dataset) else _open_compressed(compressed)
+    ds, comp = check_evaluate_inputs(raw, compressed)
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
-    for name, shape in {"U": (*row_shape, None), "V": (ny, nx, None), "mean": row_shape}.items():
-        if name not in comp:
-            raise BTFFormatError(f"compressed BTF has no {name}; is it a `btfdist compress` output?")
-        got = comp[name].shape
-        if tuple(s for s, e in zip(got, shape) if e is not None) != tuple(e for e in shape if e is not None):
-            raise BTFFormatError(f"compressed {name} has shape {got}, which does not match the raw BTF {ds['btf'].shape}")
     U = np.asarray(comp["U"].values, dtype=np.float64).reshape(m, -1)
     S = np.asarray(comp["S"].values, dtype=np.float64)
     mean = np.asarray(comp["mean"].values, dtype=np.float64).reshape(m)
@@ -341,6 +334,21 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     report["seconds"] = seconds
     report["n_components"] = int(S.shape[0])
     return report
+
+
+def check_evaluate_inputs(raw, compressed) -> tuple[xr.Dataset, xr.Dataset]:
+    """Open and check a raw / compressed pair (shapes must agree) before any cluster work."""
+    ds, _ = _as_btf(raw)
+    comp = compressed if isinstance(compressed, xr.Dataset) else _open_compressed(compressed)
+    row_shape = tuple(ds["btf"].shape[:3])
+    ny, nx = ds["btf"].shape[3:]
+    for name, shape in {"U": (*row_shape, None), "V": (ny, nx, None), "mean": row_shape}.items():
+        if name not in comp:
+            raise BTFFormatError(f"compressed BTF has no {name}; is it a `btfdist compress` output?")
+        got = comp[name].shape
+        if tuple(s for s, e in zip(got, shape) if e is not None) != tuple(e for e in shape if e is not None):
+            raise BTFFormatError(f"compressed {name} has shape {got}, which does not match the raw BTF {ds['btf'].shape}")
+    return ds, comp
 
 
 def _open_compressed(path) -> xr.Dataset:

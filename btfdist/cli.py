@@ -7,6 +7,7 @@ Contract: ``--help`` on every command; exit 0 on success; bad input exits non-ze
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import click
 
@@ -160,6 +161,7 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, ove
     from .api import compress as run
     from .btf.layout import open_btf
 
+    from .api import _check_output
     from .config import resolve
     from .linalg._validation import check_rank
 
@@ -167,6 +169,7 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, ove
     ds = open_btf(raw)
     n_view, n_light, n_channel, ny, nx = ds["btf"].shape
     check_rank(resolve("compress", {"k": k}, config_file=config_file)["k"], n_view * n_light * n_channel, ny * nx)
+    _check_output(Path(out), bool(resolve("compress", {"overwrite": overwrite}, config_file=config_file)["overwrite"]))
     client, progress = _client(config_file, **cluster)
     try:
         ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
@@ -195,11 +198,9 @@ def evaluate(raw, compressed, as_json, config_file, **cluster):
     """Error report of COMPRESSED against RAW: ABRDF RMSE, relative Frobenius error, PSNR, captured energy."""
     import json
 
-    from .api import _open_compressed, evaluate as run
-    from .btf.layout import open_btf
+    from .api import check_evaluate_inputs, evaluate as run
 
-    open_btf(raw)
-    _open_compressed(compressed)
+    check_evaluate_inputs(raw, compressed)
     client, progress = _client(config_file, **cluster)
     try:
         report = run(raw, compressed, client=client, progress=progress)

@@ -315,3 +315,10 @@ def test_open_does_not_modify(store, tree_digest):
     as_matrix(opened).sum().compute()
     assert tree_digest(store) == before
     assert os.stat(store).st_mtime_ns == stat.st_mtime_ns
+
+
+def test_top_level_open_btf(store, data):
+    import btfdist
+
+    assert btfdist.open_btf is open_btf
+    np.testing.assert_array_equal(btfdist.open_btf(store)["btf"].values, data)

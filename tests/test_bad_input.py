@@ -1,0 +1,280 @@
+"""Bad input never costs data: one table of bad inputs across the CLI, each checked the same way.
+
+For every case: a non-zero exit, exactly one line on stderr that starts with ``error:`` and names the cause,
+the input's bytes unchanged (hashed before and after), and nothing left where the output would have gone
+(neither the output nor a hidden temporary sibling). README.md's "Bad input" table lists the same cases.
+"""
+
+import hashlib
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+import zarr
+from click.testing import CliRunner
+
+from btfdist.btf.layout import make_dataset, write_btf
+from btfdist.cli import main
+
+SHAPE = (3, 4, 3, 8, 6)
+
+
+def _dataset(rng, data=None):
+    nv, nl, nc, ny, nx = SHAPE
+    data = rng.uniform(0.1, 1.0, SHAPE).astype(np.float32) if data is None else data
+    return make_dataset(data, np.linspace(0, 60, nv), np.zeros(nv), np.linspace(0, 75, nl), np.linspace(-90, 90, nl))
+
+
+def _raw(tmp, rng, name="raw.zarr", data=None):
+    return write_btf(_dataset(rng, data), tmp / name, tile=(4, 6))
+
+
+def _raw_with(tmp, rng, value):
+    data = rng.uniform(0.1, 1.0, SHAPE).astype(np.float32)
+    data[1, 2, 0, 5, 3] = value
+    return _raw(tmp, rng, data=data)
+
+
+def _xarray_store(tmp, ds, name="raw.zarr", encoding=None):
+    path = tmp / name
+    ds.to_zarr(path, zarr_format=3, consolidated=False, encoding=encoding)
+    return path
+
+
+def _compressed(tmp, rng):
+    raw = _raw(tmp, rng, "src.zarr")
+    out = tmp / "c.zarr"
+    r = CliRunner().invoke(main, ["compress", str(raw), str(out), "-k", "2", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    shutil.rmtree(raw)
+    return out
+
+
+def _dfmf(tmp, rng):
+    from btfdist.btf.dfmf import export_dfmf
+
+    return export_dfmf(xr.open_zarr(_compressed(tmp, rng), consolidated=False), tmp / "c.dfmf")
+
+
+def _case_nan(tmp, rng):
+    raw = _raw_with(tmp, rng, np.nan)
+    return ["compress", raw, tmp / "out.zarr", "-k", "2", "--workers", "1"], [raw], tmp / "out.zarr", \
+        r"contains 1 non-finite value\(s\); the first is NaN at view 1, light 2, channel 0, texel y=5, x=3"
+
+
+def _case_inf(tmp, rng):
+    raw = _raw_with(tmp, rng, -np.inf)
+    return ["compress", raw, tmp / "out.zarr", "-k", "2", "--workers", "1"], [raw], tmp / "out.zarr", \
+        r"the first is -Inf at view 1, light 2, channel 0, texel y=5, x=3"
+
+
+def _case_int_dtype(tmp, rng):
+    ds = _dataset(rng)
+    raw = _xarray_store(tmp, ds.assign(btf=ds["btf"].astype(np.int32)))
+    return ["compress", raw, tmp / "out.zarr", "-k", "2"], [raw], tmp / "out.zarr", r"btf has dtype int32.*astype"
+
+
+def _case_complex_dtype(tmp, rng):
+    ds = _dataset(rng)
+    raw = _xarray_store(tmp, ds.assign(btf=ds["btf"].astype(np.complex64)))
+    return ["compress", raw, tmp / "out.zarr", "-k", "2"], [raw], tmp / "out.zarr", r"btf has dtype complex64"
+
+
+def _case_wrong_dims(tmp, rng):
+    raw = _xarray_store(tmp, _dataset(rng).rename(view="v"))
+    return ["compress", raw, tmp / "out.zarr", "-k", "2"], [raw], tmp / "out.zarr", r"btf has dims .*'v'.*expected"
+
+
+def _case_missing_coordinate(tmp, rng):
+    raw = _xarray_store(tmp, _dataset(rng).drop_vars("light_phi"))
+    return ["compress", raw, tmp / "out.zarr", "-k", "2"], [raw], tmp / "out.zarr", r"missing coordinate 'light_phi'"
+
+
+def _case_directions_do_not_match(tmp, rng):
+    raw = _raw(tmp, rng)
+    group = zarr.open_group(str(raw), mode="r+")
+    attrs = dict(group["view_theta"].attrs)
+    del group["view_theta"]
+    arr = group.create_array("view_theta", shape=(5,), dtype="float64", dimension_names=["view"])
+    arr[:] = np.arange(5.0)
+    arr.attrs.update(attrs)
+    return ["compress", raw, tmp / "out.zarr", "-k", "2"], [raw], tmp / "out.zarr", r"(conflicting sizes|view)"
+
+
+def _case_chunks_split_lights(tmp, rng):
+    raw = _xarray_store(tmp, _dataset(rng), encoding={"btf": {"chunks": (3, 1, 3, 8, 6)}})
+    return ["compress", raw, tmp / "out.zarr", "-k", "2"], [raw], tmp / "out.zarr", \
+        r"chunks split the light axis.*rechunk_to_columns"
+
+
+def _case_k_zero(tmp, rng):
+    raw = _raw(tmp, rng)
+    return ["compress", raw, tmp / "out.zarr", "-k", "0"], [raw], tmp / "out.zarr", r"Invalid value for '-k'"
+
+
+def _case_k_too_large(tmp, rng):
+    raw = _raw(tmp, rng)
+    return ["compress", raw, tmp / "out.zarr", "-k", "37"], [raw], tmp / "out.zarr", \
+        r"k=37 is larger than min\(m, n\) = min\(36, 48\) = 36"
+
+
+def _case_block_cols_zero(tmp, rng):
+    raw = _raw(tmp, rng)
+    return ["compress", raw, tmp / "out.zarr", "-k", "2", "--block-cols", "0"], [raw], tmp / "out.zarr", \
+        r"Invalid value for '--block-cols'"
+
+
+def _case_missing_store(tmp, rng):
+    return ["compress", tmp / "nothing.zarr", tmp / "out.zarr", "-k", "2"], [], tmp / "out.zarr", \
+        r"nothing.zarr does not exist"
+
+
+def _case_empty_store(tmp, rng):
+    (tmp / "empty.zarr").mkdir()
+    return ["compress", tmp / "empty.zarr", tmp / "out.zarr", "-k", "2"], [tmp / "empty.zarr"], tmp / "out.zarr", \
+        r"is not a Zarr store"
+
+
+def _case_corrupted_metadata(tmp, rng):
+    raw = _raw(tmp, rng)
+    (raw / "btf" / "zarr.json").write_text("{ not json")
+    return ["compress", raw, tmp / "out.zarr", "-k", "2"], [raw], tmp / "out.zarr", r"cannot be opened"
+
+
+def _case_truncated_chunk(tmp, rng):
+    raw = _raw(tmp, rng)
+    chunk = sorted((raw / "btf" / "c").rglob("*"))[-1]
+    chunk.write_bytes(chunk.read_bytes()[:20])
+    return ["compress", raw, tmp / "out.zarr", "-k", "2", "--workers", "1"], [raw], tmp / "out.zarr", \
+        r"cannot read btf\[.*\].*the store is damaged"
+
+
+def _case_output_under_a_file(tmp, rng):
+    raw = _raw(tmp, rng)
+    (tmp / "afile").write_text("x")
+    return ["compress", raw, tmp / "afile" / "out.zarr", "-k", "2"], [raw, tmp / "afile"], \
+        tmp / "afile" / "out.zarr", r"is not a directory"
+
+
+def _case_existing_output(tmp, rng):
+    raw = _raw(tmp, rng)
+    out = _raw(tmp, rng, "out.zarr")
+    return ["compress", raw, out, "-k", "2"], [raw, out], None, r"out.zarr already exists; pass overwrite=True"
+
+
+def _case_config_unknown_key(tmp, rng):
+    raw = _raw(tmp, rng)
+    (tmp / "c.yaml").write_text("compress:\n  kay: 3\n")
+    return ["compress", raw, tmp / "out.zarr", "--config", tmp / "c.yaml"], [raw, tmp / "c.yaml"], tmp / "out.zarr", \
+        r"unknown key compress.kay"
+
+
+def _case_config_wrong_type(tmp, rng):
+    raw = _raw(tmp, rng)
+    (tmp / "c.yaml").write_text("cluster:\n  workers: two\n")
+    return ["compress", raw, tmp / "out.zarr", "-k", "2", "--config", tmp / "c.yaml"], [raw, tmp / "c.yaml"], \
+        tmp / "out.zarr", r"cluster.workers must be int or null, got 'two'"
+
+
+def _case_scheduler_not_answering(tmp, rng):
+    raw = _raw(tmp, rng)
+    return ["compress", raw, tmp / "out.zarr", "-k", "2", "--scheduler", "tcp://127.0.0.1:9", "--timeout", "2"], \
+        [raw], tmp / "out.zarr", r"no Dask scheduler answered at tcp://127.0.0.1:9 within 2 s"
+
+
+def _case_scheduler_and_file(tmp, rng):
+    raw = _raw(tmp, rng)
+    (tmp / "s.json").write_text("{}")
+    return ["compress", raw, tmp / "out.zarr", "-k", "2", "--scheduler", "tcp://127.0.0.1:9",
+            "--scheduler-file", tmp / "s.json"], [raw], tmp / "out.zarr", r"not both"
+
+
+def _case_decode_out_of_range(tmp, rng):
+    comp = _compressed(tmp, rng)
+    return ["decode", comp, tmp / "d.png", "--view", "3", "--light", "0"], [comp], tmp / "d.png", \
+        r"view 3 is out of range \[0, 3\)"
+
+
+def _case_decode_bad_range(tmp, rng):
+    comp = _compressed(tmp, rng)
+    return ["decode", comp, tmp / "d.npy", "--y", "a:b"], [comp], tmp / "d.npy", r"'a:b' is not an index or a range"
+
+
+def _case_dfmf_truncated(tmp, rng):
+    src = _dfmf(tmp, rng)
+    src.write_bytes(src.read_bytes()[:-7])
+    return ["import-dfmf", src, tmp / "out.zarr"], [src], tmp / "out.zarr", r"(truncated|ends|short|bytes)"
+
+
+def _case_dfmf_wrong_signature(tmp, rng):
+    src = tmp / "bad.dfmf"
+    src.write_bytes(b"!DFMF07XYZ" + bytes(200))
+    return ["import-dfmf", src, tmp / "out.zarr"], [src], tmp / "out.zarr", r"signature"
+
+
+def _case_export_of_a_raw_store(tmp, rng):
+    raw = _raw(tmp, rng)
+    return ["export-dfmf", raw, tmp / "o.dfmf"], [raw], tmp / "o.dfmf", r"(compressed|U|no variable)"
+
+
+def _case_truncated_image(tmp, rng):
+    import imageio.v3 as iio
+
+    src = tmp / "images"
+    src.mkdir()
+    for tv in (0, 15):
+        for tl in (0, 30):
+            iio.imwrite(src / f"tl{tl:03d}_pl000_tv{tv:03d}_pv000.png",
+                        rng.integers(0, 255, (4, 5, 3), dtype=np.uint8))
+    bad = src / "tl030_pl000_tv015_pv000.png"
+    bad.write_bytes(bad.read_bytes()[:30])
+    return ["import-images", src, tmp / "out.zarr"], [src], tmp / "out.zarr", r"tl030_pl000_tv015_pv000.png"
+
+
+def _case_evaluate_mismatch(tmp, rng):
+    comp = _compressed(tmp, rng)
+    ds = _dataset(rng)
+    other = write_btf(ds.isel(x=slice(0, 4)), tmp / "other.zarr", tile=(4, 4))
+    return ["evaluate", other, comp, "--workers", "1"], [other, comp], None, r"does not match the raw BTF"
+
+
+CASES = {name[len("_case_"):]: fn for name, fn in sorted(globals().items()) if name.startswith("_case_")}
+
+
+def tree_hash(path: Path) -> str:
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for p in files:
+        h.update(str(p.relative_to(path.parent)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_there_are_at_least_twenty_cases():
+    assert len(CASES) >= 20
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_bad_input(case, tmp_path, rng):
+    argv, inputs, out, message = CASES[case](tmp_path, rng)
+    before = {p: tree_hash(Path(p)) for p in inputs}
+    siblings = set(tmp_path.iterdir())
+    result = CliRunner().invoke(main, [str(a) for a in argv])
+    assert result.exit_code != 0
+    # Progress lines of a run that had started may come first; the error itself is exactly one line, last.
+    lines = result.stderr.strip().splitlines()
+    errors = [line for line in lines if "error" in line.lower() or "Traceback" in line]
+    assert len(errors) == 1 and lines[-1] == errors[0] and errors[0].startswith("error: "), result.stderr
+    assert re.search(message, errors[0]), errors[0]
+    for p, digest in before.items():
+        assert tree_hash(Path(p)) == digest, f"{p} changed"
+    if out is not None:
+        assert not Path(out).exists()
+    left = {p for p in tmp_path.iterdir() if p not in siblings}
+    assert not left, f"left behind: {left}"
+    parent = Path(out).parent if out is not None else tmp_path
+    hidden = [p for p in parent.iterdir() if p.name.startswith(".")] if parent.is_dir() else []
+    assert not hidden, f"temporaries left: {hidden}"
