@@ -1,4 +1,5 @@
-"""The raw BTF data model: layout and validation, direction sets, synthetic BTFs, rechunking, contact sheets.
+"""The BTF data model: layout and validation, direction sets, synthetic BTFs, rechunking, contact sheets,
+image-folder import, Bonn DFMF export/import, and decoding parts of a compressed BTF.
 
 The layout and direction sets load eagerly (they need only NumPy, dask and xarray); the synthetic generator
 (scikit-image, SciPy), the rechunker (zarr) and the contact sheet (matplotlib) load on first use.
@@ -13,6 +14,10 @@ _LAZY = {
     "Material": "synth", "Mosaic": "synth",
     "rechunk_to_columns": "rechunk",
     "contact_sheet": "show",
+    "export_dfmf": "dfmf", "import_dfmf": "dfmf", "DFMFError": "dfmf",
+    "import_images": "images", "ImageImportError": "images", "srgb_to_linear": "images",
+    "decode": "decode", "write_decoded": "decode", "nearest_direction": "decode",
+    "checked_variable": "reader", "StoreReadError": "reader",
 }
 
 __all__ = [

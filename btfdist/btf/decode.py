@@ -19,7 +19,7 @@ def _indices(selector, size: int, dim: str) -> np.ndarray:
     if selector is None:
         return np.arange(size)
     if isinstance(selector, slice):
-        start, stop, step = selector.start, selector.stop, selector.step
+        start, stop = selector.start, selector.stop
         for bound in (start, stop):
             if bound is not None and not -size <= bound <= size:
                 raise IndexError(f"{dim} range {start}:{stop} is out of range [0, {size})")
