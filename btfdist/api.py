@@ -77,7 +77,9 @@ def _cube(ds: xr.Dataset):
 
 
 @contextlib.contextmanager
-def _client_for(client, cluster_options):
+def _client_for(client, cluster: dict | None, config_file):
+    """The given client, else the current one, else a new cluster from the ``cluster`` config section
+    (closed on exit)."""
     if client is not None:
         yield client
         return
@@ -86,10 +88,9 @@ def _client_for(client, cluster_options):
     with contextlib.suppress(ValueError):
         yield get_client()
         return
-    from .cluster import make_client
+    from .cluster import client_from_options
 
-    options = cluster_options or {}
-    made = make_client(**options)
+    made = client_from_options(resolve("cluster", cluster, config_file=config_file))
     try:
         yield made
     finally:
@@ -172,14 +173,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     if out is not None:
         _check_output(out, opts["overwrite"])
 
-    cluster_opts = None
-    if client is None:
-        c = resolve("cluster", {k_.replace("-", "_"): v for k_, v in (cluster or {}).items()},
-                    config_file=config_file)
-        cluster_opts = dict(workers=c["workers"], threads_per_worker=c["threads-per-worker"],
-                            memory_limit=c["memory-limit"], scheduler=c["scheduler"],
-                            scheduler_file=c["scheduler-file"], gpu=c["gpu"], timeout=c["timeout"])
-    with _client_for(client, cluster_opts) as cl:
+    with _client_for(client, cluster, config_file) as cl:
         from .cluster import worker_memory, worker_threads
 
         host_mem, gpu_mem = worker_memory(cl)
@@ -201,7 +195,6 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         W, R, terms = build_projection(cube, blocks, root.mean, u, split_every=opts["split-every"],
                                        backend=backend, dtype=compute_dtype)
         scratch = None if out is None else out.with_name(f".{out.name}.scratch-{uuid.uuid4().hex[:12]}")
-        partial = None if out is None else out.with_name(f".{out.name}.partial-{uuid.uuid4().hex[:12]}")
         try:
             if scratch is None:
                 W = W.persist()
@@ -241,14 +234,12 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 result.attrs["timings_s"]["finish"] = time.perf_counter() - t2
                 result.attrs["timings_s"]["total"] = time.perf_counter() - t0
                 return result
-            result.attrs["timings_s"]["total"] = None  # filled in after the write below
-            result.to_zarr(str(partial), mode="w-", zarr_format=3, consolidated=False)
-            _finish_attrs(partial, t2, t0)
-            _commit(partial, out, opts["overwrite"])
+            result.attrs["timings_s"]["total"] = None  # filled in once V is written, before the rename
+            write_compressed(result, out, overwrite=opts["overwrite"],
+                             before_commit=lambda path: _finish_attrs(path, t2, t0))
         finally:
-            for p in (scratch, partial):
-                if p is not None:
-                    shutil.rmtree(p, ignore_errors=True)
+            if scratch is not None:
+                shutil.rmtree(scratch, ignore_errors=True)
     return xr.open_zarr(out, consolidated=False)
 
 
@@ -280,14 +271,17 @@ def _finish_attrs(path: Path, t_write_start: float, t0: float) -> None:
     group.attrs["timings_s"] = timings
 
 
-def write_compressed(ds: xr.Dataset, out, *, overwrite: bool = False) -> Path:
-    """Write a compressed BTF Dataset to a Zarr store atomically (temporary sibling, then rename)."""
+def write_compressed(ds: xr.Dataset, out, *, overwrite: bool = False, before_commit=None) -> Path:
+    """Write a compressed BTF Dataset to a Zarr store atomically: to a hidden temporary sibling, then
+    renamed into place (``before_commit(temporary_path)`` runs in between)."""
     out = Path(out)
     _check_output(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(f".{out.name}.partial-{uuid.uuid4().hex[:12]}")
     try:
         ds.to_zarr(str(partial), mode="w-", zarr_format=3, consolidated=False)
+        if before_commit is not None:
+            before_commit(partial)
         _commit(partial, out, overwrite)
     finally:
         shutil.rmtree(partial, ignore_errors=True)
@@ -314,13 +308,7 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     S = np.asarray(comp["S"].values, dtype=np.float64)
     mean = np.asarray(comp["mean"].values, dtype=np.float64).reshape(m)
     V = comp["V"].data if isinstance(comp["V"].data, da.Array) else da.from_array(comp["V"].values)
-    cluster_opts = None
-    if client is None:
-        c = resolve("cluster", {k_.replace("-", "_"): v for k_, v in (cluster or {}).items()})
-        cluster_opts = dict(workers=c["workers"], threads_per_worker=c["threads-per-worker"],
-                            memory_limit=c["memory-limit"], scheduler=c["scheduler"],
-                            scheduler_file=c["scheduler-file"], gpu=False, timeout=c["timeout"])
-    with _client_for(client, cluster_opts) as cl:
+    with _client_for(client, cluster, None) as cl:
         from .cluster import worker_memory, worker_threads
 
         host_mem, _ = worker_memory(cl)

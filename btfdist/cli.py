@@ -117,13 +117,11 @@ def cluster_options(func):
 
 
 def _client(config_file, **given):
-    from .cluster import dashboard_link, make_client
+    from .cluster import client_from_options, dashboard_link
     from .config import resolve
 
     c = resolve("cluster", given, config_file=config_file)
-    client = make_client(workers=c["workers"], threads_per_worker=c["threads-per-worker"],
-                         memory_limit=c["memory-limit"], scheduler=c["scheduler"],
-                         scheduler_file=c["scheduler-file"], gpu=c["gpu"], timeout=c["timeout"])
+    client = client_from_options(c)
     link = dashboard_link(client)
     if link:
         click.echo(f"dashboard: {link}", err=True)

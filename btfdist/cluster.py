@@ -66,6 +66,13 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
     return Client(cluster)
 
 
+def client_from_options(options: dict) -> Client:
+    """:func:`make_client` from a resolved ``cluster`` config section (keys as in btfdist.yaml)."""
+    return make_client(workers=options["workers"], threads_per_worker=options["threads-per-worker"],
+                       memory_limit=options["memory-limit"], scheduler=options["scheduler"],
+                       scheduler_file=options["scheduler-file"], gpu=options["gpu"], timeout=options["timeout"])
+
+
 def worker_memory(client: Client) -> tuple[int | None, int | None]:
     """(smallest host memory limit of a worker, smallest total GPU memory of a worker or None) in bytes.
 
