@@ -13,8 +13,8 @@ if [ -z "${SKIP_TESTS:-}" ]; then
 fi
 if [ -z "${SKIP_INMEMORY:-}" ]; then
   python3 jobs/bench_inmemory.py --device cupy --out "$OUT/inmemory-cupy-fp32"
-  CUPY_TF32=1 python3 jobs/bench_inmemory.py --device cupy --peers "" --out "$OUT/inmemory-cupy-tf32"
+  [ -n "${SKIP_TF32:-}" ] || CUPY_TF32=1 python3 jobs/bench_inmemory.py --device cupy --peers "" --out "$OUT/inmemory-cupy-tf32"
 fi
 if [ -n "${CLUSTER_ARGS:-}" ]; then
-  python3 jobs/bench_gpu_cluster.py $CLUSTER_ARGS --out "$OUT/gpu-cluster" 2>&1 | grep -v "^pass" | tail -n 20
+  python3 jobs/bench_gpu_cluster.py $CLUSTER_ARGS --out "$OUT/gpu-cluster" 2>&1 | grep -v "pass [12] \[" | tail -n 20
 fi
