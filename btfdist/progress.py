@@ -18,20 +18,28 @@ class PassProgressBar(MultiProgressBar):
         self.label, self.prefix, self.block_bytes = label, prefix, block_bytes
         self.stream = stream or sys.stderr
         self.width = 30
+        # On a terminal the bar redraws in place; in a log it prints a line each time a block finishes.
+        self.live = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last_done = None
 
     def _draw_bar(self, remaining, all, status, **kwargs):
         total = all.get(self.prefix, 0)
         done = total - remaining.get(self.prefix, 0)
+        if not self.live and done == self._last_done:
+            return
+        self._last_done = done
         frac = done / total if total else 1.0
         rate = done * self.block_bytes / max(self.elapsed, 1e-9) / 1e9
         bar = "#" * int(self.width * frac)
-        self.stream.write(f"\r{self.label} [{bar:<{self.width}}] {done}/{total} {self.prefix} | "
-                          f"{rate:.2f} GB/s | {format_time(self.elapsed)}")
+        line = (f"{self.label} [{bar:<{self.width}}] {done}/{total} {self.prefix} | {rate:.2f} GB/s | "
+                f"{format_time(self.elapsed)}")
+        self.stream.write(f"\r{line}" if self.live else f"{line}\n")
         self.stream.flush()
 
     def _draw_stop(self, **kwargs):
-        self.stream.write("\n")
-        self.stream.flush()
+        if self.live:
+            self.stream.write("\n")
+            self.stream.flush()
 
 
 def compute(client, collections, *, label: str, prefix: str, n_blocks: int, block_bytes: float,
