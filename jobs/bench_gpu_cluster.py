@@ -1,7 +1,8 @@
 """`btfdist compress` on GPU workers (dask-cuda) against NumPy workers, on one synthetic Zarr store.
 
     python jobs/bench_gpu_cluster.py --size 128 --sampling ubo2003 -k 120 --out DIR
-Configurations: LocalCUDACluster with one worker per GPU; two workers sharing GPU 0; a NumPy LocalCluster.
+Configurations: gpu (LocalCUDACluster, one worker per GPU), gpu-shared (two plain worker processes that
+both use GPU 0 through CuPy), numpy (a LocalCluster of 4 x 4 NumPy workers).
 """
 
 import argparse
@@ -35,17 +36,21 @@ def main():
     t_synth = time.perf_counter() - t
     rows = []
     for config in a.configs.split(","):
-        if config.startswith("gpu"):
+        backend = None
+        if config == "gpu":
             from dask_cuda import LocalCUDACluster
 
-            visible = "0,0" if config == "gpu-shared" else None
-            cluster = LocalCUDACluster(CUDA_VISIBLE_DEVICES=visible, dashboard_address=None)
+            cluster = LocalCUDACluster(dashboard_address=None)
+        elif config == "gpu-shared":  # dask-cuda refuses "0,0": two plain workers that both see device 0
+            cluster = LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None)
+            backend = "cupy"
         else:
             cluster = LocalCluster(n_workers=4, threads_per_worker=4, dashboard_address=None)
         with cluster, Client(cluster) as client:
             n_workers = len(client.scheduler_info()["workers"])
             t = time.perf_counter()
-            ds = compress(raw, os.path.join(a.workdir, f"c-{config}.zarr"), k=a.k, client=client, overwrite=True)
+            ds = compress(raw, os.path.join(a.workdir, f"c-{config}.zarr"), k=a.k, client=client, overwrite=True,
+                          backend=backend)
             sec = time.perf_counter() - t
         attrs = ds.attrs
         rows.append({"config": config, "workers": n_workers, "seconds": sec,
