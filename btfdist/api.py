@@ -192,8 +192,10 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block",
                                            n_blocks=len(blocks), block_bytes=block_bytes, show=progress)
         u = leading_basis(root, k, opts["seed"])
-        W, R, terms = build_projection(cube, blocks, root.mean, u, split_every=opts["split-every"],
-                                       backend=backend, dtype=compute_dtype)
+        # U and the mean go to every worker once, instead of riding inside the graph.
+        mean_f, u_f = cl.scatter([root.mean, u], broadcast=True)
+        W, R, terms = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
+                                       backend=backend, dtype=compute_dtype, n_components=k)
         scratch = None if out is None else out.with_name(f".{out.name}.scratch-{uuid.uuid4().hex[:12]}")
         try:
             if scratch is None:
@@ -314,7 +316,8 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         host_mem, _ = worker_memory(cl)
         max_cols = block_cols or auto_block_columns(m, U.shape[1], 8, host_mem, worker_threads(cl))
         blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
-        terms = build_evaluate(cube, blocks, mean, U, S, V)
+        mean_f, us_f = cl.scatter([mean, U * S], broadcast=True)
+        terms = build_evaluate(cube, blocks, mean_f, us_f, V)
         (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix="evaluate-block",
                                               n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                               show=progress)

@@ -106,18 +106,29 @@ def _project_task(data, block, mean, U, backend, dtype):
     return to_numpy(W).reshape(shape), to_numpy(R), terms
 
 
+def _shared(value, name):
+    """One graph key for a value every task reads: arrays are delayed once; futures (already scattered to
+    the workers, which keeps a large U out of the graph itself) are used as they are."""
+    if hasattr(value, "key") or dask.is_dask_collection(value):
+        return value
+    return dask.delayed(value, name=name)
+
+
 def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2, backend: str = "numpy",
-                     dtype=np.float32):
-    """Pass 2: one ``project`` task per block against the shared delayed ``mean`` and ``U``.
+                     dtype=np.float32, n_components: int | None = None):
+    """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
+
+    ``mean`` and ``U`` are arrays (delayed once into the graph) or futures of them scattered to the
+    workers (then pass ``n_components``).
 
     Returns ``(W, R, terms)``: W, a dask array (ny, nx, k) of the projections (V S before the final
     rotation); R, the delayed R factor of all of W (a tree of small QRs); terms, the delayed summed
     :class:`~btfdist.linalg.ErrorTerms`. Compute them together so each block is read once.
     """
-    k = U.shape[1]
+    k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
     token = tokenize(cube, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str)
-    mean_d = dask.delayed(mean, name=f"global-mean-{token}")
-    u_d = dask.delayed(U, name=f"merged-basis-{token}")
+    mean_d = _shared(mean, f"global-mean-{token}")
+    u_d = _shared(U, f"merged-basis-{token}")
     outputs = {
         b.index: dask.delayed(_project_task, pure=True, nout=3)(
             cube[:, b.y, b.x], b, mean_d, u_d, backend, np.dtype(dtype), dask_key_name=f"project-{token}-{b.index}")
@@ -147,12 +158,13 @@ def _evaluate_task(data, V, mean, US, block):
     return error_terms(m, approx, mean)
 
 
-def build_evaluate(cube, blocks: list[Block], mean, U, S, V):
-    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + U S V^T`` against the cube, one
-    ``evaluate-block`` task per block (V: a dask array (ny, nx, k))."""
-    token = tokenize(cube, [(b.y, b.x) for b in blocks], mean, U, S)
-    mean_d = dask.delayed(np.asarray(mean, dtype=np.float64), name=f"eval-mean-{token}")
-    us_d = dask.delayed(np.asarray(U, dtype=np.float64) * np.asarray(S, dtype=np.float64), name=f"eval-us-{token}")
+def build_evaluate(cube, blocks: list[Block], mean, US, V):
+    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + (U S) V^T`` against the cube, one
+    ``evaluate-block`` task per block. ``mean`` (m,) and ``US`` (m, k) float64 are arrays or scattered
+    futures; V is a dask array (ny, nx, k)."""
+    token = tokenize(cube, [(b.y, b.x) for b in blocks], mean, US)
+    mean_d = _shared(mean, f"eval-mean-{token}")
+    us_d = _shared(US, f"eval-us-{token}")
     terms = [
         dask.delayed(_evaluate_task, pure=True)(cube[:, b.y, b.x], V[b.y, b.x], mean_d, us_d, b,
                                                 dask_key_name=f"evaluate-block-{token}-{b.index}")
