@@ -9,7 +9,6 @@ import time
 import uuid
 from pathlib import Path
 
-import dask
 import dask.array as da
 import numpy as np
 import xarray as xr

@@ -6,7 +6,6 @@ times) and the card's copy bandwidth, so a block_pca time can be read against th
 
 import argparse
 import json
-import time
 
 import cupy as cp
 

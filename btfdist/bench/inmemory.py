@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..linalg import block_pca, column_blocks
-from ..linalg._backend import namespace, to_numpy
+from ..linalg._backend import namespace
 
 
 @dataclass

@@ -9,8 +9,6 @@ from ._backend import eps, namespace
 from ._validation import check_matrix
 from .empca import sum_of_squares
 from .metrics import ErrorTerms
-from .empca import sum_of_squares
-from .metrics import ErrorTerms
 
 
 def project(block, mean, U, *, block_index: int = 0):

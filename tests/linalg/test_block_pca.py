@@ -173,15 +173,18 @@ def test_zero_matrix_and_constant_columns(xp, rng, dtype):
 @pytest.mark.parametrize("scale", [1e-6, 1e-3, 1e3, 1e6])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 def test_scale_invariance(xp, rng, scale, dtype):
-    M, *_ = matrix_with_spectrum(rng, 50, 300, np.logspace(1, -1, 8), mean=rng.uniform(0, 3, 50), dtype=dtype)
+    spectrum = np.logspace(1, -1, 8)
+    M, *_ = matrix_with_spectrum(rng, 50, 300, spectrum, mean=rng.uniform(0, 3, 50), dtype=dtype)
     base = host(block_pca(xp.asarray(M), 5, n_blocks=3))
     scaled = host(block_pca(xp.asarray((M * dtype(scale)).astype(dtype)), 5, n_blocks=3))
-    bound = tol(dtype, rounding_factor(50, 300), 10)
-    np.testing.assert_allclose(scaled[0] / scale, base[0], rtol=0, atol=bound * 3)
+    # Scaling by a power of ten is not exact in binary: c*M is M perturbed by eps relative, so the results
+    # agree to ||E|| (values) and ||E|| / gap (vectors, Wedin), in units of the unscaled data.
+    bound = tol(dtype, rounding_factor(50, 300), spectrum[0])
+    gap = np.min(-np.diff(spectrum[:6]))
+    np.testing.assert_allclose(scaled[0] / scale, base[0], rtol=0, atol=bound)
     np.testing.assert_allclose(scaled[2] / scale, base[2], rtol=0, atol=bound)
-    gap = base[2][4] - base[2][5] if base[2].size > 5 else base[2][4]
-    np.testing.assert_allclose(scaled[1], base[1], rtol=0, atol=bound / 0.1)
-    np.testing.assert_allclose(scaled[3], base[3], rtol=0, atol=bound / 0.1)
+    np.testing.assert_allclose(scaled[1], base[1], rtol=0, atol=bound / gap)
+    np.testing.assert_allclose(scaled[3], base[3], rtol=0, atol=bound / gap)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])

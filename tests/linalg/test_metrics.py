@@ -8,7 +8,6 @@ import pytest
 from _reference import random_orthonormal, tol
 from btfdist.linalg import (abrdf_rmse, captured_energy, error_terms, largest_principal_angle, reconstruct,
                             relative_frobenius_error)
-from btfdist.linalg._backend import to_numpy
 
 
 def test_abrdf_rmse_is_the_mean_of_per_column_rmse(xp):
