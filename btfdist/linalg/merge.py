@@ -43,8 +43,9 @@ def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
     m = a.U.shape[0]
     weight = a.n * b.n / n
     delta = b.mean - a.mean
+    delta_sq = float(xp.sum(xp.square(delta)))
     mean = a.mean + (b.n / n) * delta
-    energy = a.energy + b.energy + weight * xp.sum(xp.square(delta))
+    energy = a.energy + b.energy + weight * delta_sq
 
     u1, s1 = a.U, a.S
     c1 = s1.shape[0]
@@ -58,11 +59,11 @@ def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
     ur, sh, vht = xp.linalg.svd(rh, full_matrices=False)
     # ||[U_a S_a, B]||_2 is at least the larger of S_a[0] and a bound on ||B||_2; no m-sized SVD needed.
     b_top = float(b.S[0]) if b.S.shape[0] else 0.0
-    scale = max(float(s1[0]) if c1 else 0.0, math.sqrt(b_top**2 + weight * float(xp.sum(xp.square(delta)))))
+    scale = max(float(s1[0]) if c1 else 0.0, math.sqrt(b_top**2 + weight * delta_sq))
     tol = eps(xp.float64) * max(m, c1 + c2) * scale
-    r = int(xp.count_nonzero(sh > tol))
-    q = qh @ ur[:, :r]
-    rfac = sh[:r, None] * vht[:r]
+    kept = int(xp.count_nonzero(sh > tol))
+    q = qh @ ur[:, :kept]
+    rfac = sh[:kept, None] * vht[:kept]
     overlap = u1.T @ q
     uq, sq, vqt = xp.linalg.svd(q - u1 @ overlap, full_matrices=False)
     # A direction that was genuinely new keeps norm ~1 after the second projection; one that shrinks was
