@@ -25,7 +25,7 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
     n_components : int, default=None
         Number of components; None keeps ``min(n_samples, n_features)``.
     iters : int, default=15
-        EM-PCA iterations per block.
+        EM-PCA iterations per block, at least 1 (0 would leave each block's random start as its basis).
     n_blocks : int, default=None
         Number of sample blocks (None: blocks of ``block_size`` samples).
     block_size : int, default=None
@@ -58,7 +58,7 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
 
     _parameter_constraints: dict = {
         "n_components": [Interval(numbers.Integral, 1, None, closed="left"), None],
-        "iters": [Interval(numbers.Integral, 0, None, closed="left")],
+        "iters": [Interval(numbers.Integral, 1, None, closed="left")],
         "n_blocks": [Interval(numbers.Integral, 1, None, closed="left"), None],
         "block_size": [Interval(numbers.Integral, 1, None, closed="left"), None],
         "keep": [Interval(numbers.Integral, 1, None, closed="left"), None],

@@ -1,4 +1,5 @@
-"""Shared fixtures: the array backend (NumPy always, CuPy on a GPU machine) and a seeded generator."""
+"""Shared fixtures: the array backend (NumPy always, CuPy on a GPU machine) and a seeded generator; the
+Hypothesis profile; the opt-in for tests marked ``slow``."""
 
 import os
 
@@ -6,10 +7,23 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
-# CI runs the same examples every time (a red CI should be reproducible); local runs keep exploring.
-settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
-if os.environ.get("CI"):
-    settings.load_profile("ci")
+# Every run tests the same examples, a newcomer's first `pytest -q` and CI alike: derandomized, and no
+# example database (a saved failure would otherwise be replayed first on one machine only). A red run is then
+# reproducible anywhere. To search for new failures: `pytest --hypothesis-profile=explore`.
+settings.register_profile("ci", derandomize=True, database=None, deadline=None, print_blob=True)
+settings.register_profile("explore", deadline=None, print_blob=True)
+settings.load_profile("ci")
+
+
+def run_slow_tests(runslow: bool, environ=os.environ) -> bool:
+    """Whether tests marked ``slow`` run: with ``--runslow``, or when the ``CI`` variable is set to anything
+    but an empty, ``0``, ``false`` or ``no`` value (CI services set ``CI=true``; so does ``.ci/run``)."""
+    return runslow or environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+def pytest_addoption(parser):
+    parser.addoption("--runslow", action="store_true", default=False,
+                     help="run the tests marked slow (the default when CI is set)")
 
 
 def _gpu_available() -> bool:
@@ -25,12 +39,14 @@ GPU = _gpu_available()
 
 
 def pytest_collection_modifyitems(config, items):
-    if GPU:
-        return
-    skip = pytest.mark.skip(reason="needs CuPy and a CUDA GPU")
+    skip_gpu = pytest.mark.skip(reason="needs CuPy and a CUDA GPU")
+    skip_slow = pytest.mark.skip(reason="slow: pass --runslow to run it (CI=true does)")
+    slow = run_slow_tests(config.getoption("--runslow"))
     for item in items:
-        if "gpu" in item.keywords:
-            item.add_marker(skip)
+        if "gpu" in item.keywords and not GPU:
+            item.add_marker(skip_gpu)
+        if "slow" in item.keywords and not slow:
+            item.add_marker(skip_slow)
 
 
 @pytest.fixture(params=["numpy", pytest.param("cupy", marks=pytest.mark.gpu)])

@@ -62,3 +62,27 @@ def check_rank(k, m: int, n: int, name: str = "k") -> int:
     if k > min(m, n):
         raise ValueError(f"{name}={k} is larger than min(m, n) = min({m}, {n}) = {min(m, n)}")
     return k
+
+
+ITERS_REASON = ("with 0 EM iterations each block's basis is the span of its random start, not of the data "
+                "(382 % above the exact truncated SVD's ABRDF RMSE in benchmarks/results/iters-numpy.md)")
+
+
+def check_iters(iters) -> int:
+    """Return ``iters`` as an int after checking it is an integer >= 1.
+
+    Zero iterations are refused rather than warned about: EM-PCA's first step is what brings the data into
+    the basis, so ``iters=0`` returns the span of the seeded random start, a basis no caller wants.
+
+    Raises
+    ------
+    TypeError
+        If ``iters`` is not an integer (a bool is not one).
+    ValueError
+        If ``iters < 1``; the message says why 0 is refused.
+    """
+    if isinstance(iters, bool) or not isinstance(iters, numbers.Integral):
+        raise TypeError(f"iters must be an integer, got {iters!r}")
+    if iters < 1:
+        raise ValueError(f"iters must be at least 1, got {int(iters)}: {ITERS_REASON}")
+    return int(iters)

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from ._backend import namespace
-from ._validation import check_matrix, check_rank
+from ._validation import check_iters, check_matrix, check_rank
 from .eigenspace import Eigenspace
 from .empca import block_eigenspace
 from .merge import merge_all, tree_reduce
@@ -72,18 +72,24 @@ def reduce_eigenspaces(spaces, keep: int, merge: str = "tree", split_every: int 
 
 def leading_basis(space: Eigenspace, k: int, seed: int = 0):
     """The first ``k`` columns of a merged eigenspace's U, completed with orthonormal columns if it has
-    fewer (possible only when the data has fewer than k independent directions)."""
+    fewer (possible only when the data has fewer than k independent directions).
+
+    The completion comes from a Householder QR of ``[U, G]`` with ``G`` a seeded Gaussian draw: Q is
+    orthogonal to rounding however ill-conditioned the draw is, and its first columns span U, so the new
+    columns are orthogonal to U to rounding. (Projecting U out of ``G`` and then orthonormalizing it would
+    multiply the remaining overlap by the condition number of the projected draw, which is unbounded in
+    distribution when the completion is square, i.e. when ``k = m``.)
+    """
     xp = namespace(space.U)
     u = space.U[:, :k]
-    missing = k - u.shape[1]
+    have = u.shape[1]
+    missing = k - have
     if missing <= 0:
         return u
     rng = np.random.default_rng([int(seed), 2**31 - 1])
     extra = xp.asarray(rng.standard_normal((u.shape[0], missing)))
-    for _ in range(2):
-        extra -= u @ (u.T @ extra)
-    q, _ = xp.linalg.qr(extra)
-    return xp.concatenate([u, q], axis=1)
+    q, _ = xp.linalg.qr(xp.concatenate([u, extra], axis=1))
+    return xp.concatenate([u, q[:, have:k]], axis=1)
 
 
 def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None = None, iters: int = 15,
@@ -100,7 +106,7 @@ def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None 
         Split the columns into this many blocks, or blocks this wide (default width
         :data:`DEFAULT_BLOCK_COLS`).
     iters : int, default 15
-        EM-PCA iterations per block.
+        EM-PCA iterations per block, at least 1 (0 would return the span of each block's random start).
     keep : int, optional
         Components kept by every merge (default 2k; at least k).
     merge : {"tree", "sequential"}
@@ -117,6 +123,7 @@ def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None 
     check_matrix(M, "M")
     m, n = M.shape
     k = check_rank(k, m, n)
+    iters = check_iters(iters)
     keep = 2 * k if keep is None else check_rank(keep, 10**18, 10**18, "keep")
     if keep < k:
         raise ValueError(f"keep={keep} must be at least k={k}")

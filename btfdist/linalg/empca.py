@@ -6,7 +6,7 @@ import numpy as np
 
 from ._backend import namespace
 from ._validation import check_finite as _check_finite
-from ._validation import check_matrix
+from ._validation import check_iters, check_matrix
 from .eigenspace import Eigenspace
 
 
@@ -61,7 +61,8 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
     k : int
         Number of components to compute (fewer are returned when ``min(m, s) < k``).
     iters : int, default 15
-        EM-PCA iterations (each one E step and one M step).
+        EM-PCA iterations (each one E step and one M step), at least 1 (0 would return the random start's
+        span; see :func:`~btfdist.linalg._validation.check_iters`).
     seed, block_index : int
         Together they seed the random start (:func:`random_start`).
     column_offset : int
@@ -89,8 +90,7 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
     check_matrix(block, "block")
     if check_finite:
         _check_finite(block, f"block {block_index}", column_offset=column_offset)
-    if isinstance(iters, bool) or int(iters) != iters or iters < 0:
-        raise ValueError(f"iters must be a non-negative integer, got {iters!r}")
+    iters = check_iters(iters)
     xp = namespace(block)
     dtype = block.dtype
     m, s = block.shape

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from _reference import (dense_pca, matrix_with_spectrum, orthonormality_error, rounding_factor, seed_block_pca,
-                        sine_angle, tol)
+from _reference import (dense_pca, matrix_with_spectrum, orthonormality_error, random_orthonormal, rounding_factor,
+                        seed_block_pca, sine_angle, tol)
 from btfdist.linalg import abrdf_rmse, block_pca, column_blocks, reconstruct
 from btfdist.linalg._backend import to_numpy
 
@@ -216,18 +216,65 @@ def test_column_blocks_cover_exactly():
     assert column_blocks(10, block_cols=4) == [(0, 4), (4, 8), (8, 10)]
 
 
+def check_low_rank_case(m, n, r, k, n_blocks, seed):
+    """block_pca of an exactly rank-r m x n matrix: orthonormal U, the spectrum and the matrix recovered."""
+    rng = np.random.default_rng(seed)
+    spectrum = np.sort(rng.uniform(0.5, 3.0, r))[::-1]
+    M, mu, U0, _, _ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(-2, 2, m))
+    result = block_pca(M, k, n_blocks=n_blocks)
+    mean, U, S, V = host(result)
+    # Each merge level multiplies an orthonormal [U_a Q] by the orthogonal U_K of a small SVD and so adds
+    # rounding of the size of one product (eps * rounding_factor); the levels of the binary tree and the
+    # final rotation by Z add up.
+    levels = 1 + math.ceil(math.log2(n_blocks))
+    assert orthonormality_error(U) <= tol(np.float64, rounding_factor(m, k), levels)
+    bound = tol(np.float64, rounding_factor(m, n), 3 * max(1, n))
+    np.testing.assert_allclose(S[:r], spectrum, rtol=0, atol=bound)
+    assert np.abs(M - reconstruct(mean, U, S, V)).max() <= bound
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(m=st.integers(2, 40), n=st.integers(2, 120), data=st.data())
 def test_property_low_rank_shapes(m, n, data):
     r = data.draw(st.integers(1, min(m, n) - 1), label="rank")
     k = data.draw(st.integers(r, min(m, n)), label="k")
     n_blocks = data.draw(st.integers(1, n), label="n_blocks")
-    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1), label="seed"))
-    spectrum = np.sort(rng.uniform(0.5, 3.0, r))[::-1]
-    M, mu, U0, _, _ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(-2, 2, m))
-    result = block_pca(M, k, n_blocks=n_blocks)
-    mean, U, S, V = host(result)
-    assert orthonormality_error(U) <= tol(np.float64, rounding_factor(m, k))
-    bound = tol(np.float64, rounding_factor(m, n), 3 * max(1, n))
-    np.testing.assert_allclose(S[:r], spectrum, rtol=0, atol=bound)
-    assert np.abs(M - reconstruct(mean, U, S, V)).max() <= bound
+    check_low_rank_case(m, n, r, k, n_blocks, data.draw(st.integers(0, 2**32 - 1), label="seed"))
+
+
+# Draws of the property test above that failed with a fresh Hypothesis database (k = min(m, n), several
+# blocks, rank below k: the merged U has fewer than k columns and is completed to k).
+@pytest.mark.parametrize("m, n, r, k, n_blocks, seed", [
+    (32, 38, 14, 32, 15, 1125911916),
+    (32, 82, 4, 32, 10, 1496780030),
+    (9, 60, 3, 9, 40, 3165988171),
+])
+def test_low_rank_regressions(m, n, r, k, n_blocks, seed):
+    check_low_rank_case(m, n, r, k, n_blocks, seed)
+
+
+@pytest.mark.parametrize("m", [4, 9, 17, 32, 47])
+def test_leading_basis_completion_is_orthonormal_when_k_equals_m(rng, m):
+    # Completing c orthonormal columns to all m: the completion is square, the case where orthonormalizing a
+    # projected random draw amplified its leftover overlap with U by the draw's condition number (unbounded).
+    from btfdist.linalg import leading_basis
+    from btfdist.linalg.eigenspace import Eigenspace
+
+    for c in range(1, m):
+        u = random_orthonormal(rng, m, c)
+        for seed in range(4):
+            full = leading_basis(Eigenspace(n=1, mean=np.zeros(m), U=u, S=np.ones(c), energy=1.0), m, seed)
+            assert full.shape == (m, m)
+            assert np.array_equal(full[:, :c], u), "the merged columns are kept as they are"
+            assert orthonormality_error(full) <= tol(np.float64, rounding_factor(m, m))
+
+
+@pytest.mark.parametrize("iters", [0, -1])
+def test_iters_must_be_at_least_one(rng, iters):
+    M = rng.standard_normal((20, 60))
+    with pytest.raises(ValueError, match=r"iters must be at least 1.*random start"):
+        block_pca(M, 3, iters=iters)
+    from btfdist import BlockPCA
+
+    with pytest.raises(ValueError, match="iters"):
+        BlockPCA(n_components=3, iters=iters).fit(M.T)
