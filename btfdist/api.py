@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import shutil
 import time
 import uuid
@@ -31,27 +32,87 @@ __all__ = ["compress", "evaluate", "open_btf", "auto_block_columns"]
 HOST_COPIES = 4
 GPU_COPIES = 3
 MEMORY_FRACTION = 0.5
+# evaluate's task holds the float32 block, its float64 copy, the float64 reconstruction, their difference and
+# its square (4 + 4 * 8 bytes per value), plus slack: 40 bytes per value of the block.
+EVALUATE_BYTES_PER_VALUE = 40
 
 
 def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None, threads: int = 1,
-                       gpu_memory: float | None = None) -> int:
-    """Texel columns per block so that ``threads`` concurrent blocks fit a worker's memory.
+                       gpu_memory: float | None = None, *, n_columns: int | None = None,
+                       total_threads: int | None = None, host_available: float | None = None,
+                       copies: float = HOST_COPIES) -> int:
+    """Texel columns per block so that ``threads`` concurrent blocks fit a worker's memory and, where the
+    data allows it, every thread of the cluster gets a block.
 
-    Uses half of each memory (the rest is Dask's headroom, the merges' m x 2k factors and the network
-    buffers); never fewer than 2k columns, where the EM-PCA costs would be dominated by overheads.
+    Parameters
+    ----------
+    m : int
+        Rows of the matrix (view x light x channel).
+    k : int
+        Components; never fewer than 2k columns, where EM-PCA's costs would be dominated by overheads.
+    itemsize : int
+        Bytes per value of the block as the tasks hold it.
+    host_memory : float or None
+        A worker's memory limit in bytes; half of it goes to blocks (the rest is Dask's headroom, the merges'
+        m x 2k factors and the network buffers). None: no limit.
+    threads : int
+        Tasks a worker runs at once (they share its memory).
+    gpu_memory : float, optional
+        A worker's GPU memory in bytes (GPU blocks hold :data:`GPU_COPIES` copies).
+    n_columns, total_threads : int, optional
+        Columns of the whole matrix and threads of the whole cluster: blocks are at most
+        ``n_columns // total_threads`` wide, so there are at least as many blocks as threads.
+    host_available : float, optional
+        Bytes a worker's tasks may add before distributed pauses it (its pause threshold less what its
+        process holds already); the budget never exceeds it.
+    copies : float
+        Copies of the block one task holds (:data:`HOST_COPIES` for compress).
+
+    Examples
+    --------
+    A 1.1 GB store (m = 19683, n = 14400 texels, float32) on two 1-thread workers with 8 GiB each: memory
+    alone would allow one block of all 14400 texels; two threads get two blocks.
+
+    >>> auto_block_columns(19683, 32, 4, 8 * 2**30, 1, n_columns=14400, total_threads=2)
+    7200
+    >>> auto_block_columns(19683, 32, 4, 8 * 2**30, 1)   # memory alone
+    27275
+    >>> auto_block_columns(19683, 32, 4, 600 * 2**20, 1, n_columns=14400, total_threads=2)
+    1997
     """
     budgets = []
     if host_memory:
-        budgets.append(MEMORY_FRACTION * host_memory / max(threads, 1) / (HOST_COPIES * m * itemsize))
+        per_worker = MEMORY_FRACTION * host_memory
+        if host_available is not None:
+            per_worker = min(per_worker, host_available)
+        budgets.append(per_worker / max(threads, 1) / (copies * m * itemsize))
     if gpu_memory:
         budgets.append(MEMORY_FRACTION * gpu_memory / (GPU_COPIES * m * itemsize))
     cols = int(min(budgets)) if budgets else 65536
+    if n_columns and total_threads and total_threads > 1:
+        cols = min(cols, max(n_columns // total_threads, 1))
     return max(cols, 2 * k)
 
 
+def _in_this_process():
+    """Compute small things (coordinates, U, S, the mean) here with threads, not as tasks on the cluster a
+    current client points to: no round trip, and nothing waits on workers before their memory is checked."""
+    import dask
+
+    return dask.config.set(scheduler="threads")
+
+
+def _absolute(path) -> Path:
+    """``path`` as an absolute, normalized path (symlinks kept): workers in another working directory must
+    read and write the same files as this process."""
+    return Path(os.path.abspath(Path(path).expanduser()))
+
+
 def _as_btf(source) -> tuple[xr.Dataset, str]:
-    if isinstance(source, (str, Path)):
-        ds = open_btf(source)
+    if isinstance(source, (str, os.PathLike)):
+        source = _absolute(source)
+        with _in_this_process():
+            ds = open_btf(source)
         # Read through the checked reader, so a damaged chunk is a one-line StoreReadError, not a codec's.
         ds["btf"] = (ds["btf"].dims, checked_variable(source, "btf"), ds["btf"].attrs)
         return ds, str(source)
@@ -76,8 +137,8 @@ def _cube(ds: xr.Dataset):
 
 
 @contextlib.contextmanager
-def _client_for(client, cluster: dict | None, config_file):
-    """The given client, else the current one, else a new cluster from the ``cluster`` config section
+def _client_for(client, cluster_options: dict):
+    """The given client, else the current one, else a new cluster from the resolved ``cluster`` options
     (closed on exit)."""
     if client is not None:
         yield client
@@ -89,7 +150,7 @@ def _client_for(client, cluster: dict | None, config_file):
         return
     from .cluster import client_from_options
 
-    made = client_from_options(resolve("cluster", cluster, config_file=config_file))
+    made = client_from_options(cluster_options)
     try:
         yield made
     finally:
@@ -133,19 +194,26 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     Parameters
     ----------
     source : path, xarray.Dataset or xarray.DataArray
-        The raw BTF (see :func:`btfdist.open_btf`).
+        The raw BTF (see :func:`btfdist.open_btf`). A path is made absolute first, so workers in another
+        working directory read the same store.
     out : path, optional
-        Zarr store to write the compressed BTF to (atomically: a temporary sibling renamed into place).
-        Without it the result is computed into memory.
+        Zarr store to write the compressed BTF to (atomically: a temporary sibling renamed into place), made
+        absolute like ``source``. Before the rename, V is read back in this process and checked against pass
+        2 (:func:`check_written_v`). Without ``out`` the result is computed into memory.
     k, iters, keep, split_every, seed, block_cols, dtype, overwrite
-        As in ``btfdist.yaml`` (section ``compress``); None takes the configured default.
+        As in ``btfdist.yaml`` (section ``compress``); None takes the configured default. Checked against
+        :data:`btfdist.config.OPTIONS` (e.g. ``iters >= 1``).
     backend : {"numpy", "cupy"}, optional
         Array library of the workers' blocks (default: CuPy on a ``gpu`` cluster, else NumPy).
     client : distributed.Client, optional
         Cluster to run on; default the current client, else a new one from ``cluster`` options (section
         ``cluster`` of the config: workers, memory_limit, scheduler, gpu, ...).
+    cluster : dict, optional
+        Options of the ``cluster`` section for a new cluster (and ``pause-timeout`` for any).
     progress : bool
         Draw progress bars on stderr.
+    config_file : path, optional
+        YAML file of options (sections ``compress`` and ``cluster``).
 
     Returns
     -------
@@ -153,10 +221,31 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         ``U[view, light, channel, component]``, ``S[component]``, ``V[y, x, component]``,
         ``mean[view, light, channel]``, the raw coordinates and attrs with every parameter, the versions,
         timings per pass, bytes read and the error report. Lazily opened from ``out`` when given.
+
+    Raises
+    ------
+    ConfigError
+        An option outside its range (:data:`btfdist.config.OPTIONS`).
+    WorkerMemoryError
+        A block does not fit a worker's memory limit (checked before any task runs; the message names the
+        limit needed), or every worker stayed paused on memory for ``cluster.pause-timeout`` seconds.
+    WrittenDataError
+        V read back from the output does not match pass 2 (the output is not committed).
+    RuntimeError
+        Called while a spawned worker process imports the main script (no ``if __name__ == "__main__":``
+        guard around the call).
+
+    Examples
+    --------
+    Dask starts worker processes that import the main script again, so a script guards the call:
+
+    >>> if __name__ == "__main__":                                    # doctest: +SKIP
+    ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
     opts = resolve("compress", dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed,
                                     block_cols=block_cols, dtype=dtype, overwrite=overwrite),
                    config_file=config_file)
+    cluster_opts = resolve("cluster", cluster, config_file=config_file)
     ds, source_name = _as_btf(source)
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
@@ -166,30 +255,34 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     if keep < k:
         raise ValueError(f"keep={keep} must be at least k={k}")
     compute_dtype = np.dtype(opts["dtype"])
-    if compute_dtype not in (np.float32, np.float64):
-        raise ValueError(f"dtype must be float32 or float64, got {opts['dtype']}")
-    out = None if out is None else Path(out)
+    out = None if out is None else _absolute(out)
     if out is not None:
         _check_output(out, opts["overwrite"])
 
-    with _client_for(client, cluster, config_file) as cl:
-        from .cluster import worker_memory, worker_threads
+    with _client_for(client, cluster_opts) as cl:
+        from .cluster import worker_resources
 
-        host_mem, gpu_mem = worker_memory(cl)
+        res = worker_resources(cl)
         if backend is None:
-            backend = "cupy" if gpu_mem else "numpy"
-        max_cols = opts["block-cols"] or auto_block_columns(m, k, compute_dtype.itemsize, host_mem,
-                                                            worker_threads(cl), gpu_mem)
+            backend = "cupy" if res.gpu_memory else "numpy"
+        max_cols = opts["block-cols"] or auto_block_columns(
+            m, k, compute_dtype.itemsize, res.memory_limit, res.threads, res.gpu_memory, n_columns=n,
+            total_threads=res.total_threads, host_available=res.available)
         blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
+        largest = max(b.n_columns for b in blocks)
+        res.check_fits(HOST_COPIES * m * largest * compute_dtype.itemsize,
+                       f"a block of {largest} texels x {m} rows ({compute_dtype.name}, {HOST_COPIES} copies)")
         block_bytes = n * m * cube.dtype.itemsize / len(blocks)
         params = dict(k=k, iters=opts["iters"], keep=keep, split_every=opts["split-every"], seed=opts["seed"],
-                      block_cols=max_cols, n_blocks=len(blocks), dtype=compute_dtype.name, backend=backend)
+                      block_cols=max_cols, n_blocks=len(blocks), largest_block_cols=largest,
+                      dtype=compute_dtype.name, backend=backend)
+        run = dict(n_blocks=len(blocks), block_bytes=block_bytes, show=progress,
+                   pause_timeout=cluster_opts["pause-timeout"])
 
         t0 = time.perf_counter()
         fit = build_fit(cube, blocks, row_shape, k=k, iters=opts["iters"], keep=keep,
                         split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype)
-        (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block",
-                                           n_blocks=len(blocks), block_bytes=block_bytes, show=progress)
+        (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
         u = leading_basis(root, k, opts["seed"])
         # U and the mean go to every worker once, instead of riding inside the graph.
         mean_f, u_f = cl.scatter([root.mean, u], broadcast=True)
@@ -200,20 +293,20 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             if scratch is None:
                 W = W.persist()
                 (R_val, terms_val), t_proj = _progress.compute(cl, [R, terms], label="pass 2", prefix="project",
-                                                               n_blocks=len(blocks), block_bytes=block_bytes,
-                                                               show=progress)
+                                                               **run)
             else:
                 out.parent.mkdir(parents=True, exist_ok=True)
                 store = W.to_zarr(str(scratch), compute=False, zarr_format=3)
                 (_, R_val, terms_val), t_proj = _progress.compute(
-                    cl, [store, R, terms], label="pass 2", prefix="project", n_blocks=len(blocks),
-                    block_bytes=block_bytes, show=progress)
+                    cl, [store, R, terms], label="pass 2", prefix="project", **run)
                 W = da.from_zarr(str(scratch))
             data_norm = math.sqrt(terms_val.data_sq)
             final = finish_projection(R_val, u, data_norm, compute_dtype)
             V = rotate_store(W, final.rotation)
             report = terms_val.report()
             report["computed_in"] = "pass 2 (residual of the projection on U, per block)"
+            if out is not None:
+                report["computed_in"] += "; V as written checked against it (column norms read back)"
             attrs = {
                 "title": "btfdist compressed BTF",
                 "btfdist_version": __version__,
@@ -236,12 +329,70 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 result.attrs["timings_s"]["total"] = time.perf_counter() - t0
                 return result
             result.attrs["timings_s"]["total"] = None  # filled in once V is written, before the rename
-            write_compressed(result, out, overwrite=opts["overwrite"],
-                             before_commit=lambda path: _finish_attrs(path, t2, t0))
+
+            def before_commit(path):
+                check_written_v(path, np.asarray(final.S), compute_dtype)
+                _finish_attrs(path, t2, t0)
+
+            write_compressed(result, out, overwrite=opts["overwrite"], before_commit=before_commit)
         finally:
             if scratch is not None:
                 shutil.rmtree(scratch, ignore_errors=True)
     return xr.open_zarr(out, consolidated=False)
+
+
+class WrittenDataError(OSError):
+    """What a store holds after writing is not what the run computed (typically: the workers wrote to a
+    file system this process does not see)."""
+
+
+def v_norm_tolerance(S, dtype) -> np.ndarray:
+    """Per component, how far the squared column norm of a written V may be from 1 (S > 0) by rounding.
+
+    V's column j is ``W z_j / s_j`` computed in ``dtype`` from the stored projections W (k columns): rounding
+    ``z_j / s_j`` to ``dtype`` and the k-term products err by at most ``(k + 1) u ||W||_F / s_j`` in norm
+    (u = eps / 2, ``||W||_F^2 = sum(S**2)`` up to the zeroed rank-level values), and the squared norm by twice
+    that. Float64 errors of the small SVD are far below it. Components near the rank tolerance get a bound
+    above 1: their V column is not determined by the data.
+    """
+    S = np.asarray(S, dtype=np.float64)
+    k = S.shape[0]
+    eps = float(np.finfo(np.dtype(dtype)).eps)
+    w_norm = math.sqrt(float(np.sum(S**2)))
+    with np.errstate(divide="ignore"):
+        return np.where(S > 0, 2 * (k + 1) * eps * w_norm / np.where(S > 0, S, 1.0), 0.0)
+
+
+def check_written_v(path, S, dtype) -> None:
+    """Read V back from the store at ``path`` (in this process) and check it is what pass 2 computed.
+
+    Pass 2 measured the error report from the projections W; V is ``W Z / S`` written by the workers. A V
+    written where this process cannot read it (a worker-local directory, a relative path resolved in a
+    worker's working directory) reads back as fill values, so: every column with S > 0 must have unit norm
+    to rounding (:func:`v_norm_tolerance`), every column with S = 0 must be zero, so ``||V||_F^2`` is the
+    count of S > 0.
+
+    Raises
+    ------
+    WrittenDataError
+        Naming the first component whose norm does not match, and ``||V||_F^2`` read and expected.
+    """
+    path = Path(path)
+    V = da.from_zarr(str(path / "V"))
+    sq = np.asarray((V.astype(np.float64) ** 2).sum(axis=(0, 1)).compute(scheduler="threads"))
+    S = np.asarray(S, dtype=np.float64)
+    expected = (S > 0).astype(np.float64)
+    bound = v_norm_tolerance(S, dtype)
+    ok = np.abs(sq - expected) <= bound   # NaN (fill values) is never ok
+    if ok.all():
+        return
+    j = int(np.argmin(ok))
+    raise WrittenDataError(
+        f"V as read back from {path} does not match pass 2: component {j} has squared norm {sq[j]:.6g}, expected "
+        f"{expected[j]:g} (to {bound[j]:.1g}); ||V||_F^2 = {np.nansum(sq):.6g}, expected {expected.sum():g}. The "
+        f"workers may not write where this process reads: write the output to a file system that every worker "
+        f"and this process share (with an absolute path); nothing was committed"
+    )
 
 
 def _compressed_dataset(ds, final, mean, V, row_shape, dtype, attrs) -> xr.Dataset:
@@ -299,27 +450,52 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
              progress: bool = False) -> dict:
     """Error report of a compressed BTF against its raw data, computed out-of-core block by block.
 
-    Returns a dict with ``abrdf_rmse`` (the seed paper's eq. 7), ``relative_frobenius_error``, ``psnr_db``
-    (peak = max |raw|), ``captured_energy`` (1 - residual / centred energy) and the sizes.
+    Parameters
+    ----------
+    raw : path, xarray.Dataset or xarray.DataArray
+        The raw BTF.
+    compressed : path or xarray.Dataset
+        A ``btfdist compress`` output.
+    client, cluster
+        As in :func:`compress`.
+    block_cols : int, optional
+        Texels per block; default from the workers' memory (:data:`EVALUATE_BYTES_PER_VALUE` per value) and
+        at least one block per worker thread where the chunks allow it.
+    progress : bool
+        Draw a progress bar on stderr.
+
+    Returns
+    -------
+    dict
+        ``abrdf_rmse`` (the seed paper's eq. 7), ``relative_frobenius_error``, ``psnr_db`` (peak = max |raw|;
+        None for an exact reconstruction, whose PSNR is infinite), ``captured_energy`` (1 - residual /
+        centred energy), the sizes and ``seconds``. Every value is JSON (``allow_nan=False``).
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
-    U = np.asarray(comp["U"].values, dtype=np.float64).reshape(m, -1)
-    S = np.asarray(comp["S"].values, dtype=np.float64)
-    mean = np.asarray(comp["mean"].values, dtype=np.float64).reshape(m)
+    with _in_this_process():
+        U = np.asarray(comp["U"].values, dtype=np.float64).reshape(m, -1)
+        S = np.asarray(comp["S"].values, dtype=np.float64)
+        mean = np.asarray(comp["mean"].values, dtype=np.float64).reshape(m)
     V = comp["V"].data if isinstance(comp["V"].data, da.Array) else da.from_array(comp["V"].values)
-    with _client_for(client, cluster, None) as cl:
-        from .cluster import worker_memory, worker_threads
+    cluster_opts = resolve("cluster", cluster)
+    with _client_for(client, cluster_opts) as cl:
+        from .cluster import worker_resources
 
-        host_mem, _ = worker_memory(cl)
-        max_cols = block_cols or auto_block_columns(m, U.shape[1], 8, host_mem, worker_threads(cl))
+        res = worker_resources(cl)
+        max_cols = block_cols or auto_block_columns(
+            m, U.shape[1], 1, res.memory_limit, res.threads, n_columns=ny * nx, total_threads=res.total_threads,
+            host_available=res.available, copies=EVALUATE_BYTES_PER_VALUE)
         blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
+        largest = max(b.n_columns for b in blocks)
+        res.check_fits(EVALUATE_BYTES_PER_VALUE * m * largest,
+                       f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
         mean_f, us_f = cl.scatter([mean, U * S], broadcast=True)
         terms = build_evaluate(cube, blocks, mean_f, us_f, V)
         (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix="evaluate-block",
                                               n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
-                                              show=progress)
+                                              show=progress, pause_timeout=cluster_opts["pause-timeout"])
     report = total.report()
     report["seconds"] = seconds
     report["n_components"] = int(S.shape[0])
@@ -342,7 +518,7 @@ def check_evaluate_inputs(raw, compressed) -> tuple[xr.Dataset, xr.Dataset]:
 
 
 def _open_compressed(path) -> xr.Dataset:
-    path = Path(path)
+    path = _absolute(path)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist")
     if not is_zarr_store(path):

@@ -1,6 +1,6 @@
 # btfdist defaults, read through dask.config (keys under `btfdist:`). Override with `--config FILE`
 # (same layout), configs/*.yaml, or environment variables BTFDIST_<SECTION>__<KEY>, e.g.
-# BTFDIST_COMPRESS__K=64.
+# BTFDIST_COMPRESS__K=64. What each key accepts (type, range) is the table btfdist.config.OPTIONS.
 btfdist:
   compress:
     k: 120              # components
@@ -20,3 +20,6 @@ btfdist:
     gpu: false          # LocalCUDACluster, one worker per GPU, CuPy blocks
     timeout: 10         # seconds to wait for a scheduler before giving up
     progress: true      # text progress bars on stderr
+    host: 127.0.0.1     # interface a LocalCluster's scheduler and workers listen on; 0.0.0.0 = every interface
+    dashboard-address: null   # host:port of a LocalCluster's dashboard; null = a free port on `host`
+    pause-timeout: 300  # seconds every worker may stay paused (out of memory) before the run fails

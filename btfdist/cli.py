@@ -15,11 +15,20 @@ import click
 # and keeps its traceback.
 _INPUT_ERRORS = (ValueError, OSError, IndexError)
 
+# The log of the cluster run in progress (btfdist.cluster.RunLog), so that an error line can name it.
+_RUN_LOG = None
+
+
+def _log_hint() -> str:
+    return _RUN_LOG.hint() if _RUN_LOG is not None else ""
+
 
 class _Group(click.Group):
     """A click group that reports every usage or input error as a single ``error: ...`` line."""
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        global _RUN_LOG
+        _RUN_LOG = None
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         try:
@@ -38,7 +47,7 @@ class _Group(click.Group):
             click.echo("error: aborted", err=True)
             sys.exit(1)
         except _INPUT_ERRORS as err:
-            click.echo(f"error: {' '.join(str(err).split())}", err=True)
+            click.echo(f"error: {' '.join(str(err).split())}{_log_hint()}", err=True)
             sys.exit(1)
         # --help and friends return an exit code; commands return None on success.
         sys.exit(rv if isinstance(rv, int) else 0)
@@ -110,18 +119,28 @@ def cluster_options(func):
                      help="Seconds to wait for a scheduler before failing."),
         click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
                      help="YAML file of options (sections compress, cluster; see btfdist/btfdist.yaml)."),
+        click.option("-v", "--verbose", is_flag=True, default=False,
+                     help="Show the cluster's log records on stderr (default: a log file, named on failure)."),
     ]
     for option in reversed(options):
         func = option(func)
     return func
 
 
-def _client(config_file, **given):
-    from .cluster import client_from_options, dashboard_link
+def _client(config_file, verbose=False, **given):
+    """A client from the cluster options, with the run's log records routed to a file unless ``verbose``."""
+    global _RUN_LOG
+    from .cluster import RunLog, client_from_options, dashboard_link
     from .config import resolve
 
     c = resolve("cluster", given, config_file=config_file)
-    client = client_from_options(c)
+    _RUN_LOG = RunLog(verbose).__enter__()
+    try:
+        client = client_from_options(c)
+        _RUN_LOG.attach(client)
+    except BaseException:
+        _RUN_LOG.__exit__(*sys.exc_info())
+        raise
     link = dashboard_link(client)
     if link:
         click.echo(f"dashboard: {link}", err=True)
@@ -129,10 +148,16 @@ def _client(config_file, **given):
 
 
 def _close(client):
-    cluster = client.cluster
-    client.close()
-    if cluster is not None:
-        cluster.close()
+    """Close the client and a cluster it started; then stop routing logs (the file stays after a failure)."""
+    failure = sys.exc_info()
+    try:
+        cluster = client.cluster
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    finally:
+        if _RUN_LOG is not None:
+            _RUN_LOG.__exit__(*failure)
 
 
 @main.command()
@@ -140,7 +165,8 @@ def _close(client):
 @click.argument("out", type=click.Path(file_okay=False))
 @click.option("-k", "--components", "k", type=click.IntRange(min=1), default=None,
               help="Number of components (default from the config: 120).")
-@click.option("--iters", type=click.IntRange(min=0), default=None, help="EM-PCA iterations per block [15].")
+@click.option("--iters", type=click.IntRange(min=1), default=None,
+              help="EM-PCA iterations per block [15]; at least 1 (0 would keep each block's random start).")
 @click.option("--keep", type=click.IntRange(min=1), default=None, help="Components kept by each merge [2k].")
 @click.option("--block-cols", type=click.IntRange(min=1), default=None,
               help="Texels per block, rounded to whole chunks [from worker memory].")
@@ -178,10 +204,12 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, ove
     summary = {"out": str(out), "parameters": ds.attrs["parameters"], "timings_s": ds.attrs["timings_s"],
                "bytes_read": ds.attrs["bytes_read"], "error_report": ds.attrs["error_report"]}
     if as_json:
-        click.echo(json.dumps(summary, indent=2))
+        click.echo(json.dumps(summary, indent=2, allow_nan=False))
         return
     p, e, t = summary["parameters"], summary["error_report"], summary["timings_s"]
-    click.echo(f"wrote {out}: k={p['k']}, {p['n_blocks']} blocks of <= {p['block_cols']} texels, "
+    blocks = (f"1 block of {p['largest_block_cols']} texels" if p["n_blocks"] == 1
+              else f"{p['n_blocks']} blocks of <= {p['largest_block_cols']} texels")
+    click.echo(f"wrote {out}: k={p['k']}, {blocks}, "
                f"{p['backend']}; pass 1 {t['pass1_fit']:.1f} s, pass 2 {t['pass2_project']:.1f} s, "
                f"total {t['total']:.1f} s; ABRDF RMSE {e['abrdf_rmse']:.4g}, "
                f"relative Frobenius error {e['relative_frobenius_error']:.4g}")
@@ -205,11 +233,12 @@ def evaluate(raw, compressed, as_json, config_file, **cluster):
     finally:
         _close(client)
     if as_json:
-        click.echo(json.dumps(report, indent=2))
+        click.echo(json.dumps(report, indent=2, allow_nan=False))
         return
     for key in ("abrdf_rmse", "relative_frobenius_error", "psnr_db", "captured_energy", "n_components",
                 "n_rows", "n_columns", "seconds"):
-        click.echo(f"{key:<26} {report[key]:.6g}" if isinstance(report[key], float) else f"{key:<26} {report[key]}")
+        value = "infinite (exact)" if key == "psnr_db" and report[key] is None else report[key]
+        click.echo(f"{key:<26} {value:.6g}" if isinstance(value, float) else f"{key:<26} {value}")
 
 
 @main.command()

@@ -1,29 +1,93 @@
 """Make a Dask client: a LocalCluster of NumPy workers (default), a LocalCUDACluster with one worker per
-GPU, or a connection to a running scheduler (by address or scheduler file)."""
+GPU, or a connection to a running scheduler (by address or scheduler file). Also what a run needs to know
+of the workers (memory, threads) and where a command-line run's cluster logs go."""
 
 from __future__ import annotations
 
+import contextlib
+import json
+import logging
+import math
+import multiprocessing
 import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from distributed import Client, LocalCluster
+from distributed.diagnostics.plugin import WorkerPlugin
 
 
 class ClusterError(ConnectionError):
     """No cluster could be made or reached (a ConnectionError, so callers treat it as bad input)."""
 
 
+class WorkerMemoryError(ValueError):
+    """The workers' memory cannot hold one block (a ValueError: the memory limit given is bad input), or every
+    worker stayed paused on memory for longer than ``cluster.pause-timeout``."""
+
+
+GUARD_MESSAGE = (
+    "btfdist was asked to start a LocalCluster while a worker process was importing the main script: the "
+    "script starts a cluster at import time. Dask starts its worker processes by importing the main module "
+    "again, so put the code that calls btfdist.compress/evaluate under `if __name__ == \"__main__\":` "
+    "(see the README's Python example)"
+)
+
+
+def _check_not_bootstrapping() -> None:
+    """Raise RuntimeError if this process is a spawned child still importing the parent's main module.
+
+    ``multiprocessing`` marks the current process ``_inheriting`` while a spawn (or forkserver) child runs the
+    parent's main script to recreate it; a cluster started then would start children that do the same, and
+    the parent waits for workers that never come.
+    """
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise RuntimeError(GUARD_MESSAGE)
+
+
+def _scheduler_address(scheduler: str | None, scheduler_file: str | None) -> str | None:
+    if scheduler:
+        return scheduler
+    try:
+        return json.loads(Path(scheduler_file).read_text()).get("address")
+    except (OSError, ValueError, AttributeError):
+        return None  # Client reports an unreadable file itself
+
+
+def _check_security(address: str | None) -> None:
+    """A ``tls://`` address needs TLS settings in the Dask config, or distributed fails with a TypeError."""
+    if not address or not address.startswith("tls://"):
+        return
+    from distributed.security import Security
+
+    if Security().get_connection_args("client")["ssl_context"] is None:
+        raise ClusterError(
+            f"the scheduler at {address} speaks TLS, but no TLS security configuration was found: set "
+            "distributed.comm.tls.ca-file, distributed.comm.tls.client.cert and distributed.comm.tls.client.key "
+            "in the Dask config (e.g. DASK_DISTRIBUTED__COMM__TLS__CA_FILE=ca.pem, ...)"
+        )
+
+
 def make_client(*, workers: int | None = None, threads_per_worker: int | None = None,
                 memory_limit="auto", scheduler: str | None = None, scheduler_file: str | None = None,
-                gpu: bool = False, timeout: float = 10, dashboard: bool = True) -> Client:
+                gpu: bool = False, timeout: float = 10, dashboard: bool = True, host: str = "127.0.0.1",
+                dashboard_address: str | None = None) -> Client:
     """Start or connect to a cluster and return a client.
+
+    Every argument is checked against :data:`btfdist.config.OPTIONS` (as the ``cluster`` section) first.
 
     Parameters
     ----------
-    workers, threads_per_worker, memory_limit
+    workers, threads_per_worker : int, optional
         Sizing of a LocalCluster (ignored when connecting). ``workers=None`` lets Dask size it to the machine.
+    memory_limit : str, int or None, default "auto"
+        Memory limit per LocalCluster worker: ``"auto"``, a size such as ``"4GiB"``, or bytes.
     scheduler : str, optional
-        Address of a running scheduler (``tcp://host:8786``).
+        Address of a running scheduler (``tcp://host:8786``). A ``tls://`` address needs the TLS settings of
+        the Dask config (``distributed.comm.tls.*``).
     scheduler_file : str, optional
         Scheduler file written by ``dask scheduler --scheduler-file``.
     gpu : bool
@@ -31,8 +95,25 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
     timeout : float
         Seconds to wait for a scheduler: a dead address fails fast instead of hanging.
     dashboard : bool
-        Serve the dashboard of a local cluster (on a free port).
+        Serve the dashboard of a local cluster.
+    host : str, default "127.0.0.1"
+        Interface a local cluster's scheduler and workers listen on (``"0.0.0.0"``: every interface).
+    dashboard_address : str, optional
+        ``host:port`` of a local cluster's dashboard; default a free port on ``host``.
+
+    Raises
+    ------
+    ClusterError
+        No scheduler answered, a scheduler file is missing, or a ``tls://`` address has no TLS settings.
+    RuntimeError
+        Called while a spawned worker process imports the main script (no ``if __name__ == "__main__":``).
     """
+    from .config import validate
+
+    validate({"cluster": {"workers": workers, "threads-per-worker": threads_per_worker,
+                          "memory-limit": memory_limit, "scheduler": scheduler, "scheduler-file": scheduler_file,
+                          "gpu": gpu, "timeout": timeout, "host": host, "dashboard-address": dashboard_address}},
+             "make_client")
     if scheduler and scheduler_file:
         raise ValueError("give --scheduler or --scheduler-file, not both")
     if scheduler or scheduler_file:
@@ -40,19 +121,21 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
             scheduler_file = str(Path(scheduler_file).expanduser())
         if scheduler_file and not Path(scheduler_file).is_file():
             raise ClusterError(f"scheduler file {scheduler_file} does not exist")
+        _check_security(_scheduler_address(scheduler, scheduler_file))
         target = scheduler or None
         try:
             return Client(target, scheduler_file=scheduler_file, timeout=f"{timeout}s")
         except (OSError, TimeoutError) as exc:
             where = scheduler or f"the address in {scheduler_file}"
             raise ClusterError(f"no Dask scheduler answered at {where} within {timeout:g} s ({type(exc).__name__})") from None
-    address = ":0" if dashboard else None
+    _check_not_bootstrapping()
+    address = (dashboard_address or f"{host}:0") if dashboard else None
     if gpu:
         try:
             from dask_cuda import LocalCUDACluster
         except ImportError:
             raise ClusterError("--gpu needs dask-cuda and CuPy: pip install 'btfdist[gpu]'") from None
-        cluster = LocalCUDACluster(memory_limit=memory_limit, dashboard_address=address,
+        cluster = LocalCUDACluster(memory_limit=memory_limit, dashboard_address=address, host=host,
                                    threads_per_worker=threads_per_worker or 1)
     else:
         kwargs = {}
@@ -62,7 +145,8 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
             kwargs["threads_per_worker"] = threads_per_worker
         elif workers is not None:
             kwargs["threads_per_worker"] = max(1, (os.cpu_count() or 1) // workers)
-        cluster = LocalCluster(memory_limit=memory_limit, dashboard_address=address, processes=True, **kwargs)
+        cluster = LocalCluster(memory_limit=memory_limit, dashboard_address=address, host=host, processes=True,
+                               **kwargs)
     return Client(cluster)
 
 
@@ -70,7 +154,8 @@ def client_from_options(options: dict) -> Client:
     """:func:`make_client` from a resolved ``cluster`` config section (keys as in btfdist.yaml)."""
     return make_client(workers=options["workers"], threads_per_worker=options["threads-per-worker"],
                        memory_limit=options["memory-limit"], scheduler=options["scheduler"],
-                       scheduler_file=options["scheduler-file"], gpu=options["gpu"], timeout=options["timeout"])
+                       scheduler_file=options["scheduler-file"], gpu=options["gpu"], timeout=options["timeout"],
+                       host=options["host"], dashboard_address=options["dashboard-address"])
 
 
 def worker_memory(client: Client) -> tuple[int | None, int | None]:
@@ -102,9 +187,221 @@ def worker_threads(client: Client) -> int:
     return max((w.get("nthreads") or 1) for w in info.values()) if info else 1
 
 
+def pause_fraction() -> float:
+    """Share of its memory limit at which distributed stops a worker from running tasks: the ``pause``
+    threshold, else the nanny's ``terminate`` threshold, else the whole limit (this process's Dask config;
+    a LocalCluster's workers share it)."""
+    import dask
+
+    for key in ("distributed.worker.memory.pause", "distributed.worker.memory.terminate"):
+        value = dask.config.get(key, False)
+        if value:
+            return float(value)
+    return 1.0
+
+
+@dataclass(frozen=True)
+class WorkerResources:
+    """What the workers can give a run, as sizing and the memory check need it.
+
+    Attributes
+    ----------
+    memory_limit : int or None
+        Smallest memory limit of a worker, bytes (None: no limit).
+    available : float or None
+        Smallest, over workers, of ``pause_fraction * limit - process memory in use``: the bytes a worker's
+        running tasks may add before distributed pauses it (None: no limit).
+    in_use : int
+        Process memory of the worker that has least available, bytes.
+    threads : int
+        Largest number of threads of a worker (its tasks at once).
+    total_threads : int
+        Threads of all workers.
+    gpu_memory : int or None
+        Smallest total GPU memory of a worker (None: NumPy workers).
+    fraction : float
+        :func:`pause_fraction`.
+    tightest : str
+        Address of the worker with least available memory.
+    """
+
+    memory_limit: int | None
+    available: float | None
+    in_use: int
+    threads: int
+    total_threads: int
+    gpu_memory: int | None
+    fraction: float
+    tightest: str
+
+    def check_fits(self, task_bytes: float, what: str) -> None:
+        """Raise :class:`WorkerMemoryError` unless ``threads`` tasks of ``task_bytes`` each fit in
+        :attr:`available`, naming the memory limit that would be needed.
+
+        ``what`` describes one task's block for the message (its texels and rows).
+        """
+        from dask.utils import format_bytes
+
+        if self.available is None or self.threads * task_bytes <= self.available:
+            return
+        need = math.ceil((self.in_use + self.threads * task_bytes) / self.fraction / 2**20) * 2**20
+        raise WorkerMemoryError(
+            f"{what} needs about {format_bytes(task_bytes)} of worker memory per task; worker {self.tightest} runs "
+            f"{self.threads} task(s) at once and its process already uses {format_bytes(self.in_use)}, so it needs a "
+            f"memory limit of at least {format_bytes(need)} (distributed pauses a worker at "
+            f"{self.fraction:.0%} of its limit) but has {format_bytes(self.memory_limit)}: raise --memory-limit "
+            f"(cluster.memory-limit), use fewer threads per worker or smaller blocks (--block-cols)"
+        )
+
+
+def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
+    """:class:`WorkerResources` of the client's cluster now (waits up to ``wait`` seconds for a first worker:
+    a LocalCluster's worker may be restarting).
+
+    Raises
+    ------
+    ClusterError
+        The cluster has no workers.
+    """
+    deadline = time.monotonic() + wait
+    info = client.scheduler_info(n_workers=-1)["workers"]
+    while not info and time.monotonic() < deadline:
+        time.sleep(0.1)
+        info = client.scheduler_info(n_workers=-1)["workers"]
+    if not info:
+        raise ClusterError("the cluster has no workers")
+    fraction = pause_fraction()
+    limits = [w.get("memory_limit") or 0 for w in info.values()]
+    room = {addr: (fraction * w["memory_limit"] - (w.get("metrics") or {}).get("memory", 0))
+            for addr, w in info.items() if w.get("memory_limit")}
+    limited = bool(room) and all(limits)
+    tightest = min(room, key=room.get) if limited else next(iter(info))
+    in_use = int((info[tightest].get("metrics") or {}).get("memory", 0))
+    # A worker already past its pause threshold runs nothing, client.run included: the caller's
+    # check_fits fails on it, so do not ask it for its GPU.
+    starved = limited and room[tightest] <= 0
+    gpus = [] if starved else [g for g in client.run(_gpu_memory).values() if g]
+    return WorkerResources(
+        memory_limit=min(limits) if all(limits) else None,
+        available=room[tightest] if limited else None,
+        in_use=in_use,
+        threads=max((w.get("nthreads") or 1) for w in info.values()),
+        total_threads=sum((w.get("nthreads") or 1) for w in info.values()),
+        gpu_memory=min(gpus) if gpus else None,
+        fraction=fraction,
+        tightest=tightest,
+    )
+
+
 def dashboard_link(client: Client) -> str | None:
-    """The dashboard URL, if the scheduler serves one."""
+    """The dashboard URL, if the scheduler serves one (a scheduler started with ``--no-dashboard`` has none)."""
     try:
+        if "dashboard" not in client.scheduler_info(n_workers=0).get("services", {}):
+            return None
         return client.dashboard_link
-    except Exception:  # no bokeh or no dashboard: not an error for the job
+    except Exception:  # no dashboard service: not an error for the job
         return None
+
+
+# ---- where a command-line run's logs go ---------------------------------------------------------------
+
+class _StderrToFile(WorkerPlugin):
+    """Points a local worker process's standard error (its log records, tracebacks, warnings) at a file."""
+
+    name = "btfdist-stderr-to-file"
+
+    def __init__(self, path: str, client_pid: int):
+        self.path, self.client_pid = path, client_pid
+
+    def setup(self, worker):
+        if os.getpid() == self.client_pid:  # a worker thread in the client's own process: leave its stderr
+            return
+        sys.stderr.flush()
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        os.dup2(fd, 2)
+        os.close(fd)
+
+
+def _stderr_handlers():
+    """(logger, handler) pairs of this process's handlers that write to standard error."""
+    streams = {id(sys.stderr), id(sys.__stderr__)}
+    loggers = [logging.getLogger()] + [logging.getLogger(name) for name, obj in
+                                       list(logging.Logger.manager.loggerDict.items())
+                                       if isinstance(obj, logging.Logger)]
+    return [(lg, h) for lg in loggers for h in lg.handlers
+            if type(h) is logging.StreamHandler and id(getattr(h, "stream", None)) in streams]
+
+
+# Folder of RunLog files; None: the system's temporary folder (tempfile.gettempdir()).
+LOG_FOLDER: str | None = None
+
+
+class RunLog:
+    """Where the log records of a command-line run go: a file (``btfdist-<time>-<pid>.log`` in the system
+    temporary folder), so that the terminal shows one line per failure; with ``verbose`` they stay on
+    standard error.
+
+    Use as a context manager around the run; :meth:`attach` also sends the standard error of a LocalCluster's
+    worker processes to the file. On a clean exit the file is removed; after a failure it is kept, and
+    :meth:`hint` names it.
+    """
+
+    def __init__(self, verbose: bool = False, folder=None):
+        self.path = None
+        if not verbose:
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            self.path = Path(folder or LOG_FOLDER or tempfile.gettempdir()) / f"btfdist-{stamp}-{os.getpid()}.log"
+        self._swapped: list = []
+        self._handler = None
+        self._warnings = False
+
+    def __enter__(self) -> "RunLog":
+        if self.path is None:
+            return self
+        import dask
+
+        self._handler = logging.FileHandler(self.path, delay=True)
+        self._handler.setFormatter(logging.Formatter(dask.config.get("distributed.admin.log-format")))
+        for logger, handler in _stderr_handlers():
+            logger.removeHandler(handler)
+            logger.addHandler(self._handler)
+            self._swapped.append((logger, handler))
+        # Python warnings raised here (e.g. by distributed) go to the file too.
+        logging.captureWarnings(True)
+        self._warnings = True
+        logging.getLogger("py.warnings").addHandler(self._handler)
+        logging.getLogger("py.warnings").propagate = False
+        return self
+
+    def attach(self, client: Client) -> None:
+        """Send the standard error of the client's local worker processes to the file (no effect on a
+        cluster this process did not start: its workers log where they were started)."""
+        if self.path is not None and getattr(client, "cluster", None) is not None:
+            client.register_plugin(_StderrToFile(str(self.path), os.getpid()))
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self.path is None or self._handler is None:
+            return
+        for logger, handler in self._swapped:
+            logger.removeHandler(self._handler)
+            logger.addHandler(handler)
+        self._swapped.clear()
+        if self._warnings:
+            logging.getLogger("py.warnings").removeHandler(self._handler)
+            logging.getLogger("py.warnings").propagate = True
+            logging.captureWarnings(False)
+        self._handler.close()
+        if exc_type is None or not self.has_records():
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+
+    def has_records(self) -> bool:
+        """Whether the file exists and holds anything."""
+        try:
+            return self.path is not None and self.path.stat().st_size > 0
+        except OSError:
+            return False
+
+    def hint(self) -> str:
+        """`` (log: PATH)`` when the file holds the failure's records, else ``""``."""
+        return f" (log: {self.path})" if self.has_records() else ""

@@ -2,16 +2,30 @@
 
 The package YAML is registered with ``dask.config.update_defaults`` at import; values are read at call time
 (``dask.config.get("btfdist.compress.k")``), so ``dask.config.set`` and files loaded later take effect.
+
+Every value, whether it comes from a file, the environment or an explicit argument, is checked against one
+table, :data:`OPTIONS` (type, range, choices), by :func:`validate`.
+
+Environment variables are parsed here rather than by ``donfig``/``dask.config.collect_env``: those read
+``BTFDIST_*`` once, at import (btfdist reads at call time), accept any key without a word (a typo would be
+a silently ignored option), and type values with ``ast.literal_eval`` whatever the key, so ``true`` and
+``yes`` stay strings and ``1`` becomes an int even for a boolean key. :func:`env_options` parses each value
+by its key's type instead: ``yes/no/true/false/1/0`` are booleans only for boolean keys.
 """
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import dask.config
 import yaml
+
+from .linalg._validation import ITERS_REASON
 
 DEFAULTS_PATH = Path(__file__).with_name("btfdist.yaml")
 ENV_PREFIX = "BTFDIST_"
@@ -20,58 +34,164 @@ with open(DEFAULTS_PATH) as _f:
     DEFAULTS: dict = yaml.safe_load(_f)
 dask.config.update_defaults(DEFAULTS)
 
-# Allowed types per key where the default (often None) does not say it.
-_TYPES: dict[str, tuple[type, ...]] = {
-    "compress.keep": (int, type(None)),
-    "compress.block-cols": (int, type(None)),
-    "compress.dtype": (str,),
-    "cluster.workers": (int, type(None)),
-    "cluster.threads-per-worker": (int, type(None)),
-    "cluster.memory-limit": (str, int, type(None)),
-    "cluster.scheduler": (str, type(None)),
-    "cluster.scheduler-file": (str, type(None)),
-    "cluster.timeout": (int, float),
-}
 
 
 class ConfigError(ValueError):
     """A configuration file or variable that btfdist cannot use."""
 
 
-def _allowed(path: str) -> tuple[type, ...]:
-    if path in _TYPES:
-        return _TYPES[path]
-    section, key = path.split(".")
-    default = DEFAULTS["btfdist"][section][key]
-    return (bool,) if isinstance(default, bool) else (type(default),)
+def _memory_limit(value) -> str | None:
+    """None if ``value`` is a memory limit distributed accepts ("auto", "4GiB", a byte count), else why not."""
+    from dask.utils import parse_bytes
+
+    if value == "auto":
+        return None
+    try:
+        nbytes = parse_bytes(value)
+    except (ValueError, TypeError):
+        return "a size like 4GiB or 500MB, a number of bytes, or auto"
+    return None if nbytes > 0 else "a positive size"
+
+
+@dataclass(frozen=True)
+class Option:
+    """What one key accepts.
+
+    Attributes
+    ----------
+    kind : {int, float, bool, str, "size"}
+        The value's type; ``float`` also takes an integer, ``"size"`` a memory size (str or int bytes).
+    nullable : bool
+        Whether ``null`` (None) is allowed.
+    minimum : number, optional
+        Smallest allowed value (excluded when ``exclusive``).
+    choices : tuple of str
+        The allowed strings, when there are only a few.
+    why : str
+        Said after a range error: why the bound is there.
+    """
+
+    kind: Any
+    nullable: bool = False
+    minimum: float | None = None
+    exclusive: bool = False
+    choices: tuple = ()
+    why: str = ""
+    check: Callable[[Any], str | None] | None = None
+
+    def describe(self) -> str:
+        if self.kind == "size":
+            names = ["a size like 4GiB", "auto"]
+        else:
+            names = [self.kind.__name__]
+        return " or ".join(names + (["null"] if self.nullable else []))
+
+
+# The one table of what every key accepts (keys as in btfdist.yaml).
+OPTIONS: dict[str, dict[str, Option]] = {
+    "compress": {
+        "k": Option(int, minimum=1),
+        "iters": Option(int, minimum=1, why=ITERS_REASON),
+        "keep": Option(int, nullable=True, minimum=1),
+        "split-every": Option(int, minimum=2),
+        "seed": Option(int, minimum=0, why="seeds of NumPy's SeedSequence are non-negative"),
+        "block-cols": Option(int, nullable=True, minimum=1),
+        "dtype": Option(str, choices=("float32", "float64")),
+        "overwrite": Option(bool),
+    },
+    "cluster": {
+        "workers": Option(int, nullable=True, minimum=1),
+        "threads-per-worker": Option(int, nullable=True, minimum=1),
+        "memory-limit": Option("size", nullable=True, check=_memory_limit),
+        "scheduler": Option(str, nullable=True),
+        "scheduler-file": Option(str, nullable=True),
+        "gpu": Option(bool),
+        "timeout": Option(float, minimum=0, exclusive=True),
+        "progress": Option(bool),
+        "host": Option(str),
+        "dashboard-address": Option(str, nullable=True),
+        "pause-timeout": Option(float, minimum=0, exclusive=True),
+    },
+}
+
+
+def _check_value(option: Option, value, where: str):
+    """``value`` normalized (Python int/float), or ConfigError naming ``where``."""
+    if value is None:
+        if option.nullable:
+            return None
+        raise ConfigError(f"{where} must be {option.describe()}, got null")
+    kind = option.kind
+    if kind is bool:
+        ok = isinstance(value, bool)
+    elif kind is int:
+        ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+        value = int(value) if ok else value
+    elif kind is float:
+        ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+        value = float(value) if ok else value
+        if ok and not math.isfinite(value):
+            raise ConfigError(f"{where} must be a finite number, got {value!r}")
+    elif kind == "size":
+        ok = (isinstance(value, str) or isinstance(value, numbers.Integral)) and not isinstance(value, bool)
+        value = int(value) if ok and not isinstance(value, str) else value
+    else:
+        ok = isinstance(value, str)
+    if not ok:
+        raise ConfigError(f"{where} must be {option.describe()}, got {value!r}")
+    if option.choices and value not in option.choices:
+        raise ConfigError(f"{where} must be one of {', '.join(option.choices)}, got {value!r}")
+    if option.minimum is not None and (value <= option.minimum if option.exclusive else value < option.minimum):
+        bound = f"greater than {option.minimum:g}" if option.exclusive else f"at least {option.minimum:g}"
+        why = f" ({option.why})" if option.why else ""
+        raise ConfigError(f"{where} must be {bound}, got {value!r}{why}")
+    if option.check is not None:
+        problem = option.check(value)
+        if problem:
+            raise ConfigError(f"{where} must be {problem}, got {value!r}")
+    return value
 
 
 def validate(options: dict, source: str) -> dict:
-    """Check a ``{section: {key: value}}`` mapping against the defaults; return it normalized.
+    """Check a ``{section: {key: value}}`` mapping against :data:`OPTIONS`; return it normalized.
 
     Keys may use ``-`` or ``_``. Raises :class:`ConfigError` naming the source, the key and the fix.
+
+    Parameters
+    ----------
+    options : dict
+        Sections (``compress``, ``cluster``) of key/value pairs, as in ``btfdist.yaml``.
+    source : str
+        Where the options came from (a file name, ``environment``, ``arguments``), for the messages.
+
+    Returns
+    -------
+    dict
+        The same sections with keys spelled with ``-`` and values of the declared type.
+
+    Examples
+    --------
+    >>> validate({"compress": {"block_cols": 512}}, "example")
+    {'compress': {'block-cols': 512}}
+    >>> validate({"cluster": {"workers": 0}}, "example")
+    Traceback (most recent call last):
+    ...
+    btfdist.config.ConfigError: example: cluster.workers must be at least 1, got 0
     """
     if not isinstance(options, dict):
         raise ConfigError(f"{source}: expected a mapping of sections (compress, cluster), got {type(options).__name__}")
     out: dict = {}
-    known = DEFAULTS["btfdist"]
     for section, values in options.items():
-        if section not in known:
-            raise ConfigError(f"{source}: unknown section {section!r}; known: {', '.join(known)}")
+        if section not in OPTIONS:
+            raise ConfigError(f"{source}: unknown section {section!r}; known: {', '.join(OPTIONS)}")
         if not isinstance(values, dict):
             raise ConfigError(f"{source}: section {section!r} must be a mapping")
         for raw_key, value in values.items():
             key = str(raw_key).replace("_", "-")
-            if key not in known[section]:
-                raise ConfigError(f"{source}: unknown key {section}.{raw_key}; known: {', '.join(known[section])}")
-            types = _allowed(f"{section}.{key}")
-            ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
-            if not ok and float in types and isinstance(value, int) and not isinstance(value, bool):
-                ok = True
-            if not ok:
-                names = " or ".join("null" if t is type(None) else t.__name__ for t in types)
-                raise ConfigError(f"{source}: {section}.{raw_key} must be {names}, got {value!r}")
-            out.setdefault(section, {})[key] = value
+            if key not in OPTIONS[section]:
+                raise ConfigError(f"{source}: unknown key {section}.{raw_key}; known: {', '.join(OPTIONS[section])}")
+            out.setdefault(section, {})[key] = _check_value(OPTIONS[section][key], value,
+                                                            f"{source}: {section}.{raw_key}")
     return out
 
 
@@ -89,8 +209,38 @@ def load_file(path) -> dict:
     return validate(data, str(path))
 
 
+_TRUE, _FALSE, _NULL = ("1", "true", "yes"), ("0", "false", "no"), ("", "null", "none")
+
+
+def _parse_env(option: Option, raw: str, where: str):
+    """The typed value of an environment variable's text, by its key's declared type."""
+    text = raw.strip()
+    if option.nullable and text.lower() in _NULL:
+        return None
+    if option.kind is bool:
+        if text.lower() in _TRUE:
+            return True
+        if text.lower() in _FALSE:
+            return False
+        raise ConfigError(f"{where} must be a boolean (true/false, yes/no, 1/0), got {raw!r}")
+    if option.kind in (int, float):
+        try:
+            return option.kind(text)
+        except ValueError:
+            raise ConfigError(f"{where} must be {option.describe()}, got {raw!r}") from None
+    if option.kind == "size" and text.isdigit():
+        return int(text)
+    return raw
+
+
 def env_options(environ=None) -> dict:
-    """Options from ``BTFDIST_<SECTION>__<KEY>=value`` variables (values parsed as YAML scalars)."""
+    """Options from ``BTFDIST_<SECTION>__<KEY>=value`` variables, each parsed by its key's type and checked.
+
+    Examples
+    --------
+    >>> env_options({"BTFDIST_COMPRESS__OVERWRITE": "yes", "BTFDIST_CLUSTER__SCHEDULER": "no"})
+    {'compress': {'overwrite': True}, 'cluster': {'scheduler': 'no'}}
+    """
     environ = os.environ if environ is None else environ
     found: dict = {}
     for name, raw in environ.items():
@@ -99,14 +249,20 @@ def env_options(environ=None) -> dict:
         parts = name[len(ENV_PREFIX):].lower().split("__")
         if len(parts) != 2:
             raise ConfigError(f"environment variable {name}: expected {ENV_PREFIX}<SECTION>__<KEY>")
-        found.setdefault(parts[0], {})[parts[1]] = yaml.safe_load(raw)
-    return validate(found, "environment") if found else {}
+        section, key = parts[0], parts[1].replace("_", "-")
+        where = f"environment variable {name}"
+        if section not in OPTIONS or key not in OPTIONS[section]:
+            validate({section: {parts[1]: None}}, where)   # raises, naming the unknown section or key
+        value = _parse_env(OPTIONS[section][key], raw, where)
+        found.setdefault(section, {}).update(validate({section: {key: value}}, where)[section])
+    return found
 
 
 def resolve(section: str, overrides: dict | None = None, config_file=None) -> dict[str, Any]:
     """Options of one section: defaults < dask.config < config file < environment < explicit overrides.
 
-    ``overrides`` entries that are None are ignored (an unset CLI option).
+    ``overrides`` entries that are None are ignored (an unset CLI option). Every layer is checked against
+    :data:`OPTIONS`, the merged result too (a value set through ``dask.config.set`` included).
     """
     options = dict(dask.config.get(f"btfdist.{section}"))
     layers = []
@@ -116,5 +272,5 @@ def resolve(section: str, overrides: dict | None = None, config_file=None) -> di
     for layer in layers:
         options.update(layer.get(section, {}))
     given = {k.replace("_", "-"): v for k, v in (overrides or {}).items() if v is not None}
-    options.update(validate({section: given}, "options")[section] if given else {})
-    return options
+    options.update(validate({section: given}, "arguments")[section] if given else {})
+    return validate({section: options}, "configuration")[section]

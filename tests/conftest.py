@@ -59,6 +59,16 @@ def xp(request):
     return np
 
 
+@pytest.fixture(autouse=True)
+def _run_logs_in_a_test_folder(tmp_path_factory, monkeypatch):
+    """CLI runs in this process that fail keep their log file (btfdist.cluster.RunLog): keep those out of the
+    system's temporary folder."""
+    import btfdist.cluster
+
+    monkeypatch.setattr(btfdist.cluster, "LOG_FOLDER", str(tmp_path_factory.getbasetemp() / "run-logs"))
+    (tmp_path_factory.getbasetemp() / "run-logs").mkdir(exist_ok=True)
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(20090301)

@@ -406,7 +406,8 @@ def open_btf(path, *, check_chunks: bool = True) -> xr.Dataset:
     BTFFormatError
         If it is not a Zarr store or not in the raw BTF layout; the message names the path and the problem.
     """
-    path = Path(path)
+    # Absolute: the dataset's dask tasks may run on workers in another working directory.
+    path = Path(os.path.abspath(Path(path).expanduser()))
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist")
     if not is_zarr_store(path):

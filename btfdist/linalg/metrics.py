@@ -33,13 +33,18 @@ class ErrorTerms:
         )
 
     def report(self) -> dict:
-        """The error report: ABRDF RMSE (the seed's eq. 7), relative Frobenius error, captured energy, PSNR."""
+        """The error report: ABRDF RMSE (the seed's eq. 7), relative Frobenius error, captured energy, PSNR.
+
+        Every value is finite or None, so the report is valid JSON (``json.dumps(..., allow_nan=False)``) in
+        attrs and on ``--json``: ``psnr_db`` is None where it would be infinite (an exact reconstruction, or
+        all-zero data).
+        """
         mse = self.residual_sq / (self.n_columns * self.n_rows)
         return {
             "abrdf_rmse": self.sum_column_rmse / self.n_columns,
             "relative_frobenius_error": math.sqrt(self.residual_sq / self.data_sq) if self.data_sq else 0.0,
             "captured_energy": 1.0 - self.residual_sq / self.centred_sq if self.centred_sq else 1.0,
-            "psnr_db": 10 * math.log10(self.peak**2 / mse) if mse > 0 and self.peak > 0 else math.inf,
+            "psnr_db": 10 * math.log10(self.peak**2 / mse) if mse > 0 and self.peak > 0 else None,
             "n_columns": self.n_columns,
             "n_rows": self.n_rows,
         }
