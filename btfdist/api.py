@@ -70,15 +70,23 @@ def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None,
 
     Examples
     --------
-    A 1.1 GB store (m = 19683, n = 14400 texels, float32) on two 1-thread workers with 8 GiB each: memory
-    alone would allow one block of all 14400 texels; two threads get two blocks.
+    A 1.1 GB float32 store (m = 19683 rows, n = 118 x 118 = 13924 texels) on a 2-core laptop's default
+    LocalCluster (2 workers x 1 thread, 16 GiB each): memory alone allows one block of every texel, no
+    parallelism; with the cluster's threads counted there are two blocks.
 
-    >>> auto_block_columns(19683, 32, 4, 8 * 2**30, 1, n_columns=14400, total_threads=2)
-    7200
-    >>> auto_block_columns(19683, 32, 4, 8 * 2**30, 1)   # memory alone
+    >>> auto_block_columns(19683, 32, 4, 16 * 2**30)
     27275
-    >>> auto_block_columns(19683, 32, 4, 600 * 2**20, 1, n_columns=14400, total_threads=2)
-    1997
+    >>> auto_block_columns(19683, 32, 4, 16 * 2**30, n_columns=13924, total_threads=2)
+    6962
+
+    With 600 MiB workers, memory is the bound; one that already uses 200 MiB of it before the 80 % pause
+    threshold leaves 280 MiB for its tasks:
+
+    >>> auto_block_columns(19683, 32, 4, 600 * 2**20, n_columns=13924, total_threads=2)
+    998
+    >>> auto_block_columns(19683, 32, 4, 600 * 2**20, n_columns=13924, total_threads=2,
+    ...                    host_available=0.8 * 600 * 2**20 - 200 * 2**20)
+    932
     """
     budgets = []
     if host_memory:
@@ -335,6 +343,11 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 _finish_attrs(path, t2, t0)
 
             write_compressed(result, out, overwrite=opts["overwrite"], before_commit=before_commit)
+        except OSError as exc:
+            if exc.errno is None or exc.filename is not None:
+                raise
+            # A worker's write error (a full disk) names no file: say which output it was.
+            raise OSError(exc.errno, f"{exc.strerror} (while writing {out})") from None
         finally:
             if scratch is not None:
                 shutil.rmtree(scratch, ignore_errors=True)
@@ -469,7 +482,7 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     dict
         ``abrdf_rmse`` (the seed paper's eq. 7), ``relative_frobenius_error``, ``psnr_db`` (peak = max |raw|;
         None for an exact reconstruction, whose PSNR is infinite), ``captured_energy`` (1 - residual /
-        centred energy), the sizes and ``seconds``. Every value is JSON (``allow_nan=False``).
+        centred energy), the sizes, ``n_blocks`` and ``seconds``. Every value is JSON (``allow_nan=False``).
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
     cube, row_shape = _cube(ds)
@@ -499,6 +512,7 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     report = total.report()
     report["seconds"] = seconds
     report["n_components"] = int(S.shape[0])
+    report["n_blocks"] = len(blocks)
     return report
 
 

@@ -236,7 +236,7 @@ def evaluate(raw, compressed, as_json, config_file, **cluster):
         click.echo(json.dumps(report, indent=2, allow_nan=False))
         return
     for key in ("abrdf_rmse", "relative_frobenius_error", "psnr_db", "captured_energy", "n_components",
-                "n_rows", "n_columns", "seconds"):
+                "n_rows", "n_columns", "n_blocks", "seconds"):
         value = "infinite (exact)" if key == "psnr_db" and report[key] is None else report[key]
         click.echo(f"{key:<26} {value:.6g}" if isinstance(value, float) else f"{key:<26} {value}")
 

@@ -332,6 +332,26 @@ def _stderr_handlers():
             if type(h) is logging.StreamHandler and id(getattr(h, "stream", None)) in streams]
 
 
+def _start_resource_tracker(path) -> None:
+    """Start multiprocessing's resource tracker (one per process, started on first use) with its standard
+    error on ``path``: at exit it reports the semaphores of worker processes the nanny killed, which is a
+    log record, not a message for the terminal."""
+    from multiprocessing import resource_tracker
+
+    if getattr(resource_tracker._resource_tracker, "_fd", None) is not None:  # already running
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.dup2(fd, 2)
+        resource_tracker.ensure_running()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(fd)
+
+
 # Folder of RunLog files; None: the system's temporary folder (tempfile.gettempdir()).
 LOG_FOLDER: str | None = None
 
@@ -366,6 +386,7 @@ class RunLog:
             logger.removeHandler(handler)
             logger.addHandler(self._handler)
             self._swapped.append((logger, handler))
+        _start_resource_tracker(self.path)
         # Python warnings raised here (e.g. by distributed) go to the file too.
         logging.captureWarnings(True)
         self._warnings = True

@@ -253,8 +253,8 @@ def env_options(environ=None) -> dict:
         where = f"environment variable {name}"
         if section not in OPTIONS or key not in OPTIONS[section]:
             validate({section: {parts[1]: None}}, where)   # raises, naming the unknown section or key
-        value = _parse_env(OPTIONS[section][key], raw, where)
-        found.setdefault(section, {}).update(validate({section: {key: value}}, where)[section])
+        value = _parse_env(OPTIONS[section][key], raw, f"{where}: {section}.{parts[1]}")
+        found.setdefault(section, {}).update(validate({section: {parts[1]: value}}, where)[section])
     return found
 
 

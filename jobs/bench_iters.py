@@ -1,5 +1,6 @@
 """The speed / accuracy trade of EM-PCA iterations: block_pca time and ABRDF RMSE above the exact truncated
-SVD for iters = 0 .. 15, on the in-memory benchmark's matrix (known exact error).
+SVD for iters = 1 .. 15, on the in-memory benchmark's matrix (known exact error). block_pca refuses
+0 iterations (the random start's span).
 
     python jobs/bench_iters.py [--device numpy|cupy] [--m 2048 --n 16384 -k 32 --rank 1024 --blocks 4]
 """
@@ -26,7 +27,7 @@ def main():
     p.add_argument("-k", type=int, default=32)
     p.add_argument("--rank", type=int, default=1024)
     p.add_argument("--blocks", type=int, default=4)
-    p.add_argument("--iters", default="0,1,2,4,8,15")
+    p.add_argument("--iters", default="1,2,4,8,15")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     if a.device == "cupy":

@@ -166,3 +166,57 @@ def test_out_of_core_store_four_times_a_workers_memory(tmp_path):
     assert out.attrs["error_report"]["relative_frobenius_error"] < 0.02
     print("peak RSS per worker (MiB):", {a: round(p / 2**20) for a, p in peaks.items()},
           "baseline:", {a: round(p / 2**20) for a, p in baseline.items()})
+
+
+def test_default_blocks_use_every_worker_thread(client, raw_store, tmp_path):
+    # 480 texels in 6 chunks of 80 on 2 one-thread workers: memory alone would allow one block.
+    M, raw = raw_store
+    out = btfdist.compress(raw, tmp_path / "c.zarr", k=4, client=client)
+    assert out.attrs["parameters"]["n_blocks"] >= 2
+    assert out.attrs["parameters"]["largest_block_cols"] <= 240
+    report = btfdist.evaluate(raw, tmp_path / "c.zarr", client=client)
+    assert report["n_blocks"] >= 2
+
+
+@pytest.mark.parametrize("host, threads, total, n, expected", [
+    (16 * 2**30, 1, 1, 13924, 27275),    # one thread: memory alone (0.5 * 16 GiB / (4 copies * 19683 * 4 B))
+    (16 * 2**30, 1, 2, 13924, 6962),     # two threads in the cluster: two blocks
+    (16 * 2**30, 2, 8, 13924, 1740),     # eight threads
+    (600 * 2**20, 1, 2, 13924, 998),     # memory is the bound
+    (600 * 2**20, 2, 2, 13924, 499),     # two threads of one worker share its memory
+    (None, 1, 4, 10, 64),                # never below 2k columns, even for tiny data
+    (16 * 2**30, 1, 64, 10, 64),         # more threads than texels: 2k
+])
+def test_auto_block_columns_on_numbers(host, threads, total, n, expected):
+    assert btfdist.api.auto_block_columns(19683, 32, 4, host, threads, n_columns=n, total_threads=total) == expected
+
+
+def test_block_planning_examples_hold():
+    import doctest
+
+    import btfdist.config
+
+    for module in (btfdist.api, btfdist.config):
+        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+        assert result.attempted > 0 and result.failed == 0, module.__name__
+
+
+def test_evaluate_budget_is_its_bytes_per_value():
+    # evaluate's task holds the float32 block and four float64 temporaries: 40 B a value, 2.5x compress's.
+    cols = btfdist.api.auto_block_columns(19683, 32, 1, 16 * 2**30, copies=btfdist.api.EVALUATE_BYTES_PER_VALUE)
+    assert cols == int(0.5 * 16 * 2**30 / (40 * 19683))
+
+
+def test_a_store_opened_by_a_relative_path_reads_from_another_directory(raw_store, tmp_path, monkeypatch):
+    M, raw = raw_store
+    monkeypatch.chdir(raw.parent)
+    ds = btfdist.open_btf(raw.name)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)            # where a `dask worker` started in another directory runs its tasks
+    with dask.config.set(scheduler="threads"):
+        values = ds["btf"].values
+    np.testing.assert_array_equal(values.reshape(M.shape), M)
+    from btfdist.api import _absolute
+
+    assert _absolute(os.path.relpath(raw, elsewhere)) == raw

@@ -52,3 +52,84 @@ def test_bad_environment_variable():
         env_options({"BTFDIST_COMPRESS__KAY": "3"})
     with pytest.raises(ConfigError, match="expected BTFDIST_<SECTION>__<KEY>"):
         env_options({"BTFDIST_K": "3"})
+
+
+def test_every_key_has_one_constraint_and_the_defaults_meet_them():
+    from btfdist.config import DEFAULTS, OPTIONS, validate
+
+    assert {s: set(v) for s, v in OPTIONS.items()} == {s: set(v) for s, v in DEFAULTS["btfdist"].items()}
+    assert validate(DEFAULTS["btfdist"], "btfdist.yaml") == DEFAULTS["btfdist"]
+
+
+@pytest.mark.parametrize("variable, text, expected", [
+    ("BTFDIST_COMPRESS__OVERWRITE", "yes", True),
+    ("BTFDIST_COMPRESS__OVERWRITE", "No", False),
+    ("BTFDIST_COMPRESS__OVERWRITE", "1", True),
+    ("BTFDIST_COMPRESS__OVERWRITE", "0", False),
+    ("BTFDIST_CLUSTER__GPU", "true", True),
+    ("BTFDIST_CLUSTER__PROGRESS", "FALSE", False),
+    ("BTFDIST_CLUSTER__SCHEDULER", "no", "no"),            # a string key keeps the text, whatever it reads as
+    ("BTFDIST_CLUSTER__SCHEDULER", "null", None),          # null only where the key allows it
+    ("BTFDIST_CLUSTER__MEMORY_LIMIT", "4GiB", "4GiB"),
+    ("BTFDIST_CLUSTER__MEMORY_LIMIT", "2000000000", 2000000000),
+    ("BTFDIST_CLUSTER__TIMEOUT", "2.5", 2.5),
+    ("BTFDIST_COMPRESS__KEEP", "none", None),
+    ("BTFDIST_COMPRESS__K", "64", 64),
+])
+def test_environment_values_are_parsed_by_the_keys_type(variable, text, expected):
+    section, key = variable[len("BTFDIST_"):].lower().split("__")
+    got = env_options({variable: text})[section][key.replace("_", "-")]
+    assert got == expected and type(got) is type(expected)
+
+
+@pytest.mark.parametrize("variable, text, match", [
+    ("BTFDIST_CLUSTER__WORKERS", "0", r"environment variable BTFDIST_CLUSTER__WORKERS: cluster.workers must be at least 1"),
+    ("BTFDIST_CLUSTER__THREADS_PER_WORKER", "0", r"cluster.threads_per_worker must be at least 1, got 0"),
+    ("BTFDIST_COMPRESS__ITERS", "0", r"compress.iters must be at least 1, got 0 \(with 0 EM iterations"),
+    ("BTFDIST_COMPRESS__SEED", "-3", r"compress.seed must be at least 0, got -3"),
+    ("BTFDIST_COMPRESS__BLOCK_COLS", "0", r"compress.block_cols must be at least 1, got 0"),
+    ("BTFDIST_COMPRESS__SPLIT_EVERY", "1", r"compress.split_every must be at least 2, got 1"),
+    ("BTFDIST_CLUSTER__TIMEOUT", "-1", r"cluster.timeout must be greater than 0, got -1.0"),
+    ("BTFDIST_CLUSTER__TIMEOUT", "inf", r"cluster.timeout must be a finite number"),
+    ("BTFDIST_CLUSTER__PAUSE_TIMEOUT", "0", r"cluster.pause_timeout must be greater than 0"),
+    ("BTFDIST_COMPRESS__K", "6.5", r"must be int, got '6.5'"),
+    ("BTFDIST_COMPRESS__K", "null", r"compress.k must be int, got 'null'"),
+    ("BTFDIST_COMPRESS__DTYPE", "float16", r"compress.dtype must be one of float32, float64, got 'float16'"),
+    ("BTFDIST_COMPRESS__OVERWRITE", "2", r"must be a boolean \(true/false, yes/no, 1/0\), got '2'"),
+    ("BTFDIST_CLUSTER__MEMORY_LIMIT", "-4GiB", r"cluster.memory_limit must be"),
+])
+def test_environment_values_out_of_range_are_named(variable, text, match):
+    with pytest.raises(ConfigError, match=match):
+        env_options({variable: text})
+
+
+@pytest.mark.parametrize("section, given, match", [
+    ("compress", {"iters": 0}, r"arguments: compress.iters must be at least 1, got 0 \(with 0 EM iterations each "
+                               r"block's basis is the span of its random start"),
+    ("compress", {"k": 2.5}, r"compress.k must be int, got 2.5"),
+    ("cluster", {"workers": 0}, r"cluster.workers must be at least 1"),
+    ("cluster", {"memory_limit": "lots"}, r"cluster.memory.limit must be a size like 4GiB"),
+])
+def test_explicit_options_go_through_the_same_table(section, given, match):
+    with pytest.raises(ConfigError, match=match):
+        resolve(section, given)
+
+
+def test_values_set_through_dask_config_are_checked_too():
+    with dask.config.set({"btfdist.compress.iters": 0}), pytest.raises(ConfigError, match="iters must be at least 1"):
+        resolve("compress")
+
+
+def test_numpy_integers_are_integers():
+    import numpy as np
+
+    assert resolve("compress", {"k": np.int64(7)})["k"] == 7 and type(resolve("compress", {"k": np.int64(7)})["k"]) is int
+
+
+def test_make_client_checks_its_arguments_before_starting_anything():
+    from btfdist.cluster import ClusterError, make_client
+
+    with pytest.raises(ConfigError, match="make_client: cluster.workers must be at least 1, got 0"):
+        make_client(workers=0)
+    with pytest.raises(ClusterError, match=r"tls://127.0.0.1:9 speaks TLS, but no TLS security configuration"):
+        make_client(scheduler="tls://127.0.0.1:9")

@@ -1,0 +1,117 @@
+"""btfdist.cluster on real LocalClusters: the dashboard, where the cluster listens, the memory check, the
+watch on paused workers, and where a command-line run's logs go."""
+
+import logging
+import os
+import sys
+import time
+import urllib.request
+from urllib.parse import urlparse
+
+import numpy as np
+import psutil
+import pytest
+from distributed import Client, LocalCluster
+from distributed.diagnostics.plugin import WorkerPlugin
+
+import btfdist
+from btfdist.btf.layout import write_btf
+from btfdist.cluster import RunLog, WorkerMemoryError, WorkerResources, dashboard_link, make_client
+from test_api import low_rank_btf
+
+
+def _listening(pid):
+    return [c.laddr for c in psutil.Process(pid).net_connections("inet") if c.status == psutil.CONN_LISTEN]
+
+
+def test_dashboard_serves_the_bokeh_status_page_on_localhost_only():
+    client = make_client(workers=1, threads_per_worker=1)
+    try:
+        link = dashboard_link(client)
+        assert urlparse(link).hostname == "127.0.0.1", link
+        running = client.submit(time.sleep, 3, pure=False)
+        while not client.processing() or not any(client.processing().values()):
+            time.sleep(0.05)
+        with urllib.request.urlopen(link, timeout=60) as page:
+            assert page.status == 200
+            body = page.read().decode()
+        assert "bokeh" in body and "needs bokeh" not in body.lower(), body[:500]
+        assert "<title>Dask" in body
+        assert not running.done(), "the page was fetched while a task ran"
+        # Every socket the scheduler (this process) and the workers listen on is bound to 127.0.0.1.
+        port = urlparse(link).port
+        mine = _listening(os.getpid())
+        assert any(a.port == port for a in mine), mine
+        for pid in [os.getpid(), *client.run(os.getpid).values()]:
+            addresses = _listening(pid)
+            assert addresses and all(a.ip == "127.0.0.1" for a in addresses), (pid, addresses)
+        running.result()
+    finally:
+        cluster = client.cluster
+        client.close()
+        cluster.close()
+
+
+def test_check_fits_names_the_limit_needed():
+    res = WorkerResources(memory_limit=100 * 2**20, available=0.8 * 100 * 2**20 - 60 * 2**20, in_use=60 * 2**20,
+                          threads=2, total_threads=4, gpu_memory=None, fraction=0.8, tightest="tcp://w:1")
+    res.check_fits(10 * 2**20, "a block")          # 2 x 10 MiB fit the 20 MiB left below the pause threshold
+    with pytest.raises(WorkerMemoryError, match=r"a block needs about 11.00 MiB of worker memory per task; worker "
+                                                r"tcp://w:1 runs 2 task\(s\) at once and its process already uses "
+                                                r"60.00 MiB, so it needs a memory limit of at least 103.00 MiB"):
+        res.check_fits(11 * 2**20, "a block")      # (60 + 22) / 0.8 = 102.5 MiB, rounded up
+    WorkerResources(None, None, 0, 2, 4, None, 0.8, "tcp://w:1").check_fits(2**40, "a block")  # no limit
+
+
+_HELD = []
+
+
+class _LeakOnFirstBlock(WorkerPlugin):
+    """Once the first pass-1 block starts, holds memory no task owns, up to 90 % of the worker's limit (as a
+    leaking library would): distributed pauses the worker (80 %) and, since the memory never goes, for ever."""
+
+    def setup(self, worker):
+        self.worker, self.done = worker, False
+
+    def transition(self, key, start, finish, **kwargs):
+        if not self.done and finish == "executing" and "empca-block" in str(key):
+            self.done = True
+            limit = self.worker.memory_manager.memory_limit
+            rss = psutil.Process().memory_info().rss
+            _HELD.append(np.ones(max(int((0.9 * limit - rss) / 8), 1)))
+
+
+@pytest.mark.timeout(240)
+def test_workers_paused_on_memory_fail_the_run_after_the_timeout(tmp_path, rng):
+    _, ds = low_rank_btf(rng)
+    raw = write_btf(ds, tmp_path / "raw.zarr", tile=(4, 20))
+    with LocalCluster(n_workers=1, threads_per_worker=1, memory_limit="600MiB", processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as c:
+        c.register_plugin(_LeakOnFirstBlock())
+        start = time.monotonic()
+        with pytest.raises(WorkerMemoryError, match=r"pass 1: every worker has been paused on memory for 3 s "
+                                                    r"\(cluster.pause-timeout\)"):
+            btfdist.compress(raw, tmp_path / "out.zarr", k=3, client=c, cluster={"pause-timeout": 3})
+        assert time.monotonic() - start < 120
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw.zarr"]
+
+
+def test_run_log_routes_and_restores_stderr_handlers(tmp_path):
+    logger = logging.getLogger("distributed.btfdist-test")
+    handler = logging.StreamHandler(sys.stderr)
+    logger.addHandler(handler)
+    logger.propagate = False
+    try:
+        with pytest.raises(ValueError), RunLog(folder=tmp_path) as log:
+            assert handler not in logger.handlers
+            logger.warning("a record for the file")
+            raise ValueError("failed")
+        assert handler in logger.handlers, "the terminal's handler is back"
+        assert "a record for the file" in log.path.read_text() and log.hint() == f" (log: {log.path})"
+        with RunLog(folder=tmp_path) as ok:
+            logger.warning("a record of a run that succeeds")
+        assert not ok.path.exists(), "a run that succeeded leaves no log"
+        with RunLog(verbose=True) as verbose:
+            assert handler in logger.handlers and verbose.path is None and verbose.hint() == ""
+    finally:
+        logger.removeHandler(handler)

@@ -1,0 +1,43 @@
+"""The test suite itself: the same Hypothesis examples everywhere, and the slow tests opt-in."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from hypothesis import settings
+
+from conftest import run_slow_tests
+
+ROOT = Path(__file__).parents[1]
+
+
+def test_hypothesis_runs_the_same_examples_with_or_without_ci():
+    # Loaded by conftest whatever CI says: derandomized, and no example database that would replay one
+    # machine's saved failures first.
+    assert settings.default.derandomize is True
+    assert settings.default.database is None
+
+
+def test_slow_tests_run_with_runslow_or_on_ci():
+    assert not run_slow_tests(False, {})
+    assert not run_slow_tests(False, {"CI": ""}) and not run_slow_tests(False, {"CI": "false"})
+    assert not run_slow_tests(False, {"CI": "0"})
+    assert run_slow_tests(False, {"CI": "true"}) and run_slow_tests(False, {"CI": "1"})
+    assert run_slow_tests(True, {})
+
+
+def test_the_slow_test_is_skipped_by_default():
+    env = {k: v for k, v in os.environ.items() if k != "CI"}
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider",
+                        "tests/test_api.py::test_out_of_core_store_four_times_a_workers_memory"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout
+    assert "1 skipped" in r.stdout and "pass --runslow" in r.stdout, r.stdout
+
+
+def test_ci_runs_the_readme_test_command_with_ci_set():
+    run = (ROOT / ".ci" / "run").read_text()
+    assert "pip install -e '.[test]' && python -m pytest -q" in run
+    assert "pip install -e '.[test]' && python -m pytest -q" in (ROOT / "README.md").read_text()
+    assert 'export CI="${CI:-true}"' in run.split("pip install -e")[0]
