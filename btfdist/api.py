@@ -24,7 +24,7 @@ from .graph.compress import build_evaluate
 from .linalg import finish_projection, leading_basis
 from .linalg._validation import check_rank
 
-__all__ = ["compress", "evaluate", "open_btf", "auto_block_columns"]
+__all__ = ["compress", "evaluate", "open_btf", "auto_block_columns", "check_written_v", "WrittenDataError"]
 
 # Per-task working set, in copies of the block: the chunks dask holds, their concatenation and the
 # centred block, plus a copy's worth of slack for float16 stores and small temporaries (host); on a GPU the
@@ -362,11 +362,24 @@ class WrittenDataError(OSError):
 def v_norm_tolerance(S, dtype) -> np.ndarray:
     """Per component, how far the squared column norm of a written V may be from 1 (S > 0) by rounding.
 
-    V's column j is ``W z_j / s_j`` computed in ``dtype`` from the stored projections W (k columns): rounding
+    V's column j is ``W z_j / s_j`` computed in ``dtype`` from the stored projections W (k columns). Rounding
     ``z_j / s_j`` to ``dtype`` and the k-term products err by at most ``(k + 1) u ||W||_F / s_j`` in norm
-    (u = eps / 2, ``||W||_F^2 = sum(S**2)`` up to the zeroed rank-level values), and the squared norm by twice
-    that. Float64 errors of the small SVD are far below it. Components near the rank tolerance get a bound
-    above 1: their V column is not determined by the data.
+    (u = eps / 2; ``||W||_F^2 = sum(S**2)`` up to the zeroed rank-level values), so the squared norm by
+    ``(k + 1) eps ||W||_F / s_j``; the bound is twice that, which covers the second-order terms and the
+    float64 errors of the small SVD (about eps64 ||W|| / s_j). Components near the rank tolerance get a
+    bound above 1: their V column is not determined by the data.
+
+    Parameters
+    ----------
+    S : array of shape (k,)
+        The singular values pass 2 computed (0 where at rank level).
+    dtype : numpy dtype
+        The compute dtype of the products that made V.
+
+    Returns
+    -------
+    numpy.ndarray of shape (k,)
+        The bound per component (0 where S = 0: that column must be exactly zero).
     """
     S = np.asarray(S, dtype=np.float64)
     k = S.shape[0]

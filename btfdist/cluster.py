@@ -158,19 +158,6 @@ def client_from_options(options: dict) -> Client:
                        host=options["host"], dashboard_address=options["dashboard-address"])
 
 
-def worker_memory(client: Client) -> tuple[int | None, int | None]:
-    """(smallest host memory limit of a worker, smallest total GPU memory of a worker or None) in bytes.
-
-    GPU memory is asked of the workers themselves (CuPy on each), so it is None on NumPy-only workers.
-    """
-    info = client.scheduler_info(n_workers=-1)["workers"]
-    if not info:
-        raise ClusterError("the cluster has no workers")
-    host = min((w.get("memory_limit") or 0) for w in info.values()) or None
-    gpus = [g for g in client.run(_gpu_memory).values() if g]
-    return host, (min(gpus) if gpus else None)
-
-
 def _gpu_memory():
     """Total memory of this worker's GPU, or None if the worker has no CuPy or no GPU."""
     try:
@@ -179,12 +166,6 @@ def _gpu_memory():
         return int(cupy.cuda.runtime.memGetInfo()[1]) if cupy.cuda.runtime.getDeviceCount() else None
     except Exception:  # no cupy, no driver: a CPU worker
         return None
-
-
-def worker_threads(client: Client) -> int:
-    """Largest number of threads of a worker (tasks a worker runs at once)."""
-    info = client.scheduler_info(n_workers=-1)["workers"]
-    return max((w.get("nthreads") or 1) for w in info.values()) if info else 1
 
 
 def pause_fraction() -> float:

@@ -220,3 +220,22 @@ def test_a_store_opened_by_a_relative_path_reads_from_another_directory(raw_stor
     from btfdist.api import _absolute
 
     assert _absolute(os.path.relpath(raw, elsewhere)) == raw
+
+
+def test_written_v_is_checked_against_pass_2(client, raw_store, tmp_path):
+    from btfdist.api import WrittenDataError, check_written_v, v_norm_tolerance
+
+    M, raw = raw_store
+    out = tmp_path / "c.zarr"
+    ds = btfdist.compress(raw, out, k=6, client=client, block_cols=160)
+    S = ds["S"].values
+    sq = (ds["V"].values.astype(np.float64) ** 2).sum(axis=(0, 1))
+    bound = v_norm_tolerance(S, np.float32)
+    assert np.all(np.abs(sq - 1) <= bound) and np.all(bound < 1e-3), "the bound holds and is not vacuous"
+    check_written_v(out, S, np.float32)
+    # A chunk of V that this process cannot read (written elsewhere, or lost) reads back as fill values.
+    chunk = sorted(p for p in (out / "V" / "c").rglob("*") if p.is_file())[0]
+    chunk.unlink()
+    with pytest.raises(WrittenDataError, match=r"V as read back from .*c.zarr does not match pass 2: component 0 "
+                                               r"has squared norm .*, expected 1"):
+        check_written_v(out, S, np.float32)
