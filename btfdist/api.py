@@ -63,6 +63,18 @@ def _as_btf(source) -> tuple[xr.Dataset, str]:
     return source, "<in-memory dataset>"
 
 
+def _chunk_store(source, reader: str):
+    """The raw store's chunk files when ``source`` is a store whose layout :mod:`btfdist.btf.chunks` reads
+    itself (and ``reader`` is "auto"), else None: dask then reads through zarr-python."""
+    if reader not in ("auto", "zarr"):
+        raise ValueError(f"reader must be 'auto' or 'zarr', got {reader!r}")
+    if reader == "zarr" or not isinstance(source, (str, Path)):
+        return None
+    from .btf.chunks import ChunkStore
+
+    return ChunkStore.open(source, "btf")
+
+
 def _cube(ds: xr.Dataset):
     data = ds["btf"].data
     if not isinstance(data, da.Array):
@@ -127,7 +139,8 @@ def _versions(backend: str) -> dict:
 def compress(source, out=None, *, k: int | None = None, iters: int | None = None, keep: int | None = None,
              split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
-             client=None, cluster: dict | None = None, progress: bool = False, config_file=None) -> xr.Dataset:
+             reader: str | None = None, client=None, cluster: dict | None = None, progress: bool = False,
+             config_file=None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -139,6 +152,10 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         Without it the result is computed into memory.
     k, iters, keep, split_every, seed, block_cols, dtype, overwrite
         As in ``btfdist.yaml`` (section ``compress``); None takes the configured default.
+    reader : {"auto", "zarr"}, optional
+        How blocks are read from a store: "auto" (default) reads the chunk files of the layouts btfdist
+        writes itself, with many threads and, on GPU workers, through pinned memory with nvCOMP decoding
+        (:mod:`btfdist.btf.chunks`); "zarr" always goes through zarr-python and dask.
     backend : {"numpy", "cupy"}, optional
         Array library of the workers' blocks (default: CuPy on a ``gpu`` cluster, else NumPy).
     client : distributed.Client, optional
@@ -155,9 +172,10 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         timings per pass, bytes read and the error report. Lazily opened from ``out`` when given.
     """
     opts = resolve("compress", dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed,
-                                    block_cols=block_cols, dtype=dtype, overwrite=overwrite),
+                                    block_cols=block_cols, dtype=dtype, overwrite=overwrite, reader=reader),
                    config_file=config_file)
     ds, source_name = _as_btf(source)
+    store = _chunk_store(source, opts["reader"])
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
     n = ny * nx
@@ -183,18 +201,20 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
         block_bytes = n * m * cube.dtype.itemsize / len(blocks)
         params = dict(k=k, iters=opts["iters"], keep=keep, split_every=opts["split-every"], seed=opts["seed"],
-                      block_cols=max_cols, n_blocks=len(blocks), dtype=compute_dtype.name, backend=backend)
+                      block_cols=max_cols, n_blocks=len(blocks), dtype=compute_dtype.name, backend=backend,
+                      reader="chunks" if store is not None else "zarr")
 
         t0 = time.perf_counter()
         fit = build_fit(cube, blocks, row_shape, k=k, iters=opts["iters"], keep=keep,
-                        split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype)
+                        split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype,
+                        store=store)
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block",
                                            n_blocks=len(blocks), block_bytes=block_bytes, show=progress)
         u = leading_basis(root, k, opts["seed"])
         # U and the mean go to every worker once, instead of riding inside the graph.
         mean_f, u_f = cl.scatter([root.mean, u], broadcast=True)
         W, R, terms = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
-                                       backend=backend, dtype=compute_dtype, n_components=k)
+                                       backend=backend, dtype=compute_dtype, n_components=k, store=store)
         scratch = None if out is None else out.with_name(f".{out.name}.scratch-{uuid.uuid4().hex[:12]}")
         try:
             if scratch is None:
@@ -296,13 +316,15 @@ def _commit(tmp: Path, path: Path, overwrite: bool) -> None:
 
 
 def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block_cols: int | None = None,
-             progress: bool = False) -> dict:
+             reader: str | None = None, progress: bool = False) -> dict:
     """Error report of a compressed BTF against its raw data, computed out-of-core block by block.
 
     Returns a dict with ``abrdf_rmse`` (the seed paper's eq. 7), ``relative_frobenius_error``, ``psnr_db``
-    (peak = max |raw|), ``captured_energy`` (1 - residual / centred energy) and the sizes.
+    (peak = max |raw|), ``captured_energy`` (1 - residual / centred energy) and the sizes. ``reader`` as in
+    :func:`compress`.
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
+    store = _chunk_store(raw, reader or resolve("compress")["reader"])
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
     U = np.asarray(comp["U"].values, dtype=np.float64).reshape(m, -1)
@@ -316,7 +338,7 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         max_cols = block_cols or auto_block_columns(m, U.shape[1], 8, host_mem, worker_threads(cl))
         blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
         mean_f, us_f = cl.scatter([mean, U * S], broadcast=True)
-        terms = build_evaluate(cube, blocks, mean_f, us_f, V)
+        terms = build_evaluate(cube, blocks, mean_f, us_f, V, store=store)
         (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix="evaluate-block",
                                               n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                               show=progress)

@@ -67,13 +67,28 @@ def main():
 @click.option("--masking/--no-masking", default=True, show_default=True, help="Mesoscale masking.")
 @click.option("--parallax/--no-parallax", default=True, show_default=True, help="Parallax offset of the lookup.")
 @click.option("--float16", "half", is_flag=True, help="Store float16 on disk (default float32).")
+@click.option("--compressor", type=click.Choice(["none", "zstd"]), default="none", show_default=True,
+              help="Chunk compression on disk.")
+@click.option("--lowrank", "rank", type=click.IntRange(min=1), default=None, metavar="RANK",
+              help="Instead of rendering: low-rank (RANK) plus --noise Gaussian noise, made on the GPU where "
+                   "there is one and written by many threads (benchmark stores of tens of GB).")
+@click.option("--directions", type=click.IntRange(min=1), default=95, show_default=True,
+              help="With --lowrank: views and lights each (spiral directions).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing store at OUT.")
-def synth(out, material, size, sampling, seed, noise, shadows, masking, parallax, half, overwrite):
+def synth(out, material, size, sampling, seed, noise, shadows, masking, parallax, half, compressor, rank,
+          directions, overwrite):
     """Write a synthetic BTF to the Zarr store OUT (rendered chunk by chunk, flat memory)."""
-    from .btf.synth import write_synthetic
+    dtype = "float16" if half else None
+    if rank is not None:
+        from .btf.lowrank import write_lowrank
 
-    path = write_synthetic(out, material, size, sampling, seed, noise=noise, shadows=shadows, masking=masking,
-                           parallax=parallax, dtype="float16" if half else None, overwrite=overwrite)
+        path = write_lowrank(out, size=size, directions=directions, rank=rank, noise=noise, seed=seed,
+                             dtype=dtype or "float32", compressor=compressor, overwrite=overwrite)
+    else:
+        from .btf.synth import write_synthetic
+
+        path = write_synthetic(out, material, size, sampling, seed, noise=noise, shadows=shadows, masking=masking,
+                               parallax=parallax, dtype=dtype, compressor=compressor, overwrite=overwrite)
     click.echo(f"wrote {path}")
 
 
@@ -148,11 +163,14 @@ def _close(client):
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed of the EM-PCA starts [0].")
 @click.option("--dtype", type=click.Choice(["float32", "float64"]), default=None,
               help="Dtype of the large products [float32].")
+@click.option("--reader", type=click.Choice(["auto", "zarr"]), default=None,
+              help="auto: read chunk files directly (threads; pinned memory and nvCOMP on GPUs) where the "
+                   "store's layout allows; zarr: through zarr-python [auto].")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
-def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, overwrite, as_json, config_file,
-             **cluster):
+def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, reader, overwrite, as_json,
+             config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
     import json
 
@@ -171,7 +189,7 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, ove
     client, progress = _client(config_file, **cluster)
     try:
         ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
-                 seed=seed, dtype=dtype, overwrite=overwrite, client=client, progress=progress,
+                 seed=seed, dtype=dtype, reader=reader, overwrite=overwrite, client=client, progress=progress,
                  config_file=config_file)
     finally:
         _close(client)

@@ -43,6 +43,10 @@ REQUIRED_COORDS = {**DIRECTION_COORDS, "channel": "channel", "y": "y", "x": "x"}
 REQUIRED_ATTRS = ("sampling", "color_space", "cosine_in_data", "units", "source", "row_order", "column_order")
 FLOAT_DTYPES = (np.dtype(np.float16), np.dtype(np.float32), np.dtype(np.float64))
 
+# Chunks are stored uncompressed unless asked: see write_btf.
+DEFAULT_COMPRESSOR = "none"
+COMPRESSORS = ("none", "zstd")
+
 # Default chunk size: aim at 96 MiB, accept up to 128 MiB before splitting an image row.
 TARGET_CHUNK_BYTES = 96 * 2**20
 MAX_CHUNK_BYTES = 128 * 2**20
@@ -268,7 +272,8 @@ def is_zarr_store(path) -> bool:
     return path.is_dir() and ((path / "zarr.json").is_file() or (path / ".zgroup").is_file())
 
 
-def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compute: bool = True):
+def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compressor: str | None = None,
+              compute: bool = True):
     """Write a raw BTF to a Zarr v3 store, atomically and chunk by chunk.
 
     The store is written to a temporary sibling directory and renamed into place once complete, so ``path``
@@ -286,6 +291,9 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compu
         (y, x) extent of a chunk; default :func:`choose_tile` (64-128 MiB chunks).
     dtype : {None, "float16", "float32", "float64"}
         On-disk dtype; default the data's.
+    compressor : {None, "none", "zstd"}
+        Chunk compression; default :data:`DEFAULT_COMPRESSOR`. Measured BTF data saves only ~10 % with zstd
+        while decoding it caps reads (README, "On-disk layout"), so chunks are stored uncompressed by default.
     compute : bool
         Write now (default) or return a ``dask.delayed`` object that writes and renames when computed.
 
@@ -313,7 +321,7 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compu
     data = _column_chunked(ds["btf"].data, tile).astype(out_dtype)
     out = ds.drop_encoding()  # encodings of an opened store (old chunks, dtype) must not leak into the new one
     out["btf"] = (DIMS, data, ds["btf"].attrs)
-    encoding = {"btf": {"chunks": data.chunksize}}
+    encoding = {"btf": {"chunks": data.chunksize, "compressors": _compressors(compressor)}}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _sibling(path, "tmp")
     try:
@@ -328,6 +336,18 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compu
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return dask.delayed(_commit_after, pure=False)(delayed, tmp, path, overwrite)
+
+
+def _compressors(name: str | None):
+    """The Zarr v3 compressor list for a ``compressor`` name."""
+    import zarr.codecs
+
+    name = DEFAULT_COMPRESSOR if name is None else name
+    if name == "none":
+        return None
+    if name == "zstd":
+        return [zarr.codecs.ZstdCodec(level=0)]
+    raise ValueError(f"compressor must be 'none' or 'zstd', got {name!r}")
 
 
 def _compute_all(delayed) -> None:

@@ -7,6 +7,7 @@ which store and which region, and what to do.
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import dask.array as da
@@ -30,14 +31,38 @@ class _CheckedArray:
         self._array = array
 
     def __getitem__(self, key):
+        key = key if isinstance(key, tuple) else (key,)
+        region = ", ".join(f"{k.start}:{k.stop}" if isinstance(k, slice) else str(k) for k in key)
+        missing = self._missing_chunk(key)
+        if missing is not None:
+            raise StoreReadError(f"{self.path}: chunk missing: {self.name}/{missing} (of {self.name}[{region}]); "
+                                 "the store is incomplete: restore or rewrite it")
         try:
             return self._array[key]
         except Exception as exc:  # any codec or I/O failure of this region is a damaged store
-            region = ", ".join(f"{k.start}:{k.stop}" if isinstance(k, slice) else str(k)
-                               for k in (key if isinstance(key, tuple) else (key,)))
             cause = " ".join(f"{type(exc).__name__}: {exc}".split())
             raise StoreReadError(f"{self.path}: cannot read {self.name}[{region}] ({cause}); the store is "
                                  "damaged: restore or rewrite it") from None
+
+    def _missing_chunk(self, key) -> str | None:
+        """Key of the first chunk of the region ``key`` that is not in the store, or None.
+
+        zarr-python reads an absent chunk as the fill value (0 unless the writer said otherwise), which
+        would be a silent wrong answer here.
+        """
+        from zarr.core.sync import sync
+
+        ranges = []
+        for k, size, chunk in zip(key, self.shape, self.chunks):
+            start, stop, _ = (k if isinstance(k, slice) else slice(k, k + 1)).indices(size)
+            ranges.append(range(start // chunk, -(-stop // chunk)) if stop > start else range(0))
+        store_path = self._array.store_path
+        for coords in itertools.product(*ranges):
+            chunk_key = self._array.metadata.encode_chunk_key(coords)
+            full = f"{store_path.path}/{chunk_key}" if store_path.path else chunk_key
+            if not sync(store_path.store.exists(full)):
+                return chunk_key
+        return None
 
 
 def checked_variable(path, name: str = "btf") -> da.Array:

@@ -496,10 +496,10 @@ def _split(n: int, width: int) -> tuple[int, ...]:
 
 def write_synthetic(path, material="brick", size=64, sampling="ubo2003", seed: int = 0, *, noise: float = 0.0,
                     shadows: bool = True, masking: bool = True, parallax: bool = True, tile=None, dtype=None,
-                    overwrite: bool = False):
+                    compressor: str | None = None, overwrite: bool = False):
     """Render a synthetic BTF straight into a Zarr store, chunk by chunk (flat memory at any size).
 
-    Parameters are those of :func:`synthesize`; ``tile``, ``dtype`` and ``overwrite`` those of
+    Parameters are those of :func:`synthesize`; ``tile``, ``dtype``, ``compressor`` and ``overwrite`` those of
     :func:`btfdist.btf.write_btf`.
 
     Returns
@@ -514,4 +514,4 @@ def write_synthetic(path, material="brick", size=64, sampling="ubo2003", seed: i
         tile = choose_tile(ds["btf"].shape, itemsize)
         if tile != ds["btf"].data.chunksize[3:]:
             ds = synthesize(material, size, sampling, seed, chunk_texels=tile, **options)
-    return write_btf(ds, path, overwrite=overwrite, tile=tile, dtype=dtype)
+    return write_btf(ds, path, overwrite=overwrite, tile=tile, dtype=dtype, compressor=compressor)

@@ -13,6 +13,7 @@ from dask.base import tokenize
 
 from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, rotate, stack_r,
                       tree_reduce)
+from ..btf.chunks import ChunkStore
 from ..linalg._backend import namespace, to_numpy
 from ..linalg.eigenspace import Eigenspace
 from .blocks import Block, block_grid
@@ -20,14 +21,25 @@ from .blocks import Block, block_grid
 BACKENDS = ("numpy", "cupy")
 
 
-def _load(data, backend: str, dtype):
-    """A block's (m, by, bx) chunk data as an (m, by*bx) matrix of ``dtype`` on the backend's device."""
-    block = np.ascontiguousarray(data.reshape(data.shape[0], -1), dtype=dtype)
+def _block_data(cube, store, block: Block):
+    """What a block task receives: the :class:`~btfdist.btf.chunks.ChunkStore` (the task reads its own
+    chunks, many at once, straight to its device) or, without one, dask's slice of the cube."""
+    return store if store is not None else cube[:, block.y, block.x]
+
+
+def _load(data, block: Block, backend: str, dtype):
+    """A block as an (m, s) matrix of ``dtype`` on the backend's device, and whether the task owns it (a
+    fresh buffer it may overwrite, not a view of the caller's array)."""
+    if isinstance(data, ChunkStore):
+        matrix = data.read_block(block.y, block.x, device=backend == "cupy")
+        return matrix.astype(dtype, copy=False), True
+    source = data.reshape(data.shape[0], -1)
+    block_matrix = np.ascontiguousarray(source, dtype=dtype)
     if backend == "cupy":
         import cupy
 
-        return cupy.asarray(block)
-    return block
+        return cupy.asarray(block_matrix), True
+    return block_matrix, not np.shares_memory(block_matrix, source)
 
 
 def check_block_finite(data, block: Block, row_shape) -> None:
@@ -51,9 +63,9 @@ def check_block_finite(data, block: Block, row_shape) -> None:
 
 
 def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype):
-    matrix = _load(data, backend, dtype)
+    matrix, owned = _load(data, block, backend, dtype)
     check_block_finite(matrix, block, row_shape)   # on the device: a host pass would cost more than EM-PCA
-    return block_eigenspace(matrix, k, iters, seed, block.index, check_finite=False)
+    return block_eigenspace(matrix, k, iters, seed, block.index, check_finite=False, overwrite_block=owned)
 
 
 def _merge_task(group, keep):
@@ -76,8 +88,12 @@ def _named_tree(items, func, prefix: str, split_every: int, *args):
 
 
 def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, keep: int | None = None,
-              split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32):
+              split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32,
+              store: ChunkStore | None = None):
     """Pass 1: one ``empca-block`` task per block and a ``merge`` tree over them.
+
+    With ``store`` (the cube's own chunk files), each block task reads its chunks itself instead of receiving
+    them through dask; ``cube`` then only gives shapes.
 
     Returns a delayed host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean. Building it
     computes nothing.
@@ -85,11 +101,11 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     keep = 2 * k if keep is None else keep
-    token = tokenize(cube, [(b.y, b.x) for b in blocks], k, iters, keep, split_every, seed, backend,
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], k, iters, keep, split_every, seed, backend,
                      np.dtype(dtype).str)
     spaces = [
         dask.delayed(_eigenspace_task, pure=True)(
-            cube[:, b.y, b.x], b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype),
+            _block_data(cube, store, b), b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype),
             dask_key_name=f"empca-block-{token}-{b.index}")
         for b in blocks
     ]
@@ -98,7 +114,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
 
 
 def _project_task(data, block, mean, U, backend, dtype):
-    m = _load(data, backend, dtype)
+    m, _ = _load(data, block, backend, dtype)
     xp = namespace(m)
     W, terms = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index)
     R = r_factor(W)
@@ -115,23 +131,24 @@ def _shared(value, name):
 
 
 def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2, backend: str = "numpy",
-                     dtype=np.float32, n_components: int | None = None):
+                     dtype=np.float32, n_components: int | None = None, store: ChunkStore | None = None):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
 
     ``mean`` and ``U`` are arrays (delayed once into the graph) or futures of them scattered to the
-    workers (then pass ``n_components``).
+    workers (then pass ``n_components``). ``store`` as in :func:`build_fit`.
 
     Returns ``(W, R, terms)``: W, a dask array (ny, nx, k) of the projections (V S before the final
     rotation); R, the delayed R factor of all of W (a tree of small QRs); terms, the delayed summed
     :class:`~btfdist.linalg.ErrorTerms`. Compute them together so each block is read once.
     """
     k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
-    token = tokenize(cube, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str)
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str)
     mean_d = _shared(mean, f"global-mean-{token}")
     u_d = _shared(U, f"merged-basis-{token}")
     outputs = {
         b.index: dask.delayed(_project_task, pure=True, nout=3)(
-            cube[:, b.y, b.x], b, mean_d, u_d, backend, np.dtype(dtype), dask_key_name=f"project-{token}-{b.index}")
+            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype),
+            dask_key_name=f"project-{token}-{b.index}")
         for b in blocks
     }
     # da.block nests lists per axis (y, x, component): the innermost list holds the one component chunk.
@@ -153,20 +170,20 @@ def rotate_store(W, rotation):
 
 
 def _evaluate_task(data, V, mean, US, block):
-    m = data.reshape(data.shape[0], -1)
+    m, _ = _load(data, block, "numpy", np.promote_types(data.dtype, np.float32))
     approx = mean[:, None] + US @ V.reshape(-1, V.shape[-1]).T
     return error_terms(m, approx, mean)
 
 
-def build_evaluate(cube, blocks: list[Block], mean, US, V):
+def build_evaluate(cube, blocks: list[Block], mean, US, V, *, store: ChunkStore | None = None):
     """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + (U S) V^T`` against the cube, one
     ``evaluate-block`` task per block. ``mean`` (m,) and ``US`` (m, k) float64 are arrays or scattered
     futures; V is a dask array (ny, nx, k)."""
-    token = tokenize(cube, [(b.y, b.x) for b in blocks], mean, US)
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, US)
     mean_d = _shared(mean, f"eval-mean-{token}")
     us_d = _shared(US, f"eval-us-{token}")
     terms = [
-        dask.delayed(_evaluate_task, pure=True)(cube[:, b.y, b.x], V[b.y, b.x], mean_d, us_d, b,
+        dask.delayed(_evaluate_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, us_d, b,
                                                 dask_key_name=f"evaluate-block-{token}-{b.index}")
         for b in blocks
     ]

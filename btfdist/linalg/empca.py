@@ -51,13 +51,14 @@ def left_singular(p):
 
 
 def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index: int = 0,
-                     *, column_offset: int = 0, check_finite: bool = True) -> Eigenspace:
+                     *, column_offset: int = 0, check_finite: bool = True,
+                     overwrite_block: bool = False) -> Eigenspace:
     """Leading eigenspace of one column block, about the block's own mean.
 
     Parameters
     ----------
     block : array of shape (m, s), float32 or float64, NumPy or CuPy
-        Whole columns of M. Not modified.
+        Whole columns of M. Not modified unless ``overwrite_block``.
     k : int
         Number of components to compute (fewer are returned when ``min(m, s) < k``).
     iters : int, default 15
@@ -69,6 +70,9 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
     check_finite : bool, default True
         Raise ``ValueError`` naming the first NaN or Inf. A caller that has already checked (with a message
         in its own terms) may pass False to save a pass over the block.
+    overwrite_block : bool, default False
+        Centre ``block`` in place instead of in a copy (saves a block of memory and a pass; the caller must
+        own the buffer: it holds the centred block afterwards).
 
     Returns
     -------
@@ -96,7 +100,11 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
     m, s = block.shape
 
     mean = xp.mean(block, axis=1, dtype=xp.float64)
-    a = block - mean.astype(dtype)[:, None]
+    if overwrite_block:
+        block -= mean.astype(dtype)[:, None]
+        a = block
+    else:
+        a = block - mean.astype(dtype)[:, None]
     energy = sum_of_squares(a)
 
     if min(m, s) <= k:
