@@ -49,7 +49,9 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
     ``prefix`` is the key prefix of the per-block tasks whose completion the bar counts.
     """
     start = time.perf_counter()
-    futures = client.compute(list(collections))
+    # No graph optimization: these graphs are built by hand, and fusing renames shared tasks (pass 2 would
+    # then run every projection twice, once for the stored W and once for R and the error terms).
+    futures = client.compute(list(collections), optimize_graph=False)
     try:
         if show:
             bar = PassProgressBar(futures, label=label, prefix=prefix, block_bytes=block_bytes,

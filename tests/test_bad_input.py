@@ -149,7 +149,7 @@ def _case_truncated_chunk(tmp, rng):
     chunk = sorted((raw / "btf" / "c").rglob("*"))[-1]
     chunk.write_bytes(chunk.read_bytes()[:20])
     return ["compress", raw, tmp / "out.zarr", "-k", "2", "--workers", "1"], [raw], tmp / "out.zarr", \
-        r"cannot read btf\[.*\].*the store is damaged"
+        r"chunk btf/c/0/0/0/1/0 .*cannot read .*the store is damaged"
 
 
 def _case_output_under_a_file(tmp, rng):

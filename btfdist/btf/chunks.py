@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..profiling import stage
 from .reader import StoreReadError
 
 __all__ = ["ChunkStore", "default_read_threads"]
@@ -186,7 +187,8 @@ class ChunkStore:
             self._decode_host(ref, buf)
             _place(out, buf, ref, self)
 
-        list(_pool(threads).map(read_one, refs))
+        with stage("read + decode (host)"):
+            list(_pool(threads).map(read_one, refs))
         return out.reshape(self.n_rows, by * bx)
 
     # -- host side --------------------------------------------------------------------------------------
@@ -355,12 +357,15 @@ class _Staging(threading.local):
 
 
 _STAGING: _Staging | None = None
+_STAGING_LOCK = threading.Lock()
 
 
 def _staging() -> _Staging:
+    """This thread's staging (a thread-local object: created once per process, initialized per thread)."""
     global _STAGING
-    if _STAGING is None:
-        _STAGING = _Staging()
+    with _STAGING_LOCK:
+        if _STAGING is None:
+            _STAGING = _Staging()
     return _STAGING
 
 
@@ -414,16 +419,20 @@ def _read_device(store: ChunkStore, refs, by: int, bx: int, threads: int):
             if store.codec == "zstd":
                 store._check_frame(ref, pinned[offsets[i]:offsets[i] + min(size, 18)])
 
-        list(pool.map(read_one, range(len(batch))))
+        with stage("read files (pinned)"):
+            list(pool.map(read_one, range(len(batch))))
         with stream:
             raw = cupy.empty(int(offsets[-1]), dtype=np.uint8)
-            raw.set(pinned[: int(offsets[-1])], stream=stream)
+            with stage("host to device", device=True):
+                raw.set(pinned[: int(offsets[-1])], stream=stream)
             parts = [raw[offsets[i]:offsets[i + 1]] for i in range(len(batch))]
             if store.codec == "zstd":
-                parts = _nvcomp_decode(staging, store, batch, parts)
-            for (ref, _), part in zip(batch, parts):
-                chunk = part.view(store.dtype).reshape(store.n_rows, ty, tx)
-                out[:, ref.dy:ref.dy + ref.vy, ref.dx:ref.dx + ref.vx] = chunk[:, : ref.vy, : ref.vx]
+                with stage("decode (nvCOMP)", device=True):
+                    parts = _nvcomp_decode(staging, store, batch, parts)
+            with stage("scatter into block (GPU)", device=True):
+                for (ref, _), part in zip(batch, parts):
+                    chunk = part.view(store.dtype).reshape(store.n_rows, ty, tx)
+                    out[:, ref.dy:ref.dy + ref.vy, ref.dx:ref.dx + ref.vx] = chunk[:, : ref.vy, : ref.vx]
             keep[slot] = (raw, parts)
             events[slot] = stream.record()
     stream.synchronize()

@@ -14,7 +14,8 @@ from dask.base import tokenize
 from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, rotate, stack_r,
                       tree_reduce)
 from ..btf.chunks import ChunkStore
-from ..linalg._backend import namespace, to_numpy
+from ..linalg._backend import is_cupy, namespace, to_numpy
+from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
 from .blocks import Block, block_grid
 
@@ -63,13 +64,16 @@ def check_block_finite(data, block: Block, row_shape) -> None:
 
 
 def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype):
-    matrix, owned = _load(data, block, backend, dtype)
-    check_block_finite(matrix, block, row_shape)   # on the device: a host pass would cost more than EM-PCA
-    return block_eigenspace(matrix, k, iters, seed, block.index, check_finite=False, overwrite_block=owned)
+    with stage("read block"):
+        matrix, owned = _load(data, block, backend, dtype)
+    with stage("EM-PCA", device=backend == "cupy"):
+        check_block_finite(matrix, block, row_shape)   # on the device: a host pass would cost more than EM-PCA
+        return block_eigenspace(matrix, k, iters, seed, block.index, check_finite=False, overwrite_block=owned)
 
 
 def _merge_task(group, keep):
-    return merge_all(group, keep)
+    with stage("merge", device=any(is_cupy(space.U) for space in group)):
+        return merge_all(group, keep)
 
 
 def _to_host(space: Eigenspace) -> Eigenspace:
@@ -114,12 +118,15 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
 
 
 def _project_task(data, block, mean, U, backend, dtype):
-    m, _ = _load(data, block, backend, dtype)
+    with stage("read block"):
+        m, _ = _load(data, block, backend, dtype)
     xp = namespace(m)
-    W, terms = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index)
-    R = r_factor(W)
+    with stage("projection", device=backend == "cupy"):
+        W, terms = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index)
+        R = r_factor(W)
     shape = (block.y.stop - block.y.start, block.x.stop - block.x.start, W.shape[1])
-    return to_numpy(W).reshape(shape), to_numpy(R), terms
+    with stage("W to host"):
+        return to_numpy(W).reshape(shape), to_numpy(R), terms
 
 
 def _shared(value, name):

@@ -1,0 +1,65 @@
+"""Per-stage timings inside worker processes, for benchmarks: off unless switched on.
+
+When on (:func:`enable`; on a cluster ``client.run(btfdist.profiling.enable)``), each :func:`stage` waits for
+the GPU before and after (so asynchronous work is charged to the stage that issued it) and adds its wall time
+to a process-wide table that :func:`snapshot` returns (``client.run(btfdist.profiling.snapshot)`` collects it
+from every worker). Synchronizing removes the overlap of reading and copying, so a profiled run is slower
+than a plain one: benchmarks report both.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections import defaultdict
+
+_ENABLED = False
+_TOTALS: dict[str, float] = defaultdict(float)
+_COUNTS: dict[str, int] = defaultdict(int)
+_LOCK = threading.Lock()
+
+
+def enable(on: bool = True) -> None:
+    """Switch stage timing on or off in this process."""
+    global _ENABLED
+    _ENABLED = bool(on)
+
+
+def enabled() -> bool:
+    """Whether stage timing is on in this process."""
+    return _ENABLED
+
+
+def _sync(device: bool) -> None:
+    if device:
+        import cupy
+
+        cupy.cuda.Device().synchronize()
+
+
+@contextlib.contextmanager
+def stage(name: str, *, device: bool = False):
+    """Charge the wall time of the ``with`` body to ``name`` (GPU synchronized around it when ``device``)."""
+    if not _ENABLED:
+        yield
+        return
+    _sync(device)
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        _sync(device)
+        with _LOCK:
+            _TOTALS[name] += time.perf_counter() - start
+            _COUNTS[name] += 1
+
+
+def snapshot(reset: bool = False) -> dict[str, dict[str, float]]:
+    """``{stage: {"seconds": s, "count": n}}`` of this process (and clear it with ``reset``)."""
+    with _LOCK:
+        out = {k: {"seconds": _TOTALS[k], "count": _COUNTS[k]} for k in _TOTALS}
+        if reset:
+            _TOTALS.clear()
+            _COUNTS.clear()
+    return out
