@@ -43,8 +43,8 @@ def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None,
     budgets = []
     if host_memory:
         budgets.append(MEMORY_FRACTION * host_memory / max(threads, 1) / (HOST_COPIES * m * itemsize))
-    if gpu_memory:
-        budgets.append(MEMORY_FRACTION * gpu_memory / (GPU_COPIES * m * itemsize))
+    if gpu_memory:   # the worker's threads share its one GPU
+        budgets.append(MEMORY_FRACTION * gpu_memory / max(threads, 1) / (GPU_COPIES * m * itemsize))
     cols = int(min(budgets)) if budgets else 65536
     return max(cols, 2 * k)
 

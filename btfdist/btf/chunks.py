@@ -41,6 +41,9 @@ __all__ = ["ChunkStore", "default_read_threads"]
 # Bytes of chunk data read per GPU batch: big enough to keep many reader threads and nvCOMP busy, small
 # enough that the two pinned staging buffers stay cheap to allocate (once per worker process).
 GPU_BATCH_BYTES = 1 << 30
+# Uncompressed chunk files are read in pieces of this size, so every reader thread has work even when a batch
+# holds fewer chunks than there are threads.
+READ_PIECE_BYTES = 16 << 20
 MAX_READ_THREADS = 16
 
 _ZSTD_MAGIC = 0xFD2FB528
@@ -218,6 +221,26 @@ class ChunkStore:
             raise self._damaged(ref, f"read {got} of {size} bytes")
         return into[:size]
 
+    def _read_range(self, ref: ChunkRef, into, offset: int) -> None:
+        """Read ``into.nbytes`` bytes of a chunk file from ``offset`` into ``into`` (uint8)."""
+        try:
+            fd = os.open(ref.path, os.O_RDONLY)
+        except FileNotFoundError:
+            raise self._missing(ref) from None
+        except OSError as exc:
+            raise self._damaged(ref, f"{type(exc).__name__}: {exc}") from None
+        try:
+            view, got = memoryview(into), 0
+            while got < into.nbytes:
+                n = os.preadv(fd, [view[got:]], offset + got)
+                if not n:
+                    raise self._damaged(ref, f"ends at byte {offset + got}, expected {self.chunk_nbytes}")
+                got += n
+        except OSError as exc:
+            raise self._damaged(ref, f"{type(exc).__name__}: {exc}") from None
+        finally:
+            os.close(fd)
+
     def _decode_host(self, ref: ChunkRef, buf) -> None:
         """Decode a chunk into ``buf`` (uint8, :attr:`chunk_nbytes` long)."""
         if self.codec == "none":
@@ -234,12 +257,17 @@ class ChunkStore:
         except Exception as exc:  # numcodecs raises RuntimeError/ValueError for damaged frames
             raise self._damaged(ref, f"{type(exc).__name__}: {exc}") from None
 
-    def _check_frame(self, ref: ChunkRef, frame) -> None:
+    def _check_frame(self, ref: ChunkRef, frame, walk: bool = False) -> None:
+        """Check a zstd frame's header (and with ``walk`` its block structure) before decoding it."""
         size = zstd_content_size(frame)
         if size is None:
             raise self._damaged(ref, "not a zstd frame with its content size")
         if size != self.chunk_nbytes:
             raise self._damaged(ref, f"decodes to {size} bytes, expected {self.chunk_nbytes}")
+        if walk:
+            problem = zstd_frame_problem(frame)
+            if problem:
+                raise self._damaged(ref, problem)
 
     def _where(self, ref: ChunkRef) -> str:
         rel = os.path.relpath(ref.path, os.path.dirname(self.path))
@@ -311,6 +339,50 @@ def zstd_content_size(frame) -> int | None:
         return None
     value = int.from_bytes(head[pos:pos + size], "little")
     return value + 256 if size == 2 else value
+
+
+ZSTD_MAX_BLOCK = 128 << 10
+
+
+def zstd_frame_problem(frame) -> str | None:
+    """Why ``frame`` (one zstd frame, nothing after it) is malformed, or None.
+
+    Walks the block headers (RFC 8878, section 3.1.1.2) without decoding: a truncated, padded or garbled frame
+    is found here, before a GPU decoder reads past the end of its buffer.
+
+    >>> import numcodecs
+    >>> frame = numcodecs.Zstd().encode(bytes(range(256)) * 4096)
+    >>> zstd_frame_problem(frame) is None, zstd_frame_problem(frame[:-3]) is not None
+    (True, True)
+    """
+    data = memoryview(frame).cast("B")
+    if len(data) < 6 or struct.unpack_from("<I", data)[0] != _ZSTD_MAGIC:
+        return "not a zstd frame"
+    descriptor = data[4]
+    if descriptor & 0x08:
+        return "reserved bit set in the frame header"
+    fcs_flag, single_segment, checksum, dict_flag = descriptor >> 6, (descriptor >> 5) & 1, (descriptor >> 2) & 1, \
+        descriptor & 3
+    pos = 5 + (0 if single_segment else 1) + (0, 1, 2, 4)[dict_flag] + (1 if single_segment else 0, 2, 4, 8)[fcs_flag]
+    end = len(data)
+    while True:
+        if pos + 3 > end:
+            return f"frame truncated at byte {end} (inside a block header)"
+        header = data[pos] | (data[pos + 1] << 8) | (data[pos + 2] << 16)
+        last, kind, size = header & 1, (header >> 1) & 3, header >> 3
+        if kind == 3:
+            return f"reserved block type at byte {pos}"
+        if size > ZSTD_MAX_BLOCK:
+            return f"block of {size} bytes at byte {pos}, more than zstd allows"
+        pos += 3 + (1 if kind == 1 else size)
+        if pos > end:
+            return f"frame truncated at byte {end} (a block runs to byte {pos})"
+        if last:
+            break
+    pos += 4 if checksum else 0
+    if pos != end:
+        return f"frame is {pos} bytes but the chunk holds {end}"
+    return None
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
@@ -413,14 +485,21 @@ def _read_device(store: ChunkStore, refs, by: int, bx: int, threads: int):
         offsets = np.cumsum([0] + [size for _, size in batch])
         pinned = staging.buffer(slot, int(offsets[-1]))
 
-        def read_one(i, batch=batch, offsets=offsets, pinned=pinned):
+        def read_one(job, batch=batch, offsets=offsets, pinned=pinned):
+            i, start, stop = job
             ref, size = batch[i]
-            store._read_file(ref, pinned[offsets[i]:offsets[i] + size])
-            if store.codec == "zstd":
-                store._check_frame(ref, pinned[offsets[i]:offsets[i] + min(size, 18)])
+            base = int(offsets[i])
+            if store.codec == "none":
+                store._read_range(ref, pinned[base + start:base + stop], start)
+            else:
+                frame = store._read_file(ref, pinned[base:base + size])
+                store._check_frame(ref, frame, walk=True)   # nvCOMP must never see a malformed frame
 
+        piece = READ_PIECE_BYTES if store.codec == "none" else None
+        jobs = [(i, a, min(size, a + piece)) for i, (_, size) in enumerate(batch) for a in range(0, size, piece)] \
+            if piece else [(i, 0, size) for i, (_, size) in enumerate(batch)]
         with stage("read files (pinned)"):
-            list(pool.map(read_one, range(len(batch))))
+            list(pool.map(read_one, jobs))
         with stream:
             raw = cupy.empty(int(offsets[-1]), dtype=np.uint8)
             with stage("host to device", device=True):

@@ -11,7 +11,7 @@ import pytest
 import zarr
 from click.testing import CliRunner
 
-from btfdist.btf.chunks import ChunkStore, zstd_content_size
+from btfdist.btf.chunks import ChunkStore, zstd_content_size, zstd_frame_problem
 from btfdist.btf.layout import make_dataset, write_btf
 from btfdist.btf.lowrank import write_lowrank
 from btfdist.btf.reader import StoreReadError, checked_variable
@@ -138,6 +138,21 @@ def test_zstd_content_size():
     for n in (0, 1, 255, 256, 65791, 70000, 5_000_000):
         assert zstd_content_size(numcodecs.Zstd(level=0).encode(bytes(n))) == n
     assert zstd_content_size(b"not a frame") is None
+
+
+@pytest.mark.parametrize("kind", ["zeros", "noise", "mixed"])   # RLE, raw and compressed blocks
+def test_zstd_frame_walk(rng, kind):
+    import numcodecs
+
+    n = 700_000
+    data = {"zeros": np.zeros(n, np.uint8), "noise": rng.integers(0, 256, n, dtype=np.uint8),
+            "mixed": np.repeat(rng.integers(0, 4, n // 64, dtype=np.uint8), 64)}[kind]
+    for checksum in (False, True):
+        frame = numcodecs.Zstd(level=0, checksum=checksum).encode(data.tobytes())
+        assert zstd_frame_problem(frame) is None
+        assert "truncated" in zstd_frame_problem(frame[:-1]) or "frame is" in zstd_frame_problem(frame[:-1])
+        assert zstd_frame_problem(frame + b"\0") is not None
+        assert zstd_frame_problem(b"\0" * len(frame)) == "not a zstd frame"
 
 
 def test_compress_reads_chunks_and_agrees_with_zarr_reader(tmp_path, rng):
