@@ -168,13 +168,13 @@ def run_torch_pca(raw, k, check=True):
     return row
 
 
-def gpu_cluster(tf32=False):
+def gpu_cluster(tf32=False, threads=1):
     from dask_cuda import LocalCUDACluster
     from distributed import Client
 
     t = time.perf_counter()
     env = {"CUPY_TF32": "1"} if tf32 else {}
-    cluster = LocalCUDACluster(dashboard_address=None, threads_per_worker=1, env=env)
+    cluster = LocalCUDACluster(dashboard_address=None, threads_per_worker=threads, env=env)
     client = Client(cluster)
     client.wait_for_workers(1)
     return cluster, client, time.perf_counter() - t
@@ -200,9 +200,10 @@ def layouts(workdir, size, directions, device, threads):
         times = {}
         store.read_block(*whole, device=True)          # warm: pinned buffers, nvCOMP, page cache
         for name, fn in {
-            "gpu (pinned, nvCOMP)": lambda: store.read_block(*whole, device=True).astype(cupy.float32),
-            f"host, {threads} threads": lambda: store.read_block(*whole, threads=threads).astype(np.float32),
-            "host, 1 thread": lambda: store.read_block(*whole, threads=1).astype(np.float32),
+            "gpu (pinned, nvCOMP)": lambda: store.read_block(*whole, device=True).astype(cupy.float32, copy=False),
+            f"host, {threads} threads": lambda: store.read_block(*whole, threads=threads).astype(np.float32,
+                                                                                                   copy=False),
+            "host, 1 thread": lambda: store.read_block(*whole, threads=1).astype(np.float32, copy=False),
             "zarr-python, 1 thread": lambda: zarr.open_array(str(path / "btf"), mode="r")[...],
         }.items():
             best = float("inf")
@@ -236,6 +237,7 @@ def main():
     p.add_argument("--sweep-sizes", default="128,256,362")
     p.add_argument("--sweep-ks", default="8,16,32,64,120,180,240")
     p.add_argument("--threads", type=int, default=16)
+    p.add_argument("--gpu-threads", default="1,2", help="threads per dask-cuda worker to try in the e2e part")
     p.add_argument("--no-check", dest="check", action="store_false")
     p.add_argument("--out", required=True)
     a = p.parse_args()
@@ -262,20 +264,23 @@ def main():
                            "synth_s": t_synth, "synth_gb_s": nbytes / t_synth / GB}
         print(result["store"], flush=True)
         save()
-    if "e2e" in parts or "tf32" in parts:
-        cluster, client, t_start = gpu_cluster()
-        result["cluster_start_s"] = t_start
-        try:
-            for label, profile in (("btfdist compress --gpu (cold)", False), ("btfdist compress --gpu (warm)", False),
-                                   ("btfdist compress --gpu (warm, profiled: stages synchronized)", True)):
-                row = run_btfdist(raw, work / "out.zarr", a.k, a.iters, client, label, profile, a.check)
-                row.update(bytes=result["store"]["bytes"], device=device)
-                result["rows"].append(row)
-                print({k: v for k, v in row.items() if k != "stages"}, flush=True)
-                save()
-        finally:
-            client.close()
-            cluster.close()
+    if "e2e" in parts:
+        for gpu_threads in map(int, a.gpu_threads.split(",")):
+            cluster, client, t_start = gpu_cluster(threads=gpu_threads)
+            result.setdefault("cluster_start_s", t_start)
+            tag = f"{gpu_threads} thread{'s' if gpu_threads > 1 else ''}/worker"
+            try:
+                for label, profile in ((f"btfdist compress --gpu, {tag} (cold)", False),
+                                       (f"btfdist compress --gpu, {tag} (warm)", False),
+                                       (f"btfdist compress --gpu, {tag} (warm, profiled: stages synchronized)", True)):
+                    row = run_btfdist(raw, work / "out.zarr", a.k, a.iters, client, label, profile, a.check)
+                    row.update(bytes=result["store"]["bytes"], device=device, cluster_start_s=t_start)
+                    result["rows"].append(row)
+                    print({k: v for k, v in row.items() if k != "stages"}, flush=True)
+                    save()
+            finally:
+                client.close()
+                cluster.close()
     if "tf32" in parts:
         cluster, client, _ = gpu_cluster(tf32=True)
         try:
@@ -351,12 +356,18 @@ def markdown(result) -> str:
                          f"{r.get('pass1_s', float('nan')):.2f} | {r.get('pass2_s', float('nan')):.2f} | "
                          f"{'' if rmse is None else f'{rmse:.6g}'} |")
         profiled = [r for r in result["rows"] if r.get("stages")]
+        gpu_stages = ("host to device", "decode (nvCOMP)", "scatter into block (GPU)", "EM-PCA", "merge", "projection")
         for r in profiled:
-            lines += ["", f"Stages of '{r['method']}' (seconds summed over the worker's tasks):", ""]
+            lines += ["", f"Stages of '{r['method']}' (seconds summed over the worker's tasks; 'read block' "
+                      "contains the read, copy, decode and scatter rows):", ""]
             for worker, stages in r["stages"].items():
                 lines += ["| stage | seconds | count |", "|---|---|---|"]
                 for name, s in sorted(stages.items(), key=lambda kv: -kv[1]["seconds"]):
                     lines.append(f"| {name} | {s['seconds']:.3f} | {s['count']} |")
+                busy = sum(stages[n]["seconds"] for n in gpu_stages if n in stages)
+                lines += ["", f"GPU busy (stages that run on it, synchronized) {busy:.2f} s of "
+                          f"{r['pass1_s'] + r['pass2_s']:.2f} s in the two passes: "
+                          f"{busy / (r['pass1_s'] + r['pass2_s']):.0%}."]
     if result["layouts"]:
         keys = [k for k in result["layouts"][0] if k.endswith("GB/s")]
         lines += ["", "On-disk layouts (GB/s of float32 BTF delivered, best of 2, page-cached):", "",
