@@ -139,8 +139,8 @@ def _versions(backend: str) -> dict:
 def compress(source, out=None, *, k: int | None = None, iters: int | None = None, keep: int | None = None,
              split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
-             reader: str | None = None, client=None, cluster: dict | None = None, progress: bool = False,
-             config_file=None) -> xr.Dataset:
+             reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
+             progress: bool = False, config_file=None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -156,6 +156,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         How blocks are read from a store: "auto" (default) reads the chunk files of the layouts btfdist
         writes itself, with many threads and, on GPU workers, through pinned memory with nvCOMP decoding
         (:mod:`btfdist.btf.chunks`); "zarr" always goes through zarr-python and dask.
+    tf32 : bool, optional
+        GPU only: float32 products on TF32 tensor cores (faster, inputs rounded to 10-bit mantissas; the error
+        against float32 is in the README). Default from the config (false).
     backend : {"numpy", "cupy"}, optional
         Array library of the workers' blocks (default: CuPy on a ``gpu`` cluster, else NumPy).
     client : distributed.Client, optional
@@ -172,7 +175,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         timings per pass, bytes read and the error report. Lazily opened from ``out`` when given.
     """
     opts = resolve("compress", dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed,
-                                    block_cols=block_cols, dtype=dtype, overwrite=overwrite, reader=reader),
+                                    block_cols=block_cols, dtype=dtype, overwrite=overwrite, reader=reader,
+                                    tf32=tf32),
                    config_file=config_file)
     ds, source_name = _as_btf(source)
     store = _chunk_store(source, opts["reader"])
@@ -202,19 +206,20 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         block_bytes = n * m * cube.dtype.itemsize / len(blocks)
         params = dict(k=k, iters=opts["iters"], keep=keep, split_every=opts["split-every"], seed=opts["seed"],
                       block_cols=max_cols, n_blocks=len(blocks), dtype=compute_dtype.name, backend=backend,
-                      reader="chunks" if store is not None else "zarr")
+                      reader="chunks" if store is not None else "zarr", tf32=bool(opts["tf32"]))
 
         t0 = time.perf_counter()
         fit = build_fit(cube, blocks, row_shape, k=k, iters=opts["iters"], keep=keep,
                         split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype,
-                        store=store)
+                        store=store, tf32=bool(opts["tf32"]))
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block",
                                            n_blocks=len(blocks), block_bytes=block_bytes, show=progress)
         u = leading_basis(root, k, opts["seed"])
         # U and the mean go to every worker once, instead of riding inside the graph.
         mean_f, u_f = cl.scatter([root.mean, u], broadcast=True)
         W, R, terms = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
-                                       backend=backend, dtype=compute_dtype, n_components=k, store=store)
+                                       backend=backend, dtype=compute_dtype, n_components=k, store=store,
+                                       tf32=bool(opts["tf32"]))
         scratch = None if out is None else out.with_name(f".{out.name}.scratch-{uuid.uuid4().hex[:12]}")
         try:
             if scratch is None:

@@ -11,6 +11,7 @@ btfdist:
     block-cols: null    # texel columns per block; null = chosen from worker memory and k
     dtype: float32      # compute dtype of the large products (float32 or float64)
     overwrite: false    # replace an existing output store
+    tf32: false         # GPU: float32 products on TF32 tensor cores
     reader: auto        # auto: read chunk files directly where the layout allows (btf/chunks.py); zarr: zarr-python
   cluster:
     workers: null       # LocalCluster worker processes; null = sized to the machine

@@ -163,13 +163,15 @@ def _close(client):
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed of the EM-PCA starts [0].")
 @click.option("--dtype", type=click.Choice(["float32", "float64"]), default=None,
               help="Dtype of the large products [float32].")
+@click.option("--tf32", is_flag=True, default=None,
+              help="GPU: float32 products on TF32 tensor cores (faster; error measured in the README).")
 @click.option("--reader", type=click.Choice(["auto", "zarr"]), default=None,
               help="auto: read chunk files directly (threads; pinned memory and nvCOMP on GPUs) where the "
                    "store's layout allows; zarr: through zarr-python [auto].")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
-def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, reader, overwrite, as_json,
+def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, overwrite, as_json,
              config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
     import json
@@ -189,7 +191,8 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, rea
     client, progress = _client(config_file, **cluster)
     try:
         ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
-                 seed=seed, dtype=dtype, reader=reader, overwrite=overwrite, client=client, progress=progress,
+                 seed=seed, dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, client=client,
+                 progress=progress,
                  config_file=config_file)
     finally:
         _close(client)

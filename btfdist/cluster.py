@@ -9,6 +9,9 @@ from pathlib import Path
 from distributed import Client, LocalCluster
 
 
+GPU_THREADS_PER_WORKER = 2
+
+
 class ClusterError(ConnectionError):
     """No cluster could be made or reached (a ConnectionError, so callers treat it as bad input)."""
 
@@ -52,8 +55,10 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
             from dask_cuda import LocalCUDACluster
         except ImportError:
             raise ClusterError("--gpu needs dask-cuda and CuPy: pip install 'btfdist[gpu]'") from None
+        # Two threads per GPU worker: one block's chunks are read while another's products run (measured on
+        # an H200, 28.4 GB store: 4.5 s against 5.4 s with one thread; benchmarks/results/gpu-e2e.md).
         cluster = LocalCUDACluster(memory_limit=memory_limit, dashboard_address=address,
-                                   threads_per_worker=threads_per_worker or 1)
+                                   threads_per_worker=threads_per_worker or GPU_THREADS_PER_WORKER)
     else:
         kwargs = {}
         if workers is not None:

@@ -87,7 +87,7 @@ def compressed_factors(path):
     return g["mean"][...].reshape(-1), U, (S[:, None] * V.T)
 
 
-def run_btfdist(raw, out, k, iters, client, label, profile=False, check=True):
+def run_btfdist(raw, out, k, iters, client, label, profile=False, check=True, tf32=False):
     from btfdist import profiling
     from btfdist.api import compress
 
@@ -95,7 +95,7 @@ def run_btfdist(raw, out, k, iters, client, label, profile=False, check=True):
         client.run(profiling.enable)
         client.run(profiling.snapshot, reset=True)
     t = time.perf_counter()
-    ds = compress(str(raw), str(out), k=k, iters=iters, client=client, overwrite=True, progress=False)
+    ds = compress(str(raw), str(out), k=k, iters=iters, client=client, overwrite=True, progress=False, tf32=tf32)
     seconds = time.perf_counter() - t
     stages = None
     if profile:
@@ -168,13 +168,12 @@ def run_torch_pca(raw, k, check=True):
     return row
 
 
-def gpu_cluster(tf32=False, threads=1):
+def gpu_cluster(threads=2):
     from dask_cuda import LocalCUDACluster
     from distributed import Client
 
     t = time.perf_counter()
-    env = {"CUPY_TF32": "1"} if tf32 else {}
-    cluster = LocalCUDACluster(dashboard_address=None, threads_per_worker=threads, env=env)
+    cluster = LocalCUDACluster(dashboard_address=None, threads_per_worker=threads)
     client = Client(cluster)
     client.wait_for_workers(1)
     return cluster, client, time.perf_counter() - t
@@ -282,10 +281,12 @@ def main():
                 client.close()
                 cluster.close()
     if "tf32" in parts:
-        cluster, client, _ = gpu_cluster(tf32=True)
+        cluster, client, _ = gpu_cluster()
         try:
-            for label in ("btfdist compress --gpu, TF32 (cold)", "btfdist compress --gpu, TF32 (warm)"):
-                row = run_btfdist(raw, work / "out-tf32.zarr", a.k, a.iters, client, label, False, a.check)
+            for label, tf32 in (("btfdist compress --gpu, 2 threads/worker (warm-up)", False),
+                                ("btfdist compress --gpu, 2 threads/worker, FP32", False),
+                                ("btfdist compress --gpu --tf32, 2 threads/worker", True)):
+                row = run_btfdist(raw, work / "out-tf32.zarr", a.k, a.iters, client, label, False, a.check, tf32)
                 row.update(bytes=result["store"]["bytes"], device=device)
                 result["rows"].append(row)
                 print(row, flush=True)

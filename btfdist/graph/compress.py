@@ -22,6 +22,13 @@ from .blocks import Block, block_grid
 BACKENDS = ("numpy", "cupy")
 
 
+def _check_backend(backend: str, tf32: bool) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if tf32 and backend != "cupy":
+        raise ValueError("tf32 needs GPU workers (backend 'cupy'): NumPy has no TF32 mode")
+
+
 def _block_data(cube, store, block: Block):
     """What a block task receives: the :class:`~btfdist.btf.chunks.ChunkStore` (the task reads its own
     chunks, many at once, straight to its device) or, without one, dask's slice of the cube."""
@@ -63,7 +70,19 @@ def check_block_finite(data, block: Block, row_shape) -> None:
     )
 
 
-def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype):
+def set_tf32(on: bool) -> None:
+    """Let CuPy's float32 products use the tensor cores' TF32 mode (10-bit mantissa inputs, float32
+    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice."""
+    from cupy._core import _routines_linalg
+
+    # COMPUTE_TYPE_TF32 (7) / COMPUTE_TYPE_DEFAULT (1) of cupy/_core/_routines_linalg.pyx, as CUPY_TF32 sets
+    # them, but per run instead of per process.
+    _routines_linalg.set_compute_type(np.float32, 7 if on else 1)
+
+
+def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf32=False):
+    if backend == "cupy":
+        set_tf32(tf32)
     with stage("read block"):
         matrix, owned = _load(data, block, backend, dtype)
     with stage("EM-PCA", device=backend == "cupy"):
@@ -93,23 +112,23 @@ def _named_tree(items, func, prefix: str, split_every: int, *args):
 
 def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, keep: int | None = None,
               split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32,
-              store: ChunkStore | None = None):
+              store: ChunkStore | None = None, tf32: bool = False):
     """Pass 1: one ``empca-block`` task per block and a ``merge`` tree over them.
 
     With ``store`` (the cube's own chunk files), each block task reads its chunks itself instead of receiving
-    them through dask; ``cube`` then only gives shapes.
+    them through dask; ``cube`` then only gives shapes. ``tf32`` lets the float32 products of CuPy blocks
+    use TF32 tensor cores.
 
     Returns a delayed host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean. Building it
     computes nothing.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    _check_backend(backend, tf32)
     keep = 2 * k if keep is None else keep
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], k, iters, keep, split_every, seed, backend,
-                     np.dtype(dtype).str)
+                     np.dtype(dtype).str, tf32)
     spaces = [
         dask.delayed(_eigenspace_task, pure=True)(
-            _block_data(cube, store, b), b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype),
+            _block_data(cube, store, b), b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype), tf32,
             dask_key_name=f"empca-block-{token}-{b.index}")
         for b in blocks
     ]
@@ -117,7 +136,9 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
     return dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
 
 
-def _project_task(data, block, mean, U, backend, dtype):
+def _project_task(data, block, mean, U, backend, dtype, tf32=False):
+    if backend == "cupy":
+        set_tf32(tf32)
     with stage("read block"):
         m, _ = _load(data, block, backend, dtype)
     xp = namespace(m)
@@ -138,23 +159,25 @@ def _shared(value, name):
 
 
 def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2, backend: str = "numpy",
-                     dtype=np.float32, n_components: int | None = None, store: ChunkStore | None = None):
+                     dtype=np.float32, n_components: int | None = None, store: ChunkStore | None = None,
+                     tf32: bool = False):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
 
     ``mean`` and ``U`` are arrays (delayed once into the graph) or futures of them scattered to the
-    workers (then pass ``n_components``). ``store`` as in :func:`build_fit`.
+    workers (then pass ``n_components``). ``store`` and ``tf32`` as in :func:`build_fit`.
 
     Returns ``(W, R, terms)``: W, a dask array (ny, nx, k) of the projections (V S before the final
     rotation); R, the delayed R factor of all of W (a tree of small QRs); terms, the delayed summed
     :class:`~btfdist.linalg.ErrorTerms`. Compute them together so each block is read once.
     """
     k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
-    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str)
+    _check_backend(backend, tf32)
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str, tf32)
     mean_d = _shared(mean, f"global-mean-{token}")
     u_d = _shared(U, f"merged-basis-{token}")
     outputs = {
         b.index: dask.delayed(_project_task, pure=True, nout=3)(
-            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype),
+            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32,
             dask_key_name=f"project-{token}-{b.index}")
         for b in blocks
     }
