@@ -179,6 +179,19 @@ def gpu_cluster(threads=2):
     return cluster, client, time.perf_counter() - t
 
 
+def settle() -> float:
+    """Write back dirty pages (a store just written is still being flushed to disk, which slows the reads of
+    the runs that follow); the store stays in the page cache."""
+    t = time.perf_counter()
+    os.sync()
+    return time.perf_counter() - t
+
+
+def best_of(runs: int, fn):
+    """The fastest of ``runs`` calls of ``fn`` (rows with 'seconds')."""
+    return min((fn() for _ in range(runs)), key=lambda row: row["seconds"])
+
+
 def layouts(workdir, size, directions, device, threads):
     """Read GB/s of the on-disk layouts (logical bytes of BTF per second), and their size on disk."""
     import cupy
@@ -236,7 +249,7 @@ def main():
     p.add_argument("--sweep-sizes", default="128,256,362")
     p.add_argument("--sweep-ks", default="8,16,32,64,120,180,240")
     p.add_argument("--threads", type=int, default=16)
-    p.add_argument("--gpu-threads", default="1,2", help="threads per dask-cuda worker to try in the e2e part")
+    p.add_argument("--gpu-threads", default="2", help="threads per dask-cuda worker to try in the e2e part")
     p.add_argument("--no-check", dest="check", action="store_false")
     p.add_argument("--out", required=True)
     a = p.parse_args()
@@ -258,6 +271,7 @@ def main():
         t = time.perf_counter()
         write_lowrank(raw, size=a.size, directions=a.directions, rank=200, noise=0.01, overwrite=True)
         t_synth = time.perf_counter() - t
+        settle()
         nbytes = store_bytes(raw)
         result["store"] = {"path": raw.name, "bytes": nbytes, "shape": list(ChunkStore.open(raw).shape),
                            "synth_s": t_synth, "synth_gb_s": nbytes / t_synth / GB}
@@ -283,9 +297,9 @@ def main():
     if "tf32" in parts:
         cluster, client, _ = gpu_cluster()
         try:
-            for label, tf32 in (("btfdist compress --gpu, 2 threads/worker (warm-up)", False),
-                                ("btfdist compress --gpu, 2 threads/worker, FP32", False),
-                                ("btfdist compress --gpu --tf32, 2 threads/worker", True)):
+            for label, tf32 in (("btfdist compress --gpu (warm-up of a new cluster)", False),
+                                ("btfdist compress --gpu, FP32, same cluster", False),
+                                ("btfdist compress --gpu --tf32, same cluster", True)):
                 row = run_btfdist(raw, work / "out-tf32.zarr", a.k, a.iters, client, label, False, a.check, tf32)
                 row.update(bytes=result["store"]["bytes"], device=device)
                 result["rows"].append(row)
@@ -309,7 +323,8 @@ def main():
         try:
             if "sweep-k" in parts:
                 for k in map(int, a.sweep_ks.split(",")):
-                    row = run_btfdist(raw, work / "out.zarr", k, a.iters, client, f"k={k}", False, False)
+                    row = best_of(2, lambda: run_btfdist(raw, work / "out.zarr", k, a.iters, client, f"k={k}", False,
+                                                         False))
                     row.update(bytes=result["store"]["bytes"], device=device)
                     result["sweep_k"].append(row)
                     print({x: row[x] for x in ("k", "seconds", "pass1_s", "pass2_s")}, flush=True)
@@ -320,9 +335,9 @@ def main():
                     if size != a.size:
                         write_lowrank(path, size=size, directions=a.directions, rank=200, noise=0.01,
                                       overwrite=True)
-                    run_btfdist(path, work / "out.zarr", a.k, a.iters, client, "warm-up", False, False)
-                    row = run_btfdist(path, work / "out.zarr", a.k, a.iters, client, f"{size}^2 texels", False,
-                                      False)
+                        settle()
+                    row = best_of(2, lambda: run_btfdist(path, work / "out.zarr", a.k, a.iters, client,
+                                                         f"{size}^2 texels", False, False))
                     store = ChunkStore.open(path)
                     row.update(bytes=store_bytes(path), m=store.n_rows, n=size * size, device=device)
                     result["sweep_n"].append(row)
