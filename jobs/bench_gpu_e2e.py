@@ -237,6 +237,11 @@ def layouts(workdir, size, directions, device, threads):
     return rows
 
 
+def rewrite_markdown(json_path, md_path):
+    """Regenerate a markdown table from a saved JSON result."""
+    Path(md_path).write_text(markdown(json.loads(Path(json_path).read_text())))
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--size", type=int, default=512)
@@ -381,9 +386,10 @@ def markdown(result) -> str:
                 for name, s in sorted(stages.items(), key=lambda kv: -kv[1]["seconds"]):
                     lines.append(f"| {name} | {s['seconds']:.3f} | {s['count']} |")
                 busy = sum(stages[n]["seconds"] for n in gpu_stages if n in stages)
-                lines += ["", f"GPU busy (stages that run on it, synchronized) {busy:.2f} s of "
-                          f"{r['pass1_s'] + r['pass2_s']:.2f} s in the two passes: "
-                          f"{busy / (r['pass1_s'] + r['pass2_s']):.0%}."]
+                wall = r["pass1_s"] + r["pass2_s"]
+                lines += ["", f"GPU stages (synchronized; summed over the worker's task threads): {busy:.2f} s in "
+                          f"{wall:.2f} s of the two passes, {busy / wall:.0%} (above 100 %: the GPU stages of two "
+                          "task threads overlap, so the GPU is never idle)."]
     if result["layouts"]:
         keys = [k for k in result["layouts"][0] if k.endswith("GB/s")]
         lines += ["", "On-disk layouts (GB/s of float32 BTF delivered, best of 2, page-cached):", "",
