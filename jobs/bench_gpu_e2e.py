@@ -366,16 +366,16 @@ def markdown(result) -> str:
                   f"written in {store['synth_s']:.1f} s ({store['synth_gb_s']:.2f} GB/s, btfdist synth --lowrank). "
                   f"Cluster start (excluded below): {result.get('cluster_start_s', float('nan')):.1f} s.", ""]
     if result["rows"]:
-        lines += ["| method | seconds | GB/s (store bytes / s) | pass 1 (s) | pass 2 (s) | ABRDF RMSE |",
-                  "|---|---|---|---|---|---|"]
+        lines += ["| method | seconds | GB/s (store bytes / s) | pass 1 (s) | pass 2 (s) | rotate + write V (s) | "
+                  "ABRDF RMSE |", "|---|---|---|---|---|---|---|"]
         for r in result["rows"]:
             if "error" in r:
-                lines.append(f"| {r['method']} | failed: {r['error']} | | | | |")
+                lines.append(f"| {r['method']} | failed: {r['error']} | | | | | |")
                 continue
             rmse = r.get("abrdf_rmse")
             lines.append(f"| {r['method']} | {r['seconds']:.2f} | {r['bytes'] / r['seconds'] / GB:.2f} | "
                          f"{r.get('pass1_s', float('nan')):.2f} | {r.get('pass2_s', float('nan')):.2f} | "
-                         f"{'' if rmse is None else f'{rmse:.6g}'} |")
+                         f"{r.get('finish_s') or float('nan'):.2f} | {'' if rmse is None else f'{rmse:.6g}'} |")
         profiled = [r for r in result["rows"] if r.get("stages")]
         gpu_stages = ("host to device", "decode (nvCOMP)", "scatter into block (GPU)", "EM-PCA", "merge", "projection")
         for r in profiled:
