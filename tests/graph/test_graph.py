@@ -93,3 +93,64 @@ def test_nan_is_named_by_view_light_channel_and_texel(rng):
             ValueError, match=r"block 2 \(y 6:9, x 0:10\) contains 1 non-finite value\(s\); the first is NaN at "
                               r"view 1, light 0, channel 2, texel y=7, x=3"):
         build_fit(cube, blocks, (2, 5, 3), k=3, dtype=np.float64).compute()
+
+
+def test_pass_two_runs_each_projection_once(tmp_path, rng):
+    """W (stored), R and the error terms come from the same project task: computing them together must run it
+    once per block (graph optimization once fused copies of it into W's graph, reading every block twice)."""
+    from distributed import Client, LocalCluster
+
+    from btfdist import profiling
+    from btfdist.api import compress
+    from btfdist.btf.layout import make_dataset, write_btf
+
+    data = rng.uniform(0.1, 1.0, (3, 4, 3, 12, 6)).astype(np.float32)
+    ds = make_dataset(data, np.linspace(0, 60, 3), np.zeros(3), np.linspace(0, 75, 4), np.linspace(-90, 90, 4))
+    raw = write_btf(ds, tmp_path / "raw.zarr", tile=(3, 6))
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        profiling.enable()
+        try:
+            profiling.snapshot(reset=True)
+            out = compress(raw, tmp_path / "out.zarr", k=2, block_cols=18, client=client)
+            stages = profiling.snapshot(reset=True)
+        finally:
+            profiling.enable(False)
+    n_blocks = out.attrs["parameters"]["n_blocks"]
+    assert n_blocks == 4
+    assert stages["EM-PCA"]["count"] == n_blocks
+    assert stages["projection"]["count"] == n_blocks
+    assert stages["read block"]["count"] == 2 * n_blocks     # the data is read twice in all, not three times
+
+
+def test_profiling_is_off_by_default():
+    from btfdist import profiling
+
+    profiling.snapshot(reset=True)
+    with profiling.stage("anything"):
+        pass
+    assert profiling.snapshot() == {}
+
+
+@pytest.mark.gpu
+def test_tf32_switch_changes_float32_products_and_back():
+    import cupy
+
+    from btfdist.graph.compress import set_tf32
+
+    a = cupy.random.RandomState(0).standard_normal((512, 512), dtype=cupy.float32)
+    b = cupy.random.RandomState(1).standard_normal((512, 512), dtype=cupy.float32)
+    exact = a.astype(cupy.float64) @ b.astype(cupy.float64)
+    try:
+        set_tf32(False)
+        fp32 = a @ b
+        set_tf32(True)
+        tf32 = a @ b
+        set_tf32(False)
+        again = a @ b
+    finally:
+        set_tf32(False)
+    err = lambda x: float(cupy.linalg.norm(x - exact) / cupy.linalg.norm(exact))  # noqa: E731
+    # float32 products land near sqrt(n) eps32 ~ 1e-6 relative; TF32 rounds inputs to 10 mantissa bits (~1e-3).
+    assert err(fp32) < 1e-5 < err(tf32) < 1e-2
+    assert cupy.array_equal(fp32, again)
