@@ -47,7 +47,7 @@ def _load(data, block: Block, backend: str, dtype):
         import cupy
 
         return cupy.asarray(block_matrix), True
-    return block_matrix, not np.shares_memory(block_matrix, source)
+    return block_matrix, not np.may_share_memory(block_matrix, source)
 
 
 def check_block_finite(data, block: Block, row_shape) -> None:
