@@ -94,8 +94,8 @@ def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None,
         if host_available is not None:
             per_worker = min(per_worker, host_available)
         budgets.append(per_worker / max(threads, 1) / (copies * m * itemsize))
-    if gpu_memory:
-        budgets.append(MEMORY_FRACTION * gpu_memory / (GPU_COPIES * m * itemsize))
+    if gpu_memory:   # the worker's threads share its one GPU
+        budgets.append(MEMORY_FRACTION * gpu_memory / max(threads, 1) / (GPU_COPIES * m * itemsize))
     cols = int(min(budgets)) if budgets else 65536
     if n_columns and total_threads and total_threads > 1:
         cols = min(cols, max(n_columns // total_threads, 1))
@@ -130,6 +130,18 @@ def _as_btf(source) -> tuple[xr.Dataset, str]:
         raise TypeError(f"source must be a path, an xarray Dataset or DataArray; got {type(source).__name__}")
     validate_dataset(source)
     return source, "<in-memory dataset>"
+
+
+def _chunk_store(source, reader: str):
+    """The raw store's chunk files when ``source`` is a store whose layout :mod:`btfdist.btf.chunks` reads
+    itself (and ``reader`` is "auto"), else None: dask then reads through zarr-python."""
+    if reader not in ("auto", "zarr"):
+        raise ValueError(f"reader must be 'auto' or 'zarr', got {reader!r}")
+    if reader == "zarr" or not isinstance(source, (str, os.PathLike)):
+        return None
+    from .btf.chunks import ChunkStore
+
+    return ChunkStore.open(_absolute(source), "btf")
 
 
 def _cube(ds: xr.Dataset):
@@ -196,7 +208,8 @@ def _versions(backend: str) -> dict:
 def compress(source, out=None, *, k: int | None = None, iters: int | None = None, keep: int | None = None,
              split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
-             client=None, cluster: dict | None = None, progress: bool = False, config_file=None) -> xr.Dataset:
+             reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
+             progress: bool = False, config_file=None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -211,6 +224,13 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     k, iters, keep, split_every, seed, block_cols, dtype, overwrite
         As in ``btfdist.yaml`` (section ``compress``); None takes the configured default. Checked against
         :data:`btfdist.config.OPTIONS` (e.g. ``iters >= 1``).
+    reader : {"auto", "zarr"}, optional
+        How blocks are read from a store: "auto" (default) reads the chunk files of the layouts btfdist
+        writes itself, with many threads and, on GPU workers, through pinned memory with nvCOMP decoding
+        (:mod:`btfdist.btf.chunks`); "zarr" always goes through zarr-python and dask.
+    tf32 : bool, optional
+        GPU only: float32 products on TF32 tensor cores (faster, inputs rounded to 10-bit mantissas; the error
+        against float32 is in the README). Default from the config (false).
     backend : {"numpy", "cupy"}, optional
         Array library of the workers' blocks (default: CuPy on a ``gpu`` cluster, else NumPy).
     client : distributed.Client, optional
@@ -251,10 +271,12 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
     opts = resolve("compress", dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed,
-                                    block_cols=block_cols, dtype=dtype, overwrite=overwrite),
+                                    block_cols=block_cols, dtype=dtype, overwrite=overwrite, reader=reader,
+                                    tf32=tf32),
                    config_file=config_file)
     cluster_opts = resolve("cluster", cluster, config_file=config_file)
     ds, source_name = _as_btf(source)
+    store = _chunk_store(source, opts["reader"])
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
     n = ny * nx
@@ -283,19 +305,22 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         block_bytes = n * m * cube.dtype.itemsize / len(blocks)
         params = dict(k=k, iters=opts["iters"], keep=keep, split_every=opts["split-every"], seed=opts["seed"],
                       block_cols=max_cols, n_blocks=len(blocks), largest_block_cols=largest,
-                      dtype=compute_dtype.name, backend=backend)
+                      dtype=compute_dtype.name, backend=backend, reader="chunks" if store is not None else "zarr",
+                      tf32=bool(opts["tf32"]))
         run = dict(n_blocks=len(blocks), block_bytes=block_bytes, show=progress,
                    pause_timeout=cluster_opts["pause-timeout"])
 
         t0 = time.perf_counter()
         fit = build_fit(cube, blocks, row_shape, k=k, iters=opts["iters"], keep=keep,
-                        split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype)
+                        split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype,
+                        store=store, tf32=bool(opts["tf32"]))
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
         u = leading_basis(root, k, opts["seed"])
         # U and the mean go to every worker once, instead of riding inside the graph.
         mean_f, u_f = cl.scatter([root.mean, u], broadcast=True)
         W, R, terms = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
-                                       backend=backend, dtype=compute_dtype, n_components=k)
+                                       backend=backend, dtype=compute_dtype, n_components=k, store=store,
+                                       tf32=bool(opts["tf32"]))
         scratch = None if out is None else out.with_name(f".{out.name}.scratch-{uuid.uuid4().hex[:12]}")
         try:
             if scratch is None:
@@ -473,7 +498,7 @@ def _commit(tmp: Path, path: Path, overwrite: bool) -> None:
 
 
 def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block_cols: int | None = None,
-             progress: bool = False) -> dict:
+             reader: str | None = None, progress: bool = False) -> dict:
     """Error report of a compressed BTF against its raw data, computed out-of-core block by block.
 
     Parameters
@@ -487,6 +512,8 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     block_cols : int, optional
         Texels per block; default from the workers' memory (:data:`EVALUATE_BYTES_PER_VALUE` per value) and
         at least one block per worker thread where the chunks allow it.
+    reader : {"auto", "zarr"}, optional
+        As in :func:`compress`.
     progress : bool
         Draw a progress bar on stderr.
 
@@ -498,6 +525,7 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         centred energy), the sizes, ``n_blocks`` and ``seconds``. Every value is JSON (``allow_nan=False``).
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
+    store = _chunk_store(raw, reader or resolve("compress")["reader"])
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
     with _in_this_process():
@@ -518,7 +546,7 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         res.check_fits(EVALUATE_BYTES_PER_VALUE * m * largest,
                        f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
         mean_f, us_f = cl.scatter([mean, U * S], broadcast=True)
-        terms = build_evaluate(cube, blocks, mean_f, us_f, V)
+        terms = build_evaluate(cube, blocks, mean_f, us_f, V, store=store)
         (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix="evaluate-block",
                                               n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                               show=progress, pause_timeout=cluster_opts["pause-timeout"])

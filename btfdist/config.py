@@ -98,6 +98,8 @@ OPTIONS: dict[str, dict[str, Option]] = {
         "block-cols": Option(int, nullable=True, minimum=1),
         "dtype": Option(str, choices=("float32", "float64")),
         "overwrite": Option(bool),
+        "tf32": Option(bool),
+        "reader": Option(str, choices=("auto", "zarr")),
     },
     "cluster": {
         "workers": Option(int, nullable=True, minimum=1),

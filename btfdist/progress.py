@@ -123,7 +123,9 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
     from .cluster import ClusterError, WorkerMemoryError
 
     start = time.perf_counter()
-    futures = client.compute(list(collections))
+    # No graph optimization: these graphs are built by hand, and fusing renames shared tasks (pass 2 would
+    # then run every projection twice, once for the stored W and once for R and the error terms).
+    futures = client.compute(list(collections), optimize_graph=False)
     watch = PauseWatch(client, futures, pause_timeout) if pause_timeout else None
     try:
         if show:
