@@ -80,6 +80,7 @@ class Option:
     check: Callable[[Any], str | None] | None = None
 
     def describe(self) -> str:
+        """The accepted values in words, for messages (``"int or null"``)."""
         if self.kind == "size":
             names = ["a size like 4GiB", "auto"]
         else:

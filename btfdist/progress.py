@@ -86,6 +86,7 @@ class PauseWatch:
                 return
 
     def stop(self):
+        """End the watch (the pass is over)."""
         self._stop.set()
 
 

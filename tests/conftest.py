@@ -1,11 +1,11 @@
 """Shared fixtures: the array backend (NumPy always, CuPy on a GPU machine) and a seeded generator; the
 Hypothesis profile; the opt-in for tests marked ``slow``."""
 
-import os
-
 import numpy as np
 import pytest
 from hypothesis import settings
+
+from _suite import run_slow_tests
 
 # Every run tests the same examples, a newcomer's first `pytest -q` and CI alike: derandomized, and no
 # example database (a saved failure would otherwise be replayed first on one machine only). A red run is then
@@ -13,12 +13,6 @@ from hypothesis import settings
 settings.register_profile("ci", derandomize=True, database=None, deadline=None, print_blob=True)
 settings.register_profile("explore", deadline=None, print_blob=True)
 settings.load_profile("ci")
-
-
-def run_slow_tests(runslow: bool, environ=os.environ) -> bool:
-    """Whether tests marked ``slow`` run: with ``--runslow``, or when the ``CI`` variable is set to anything
-    but an empty, ``0``, ``false`` or ``no`` value (CI services set ``CI=true``; so does ``.ci/run``)."""
-    return runslow or environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
 
 
 def pytest_addoption(parser):

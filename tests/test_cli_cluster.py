@@ -294,7 +294,7 @@ def test_a_damaged_chunk_is_one_line_and_the_worker_record_goes_to_the_log(dirs)
     raw = _damaged(client)
     r = run_cli("compress", raw, client / "out.zarr", "-k", 2, "--workers", 1, env=env_with(logs))
     assert r.returncode == 1
-    line = assert_one_error_line(r.stderr, r"cannot read btf\[.*\].*the store is damaged")
+    line = assert_one_error_line(r.stderr, r"raw.zarr: .*cannot read.*the store is damaged")
     log = logged_file(line)
     assert log.parent == logs and "Compute Failed" in log.read_text() and "StoreReadError" in log.read_text()
     # --verbose keeps the cluster's records on stderr and writes no log file.

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from hypothesis import settings
 
-from conftest import run_slow_tests
+from _suite import run_slow_tests
 
 ROOT = Path(__file__).parents[1]
 
