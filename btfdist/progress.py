@@ -134,9 +134,12 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
                                   scheduler=client.scheduler.address)
             LoopRunner(loop=client.loop).run_sync(bar.listen)
         values = client.gather(futures)
-    except CancelledError:
+    except CancelledError as exc:
         if watch is not None and watch.reason:
             raise WorkerMemoryError(f"{label}: {watch.reason}") from None
+        if getattr(exc, "reason", None) == "scheduler-connection-lost":  # the client cancels on losing it
+            raise ClusterError(f"{label}: lost the connection to the scheduler at {client.scheduler.address} "
+                               "(its futures were cancelled)") from None
         raise
     except CommClosedError as exc:
         raise ClusterError(f"{label}: lost the connection to the scheduler at {client.scheduler.address} "

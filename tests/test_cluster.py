@@ -30,7 +30,8 @@ def test_dashboard_serves_the_bokeh_status_page_on_localhost_only():
         link = dashboard_link(client)
         assert urlparse(link).hostname == "127.0.0.1", link
         running = client.submit(time.sleep, 3, pure=False)
-        while not client.processing() or not any(client.processing().values()):
+        deadline = time.monotonic() + 30
+        while not any(client.processing().values()) and time.monotonic() < deadline:
             time.sleep(0.05)
         with urllib.request.urlopen(link, timeout=60) as page:
             assert page.status == 200
