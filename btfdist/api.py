@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-import shutil
 import time
-import uuid
 from pathlib import Path
 
 import dask.array as da
@@ -16,6 +14,7 @@ import xarray as xr
 from . import __version__
 from . import progress as _progress
 from .btf.layout import BTFFormatError, ROW_DIMS, is_zarr_store, open_btf, validate_dataset
+from .btf.output import AtomicOutput, Scratch, check_output, compute_writes, mark
 from .btf.reader import checked_variable
 from .config import resolve
 from .graph import build_fit, build_projection, plan_blocks, rotate_store
@@ -99,17 +98,6 @@ def _client_for(client, cluster: dict | None, config_file):
             cluster.close()
 
 
-def _check_output(out: Path, overwrite: bool) -> None:
-    if out.exists() or out.is_symlink():
-        if not overwrite:
-            raise FileExistsError(f"{out} already exists; pass overwrite=True (CLI: --overwrite) to replace it")
-        if not is_zarr_store(out):
-            raise FileExistsError(f"refusing to overwrite {out}: it is not a Zarr store")
-    parent = out.parent if str(out.parent) else Path(".")
-    if parent.exists() and not parent.is_dir():
-        raise NotADirectoryError(f"cannot write {out}: {parent} is not a directory")
-
-
 def _versions(backend: str) -> dict:
     import dask as _dask
     import distributed
@@ -170,7 +158,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         raise ValueError(f"dtype must be float32 or float64, got {opts['dtype']}")
     out = None if out is None else Path(out)
     if out is not None:
-        _check_output(out, opts["overwrite"])
+        check_output(out, [source], overwrite=opts["overwrite"])
 
     with _client_for(client, cluster, config_file) as cl:
         from .cluster import worker_memory, worker_threads
@@ -195,7 +183,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         mean_f, u_f = cl.scatter([root.mean, u], broadcast=True)
         W, R, terms = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
                                        backend=backend, dtype=compute_dtype, n_components=k)
-        scratch = None if out is None else out.with_name(f".{out.name}.scratch-{uuid.uuid4().hex[:12]}")
+        scratch = None if out is None else Scratch(out, "W.zarr")  # marked: a killed run's is cleaned up later
         try:
             if scratch is None:
                 W = W.persist()
@@ -203,12 +191,11 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                                                                n_blocks=len(blocks), block_bytes=block_bytes,
                                                                show=progress)
             else:
-                out.parent.mkdir(parents=True, exist_ok=True)
-                store = W.to_zarr(str(scratch), compute=False, zarr_format=3)
+                store = W.to_zarr(str(scratch.path), compute=False, zarr_format=3)
                 (_, R_val, terms_val), t_proj = _progress.compute(
                     cl, [store, R, terms], label="pass 2", prefix="project", n_blocks=len(blocks),
                     block_bytes=block_bytes, show=progress)
-                W = da.from_zarr(str(scratch))
+                W = da.from_zarr(str(scratch.path))
             data_norm = math.sqrt(terms_val.data_sq)
             final = finish_projection(R_val, u, data_norm, compute_dtype)
             V = rotate_store(W, final.rotation)
@@ -236,11 +223,11 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 result.attrs["timings_s"]["total"] = time.perf_counter() - t0
                 return result
             result.attrs["timings_s"]["total"] = None  # filled in once V is written, before the rename
-            write_compressed(result, out, overwrite=opts["overwrite"],
+            write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source],
                              before_commit=lambda path: _finish_attrs(path, t2, t0))
         finally:
-            if scratch is not None:
-                shutil.rmtree(scratch, ignore_errors=True)
+            if scratch is not None:  # _progress.compute and write_compressed return once no task writes there
+                scratch.remove()
     return xr.open_zarr(out, consolidated=False)
 
 
@@ -272,27 +259,37 @@ def _finish_attrs(path: Path, t_write_start: float, t0: float) -> None:
     group.attrs["timings_s"] = timings
 
 
-def write_compressed(ds: xr.Dataset, out, *, overwrite: bool = False, before_commit=None) -> Path:
-    """Write a compressed BTF Dataset to a Zarr store atomically: to a hidden temporary sibling, then
-    renamed into place (``before_commit(temporary_path)`` runs in between)."""
-    out = Path(out)
-    _check_output(out, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.with_name(f".{out.name}.partial-{uuid.uuid4().hex[:12]}")
-    try:
-        ds.to_zarr(str(partial), mode="w-", zarr_format=3, consolidated=False)
+def write_compressed(ds: xr.Dataset, out, *, overwrite: bool = False, before_commit=None, inputs=()) -> Path:
+    """Write a compressed BTF Dataset to a Zarr store, atomically (see :mod:`btfdist.btf.output`).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        The compressed BTF; the store or file it was read from (``ds.encoding["source"]``) counts as an input.
+    out : str or path-like
+        The store to write; its root attributes get ``btfdist_written``.
+    overwrite : bool
+        Replace an existing store that btfdist wrote (and nothing else).
+    before_commit : callable, optional
+        Called with the temporary store's path once it is written, before it is renamed onto ``out``.
+    inputs : iterable, optional
+        Further inputs that ``out`` may not be, contain or lie inside.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    OutputError, FileExistsError, NotADirectoryError
+        As :func:`btfdist.btf.output.check_output`.
+    """
+    with AtomicOutput(out, [ds, *inputs], overwrite=overwrite) as partial:
+        compute_writes(ds.assign_attrs(mark(ds.attrs)).to_zarr(str(partial), mode="w-", zarr_format=3,
+                                                              consolidated=False, compute=False))
         if before_commit is not None:
             before_commit(partial)
-        _commit(partial, out, overwrite)
-    finally:
-        shutil.rmtree(partial, ignore_errors=True)
-    return out
-
-
-def _commit(tmp: Path, path: Path, overwrite: bool) -> None:
-    from .btf.layout import _commit as commit
-
-    commit(tmp, path, overwrite)
+    return Path(out)
 
 
 def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block_cols: int | None = None,

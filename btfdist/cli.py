@@ -1,13 +1,18 @@
 """``btfdist`` command line: a thin click layer over the library.
 
 Contract: ``--help`` on every command; exit 0 on success; bad input exits non-zero with one line
-``error: ...`` on stderr and no traceback.
+``error: ...`` on stderr and no traceback. SIGINT (Ctrl-C) and SIGTERM stop a command the same way, after
+its temporaries are removed: one line ``error: interrupted`` (exit 130) or ``error: interrupted (SIGTERM)``
+(exit 143 = 128 + 15).
 """
 
 from __future__ import annotations
 
+import functools
+import signal
 import sys
-from pathlib import Path
+import threading
+import warnings
 
 import click
 
@@ -16,14 +21,46 @@ import click
 _INPUT_ERRORS = (ValueError, OSError, IndexError)
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that the same cleanup runs."""
+
+
+def _on_sigterm(signum, frame):
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends the process at once
+    raise _Terminated()
+
+
+def _interrupted(err: KeyboardInterrupt):
+    if isinstance(err, _Terminated):
+        click.echo("error: interrupted (SIGTERM)", err=True)
+        sys.exit(128 + signal.SIGTERM)
+    click.echo("error: interrupted", err=True)
+    sys.exit(128 + signal.SIGINT)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None, *, default):
+    from .btf.output import LeftoverWarning
+
+    if issubclass(category, LeftoverWarning):  # a note for the user, not for a developer: one line
+        click.echo(f"warning: {message}", err=True)
+    else:
+        default(message, category, filename, lineno, file, line)
+
+
 class _Group(click.Group):
     """A click group that reports every usage or input error as a single ``error: ...`` line."""
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        main_thread = threading.current_thread() is threading.main_thread()  # signal handlers live there
+        previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
         try:
-            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+            with warnings.catch_warnings():
+                warnings.showwarning = functools.partial(_show_warning, default=warnings.showwarning)
+                rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except KeyboardInterrupt as err:  # raised outside click's own handling
+            _interrupted(err)
         except click.exceptions.Exit as stop:
             sys.exit(stop.exit_code)
         except click.ClickException as err:
@@ -34,12 +71,17 @@ class _Group(click.Group):
                 hint = f" (see '{ctx.command_path} --help')"
             click.echo(f"error: {message}{hint}", err=True)
             sys.exit(err.exit_code)
-        except click.exceptions.Abort:
+        except click.exceptions.Abort as err:
+            if isinstance(err.__cause__, KeyboardInterrupt):  # click turns Ctrl-C into Abort
+                _interrupted(err.__cause__)
             click.echo("error: aborted", err=True)
             sys.exit(1)
         except _INPUT_ERRORS as err:
             click.echo(f"error: {' '.join(str(err).split())}", err=True)
             sys.exit(1)
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
         # --help and friends return an exit code; commands return None on success.
         sys.exit(rv if isinstance(rv, int) else 0)
 
@@ -159,7 +201,7 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, ove
     from .api import compress as run
     from .btf.layout import open_btf
 
-    from .api import _check_output
+    from .btf.output import check_output
     from .config import resolve
     from .linalg._validation import check_rank
 
@@ -167,7 +209,7 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, ove
     ds = open_btf(raw)
     n_view, n_light, n_channel, ny, nx = ds["btf"].shape
     check_rank(resolve("compress", {"k": k}, config_file=config_file)["k"], n_view * n_light * n_channel, ny * nx)
-    _check_output(Path(out), bool(resolve("compress", {"overwrite": overwrite}, config_file=config_file)["overwrite"]))
+    check_output(out, [raw], overwrite=bool(resolve("compress", {"overwrite": overwrite}, config_file=config_file)["overwrite"]))
     client, progress = _client(config_file, **cluster)
     try:
         ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
@@ -257,11 +299,12 @@ def _range(text):
 def decode(compressed, out, view, light, view_dir, light_dir, y, x, exposure, overwrite):
     """Decode part of the compressed BTF COMPRESSED into OUT (.png for one view/light pair, or .npy)."""
     from .api import _open_compressed
-    from .btf.decode import decode as run, nearest_direction, write_decoded
+    from .btf.decode import check_decoded_output, decode as run, nearest_direction, write_decoded
 
     if view is not None and view_dir is not None or light is not None and light_dir is not None:
         raise click.UsageError("give an index or a direction for view and light, not both")
     ds = _open_compressed(compressed)
+    check_decoded_output(out, [compressed], overwrite=overwrite)  # before decoding
     v = nearest_direction(ds, "view", *view_dir) if view_dir else _range(view)
     l_ = nearest_direction(ds, "light", *light_dir) if light_dir else _range(light)
     decoded = run(ds, view=v, light=l_, y=_range(y), x=_range(x))
@@ -306,7 +349,9 @@ def import_dfmf(src, out, orthonormalize, overwrite):
     """Read the Bonn DFMF file SRC into a compressed-BTF Zarr store OUT."""
     from .api import write_compressed
     from .btf.dfmf import import_dfmf as run
+    from .btf.output import check_output
 
+    check_output(out, [src], overwrite=overwrite)  # before reading SRC
     click.echo(f"wrote {write_compressed(run(src, orthonormalize=orthonormalize), out, overwrite=overwrite)}")
 
 

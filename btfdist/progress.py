@@ -46,8 +46,12 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
             show: bool = True):
     """Compute ``collections`` on ``client`` and return their values, drawing a :class:`PassProgressBar`.
 
-    ``prefix`` is the key prefix of the per-block tasks whose completion the bar counts.
+    ``prefix`` is the key prefix of the per-block tasks whose completion the bar counts. On an error or an
+    interrupt the futures are cancelled and this returns (raises) only once no task of theirs still runs, so
+    that the caller may remove what they were writing into (:func:`btfdist.btf.output.stop_futures`).
     """
+    from .btf.output import stop_futures
+
     start = time.perf_counter()
     futures = client.compute(list(collections))
     try:
@@ -56,6 +60,9 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
                                   scheduler=client.scheduler.address)
             LoopRunner(loop=client.loop).run_sync(bar.listen)
         values = client.gather(futures)
+    except BaseException:
+        stop_futures(client, futures)
+        raise
     finally:
         for f in futures:
             f.release()

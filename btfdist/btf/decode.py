@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
 
 from .directions import to_vectors
+from .output import AtomicOutput, check_output
 
 SELECTABLE = ("view", "light", "channel", "y", "x")
 
@@ -59,7 +58,8 @@ def decode(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=Non
 
     Returns
     -------
-    xarray.DataArray ``btf[view, light, channel, y, x]`` (all five dims kept), float32.
+    xarray.DataArray ``btf[view, light, channel, y, x]`` (all five dims kept), float32; its
+    ``encoding["source"]`` is the compressed store's, when it was opened from one.
 
     Raises
     ------
@@ -82,20 +82,79 @@ def decode(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=Non
                       ("light_phi", "light")):
         if name in compressed.coords:
             coords[name] = (dim, compressed[name].values[sel[dim]])
-    return xr.DataArray(values.astype(np.float32), dims=SELECTABLE, coords=coords, name="btf")
+    decoded = xr.DataArray(values.astype(np.float32), dims=SELECTABLE, coords=coords, name="btf")
+    if "source" in compressed.encoding:  # so that write_decoded knows the store it came from
+        decoded.encoding["source"] = compressed.encoding["source"]
+    return decoded
 
 
-def write_decoded(decoded: xr.DataArray, path, *, exposure: float | None = None, overwrite: bool = False) -> Path:
-    """Write a decoded selection: ``.npy`` (the array as is) or ``.png`` (one view/light pair, RGB channels,
-    tone-mapped to sRGB). Written to a temporary sibling and renamed into place."""
+# First bytes of each kind of file write_decoded writes: an existing file is replaced only if it is one.
+_MAGIC = {".npy": b"\x93NUMPY", ".png": b"\x89PNG\r\n\x1a\n"}
+
+
+def check_decoded_output(path, inputs=(), *, overwrite: bool = False) -> Path:
+    """Check a :func:`write_decoded` target before decoding: its suffix, the inputs, an existing file.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The ``.npy`` or ``.png`` file to write.
+    inputs : iterable
+        The compressed store (path or Dataset opened from it); ``path`` may not lie inside it.
+    overwrite : bool
+        Replace an existing file of the same type.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    ValueError
+        If ``path`` does not end in ``.npy`` or ``.png``.
+    OutputError, FileExistsError, NotADirectoryError
+        As :func:`btfdist.btf.output.check_output`.
+    """
     path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists; pass --overwrite to replace it")
     suffix = path.suffix.lower()
-    if suffix not in (".npy", ".png"):
+    if suffix not in _MAGIC:
         raise ValueError(f"output must end in .npy or .png, got {path.name}")
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}{suffix}")
-    try:
+    return check_output(path, inputs, overwrite=overwrite, kind="file", magic=_MAGIC[suffix])
+
+
+def write_decoded(decoded: xr.DataArray, path, *, exposure: float | None = None, overwrite: bool = False,
+                  inputs=()) -> Path:
+    """Write a decoded selection: ``.npy`` (the array as is) or ``.png`` (one view/light pair, RGB channels,
+    tone-mapped to sRGB), atomically (see :mod:`btfdist.btf.output`).
+
+    Parameters
+    ----------
+    decoded : xarray.DataArray
+        What :func:`decode` returned; the compressed store it came from counts as an input.
+    path : str or path-like
+        ``.npy`` or ``.png`` file.
+    exposure : float, optional
+        PNG only: linear scale before sRGB encoding (default from the data).
+    overwrite : bool
+        Replace an existing file of the same type (never a folder).
+    inputs : iterable, optional
+        Further inputs ``path`` may not be or lie inside.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    ValueError
+        A wrong suffix, or a PNG of more than one view/light pair.
+    OutputError, FileExistsError
+        As :func:`check_decoded_output`.
+    """
+    inputs = [decoded, *inputs]
+    path = check_decoded_output(path, inputs, overwrite=overwrite)
+    suffix = path.suffix.lower()
+    with AtomicOutput(path, inputs, overwrite=overwrite, kind="file", magic=_MAGIC[suffix]) as tmp:
         if suffix == ".npy":
             np.save(tmp, decoded.values)
         else:
@@ -112,7 +171,4 @@ def write_decoded(decoded: xr.DataArray, path, *, exposure: float | None = None,
             image = np.moveaxis(decoded.values[0, 0], 0, -1)
             encoded, _ = tone_map(image, exposure)
             plt.imsave(tmp, encoded[..., 0] if encoded.shape[-1] == 1 else encoded, cmap="gray")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path

@@ -69,16 +69,18 @@ from __future__ import annotations
 
 import os
 import struct
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
 
+from .output import AtomicOutput
+
 __all__ = ["DFMFError", "LOG_TRANSFORM", "export_dfmf", "import_dfmf"]
 
 SIGNATURE = b"!DFMF08FCR"
+_MAGIC = b"!DFMF"  # what every DFMF file starts with: an existing file is replaced only if it is one
 META_VERSION = 4  # the version btflib writes; this reader knows 1 to 4
 LOG_EPS = 1e-5
 LOG_TRANSFORM = "log(x + 1e-5)"  # attrs["value_transform"] of a Dataset whose factors model log values
@@ -176,24 +178,29 @@ def export_dfmf(compressed: xr.Dataset, path, *, scalar: str = "float32", log_tr
 
     Raises
     ------
+    OutputError
+        If ``path`` is or lies inside the store ``compressed`` was opened from.
     FileExistsError
-        If ``path`` exists and ``overwrite`` is false.
+        If ``path`` exists and ``overwrite`` is false, or it exists and is not a DFMF file (a folder, say).
     ValueError
         If the Dataset is not a compressed BTF, holds non-finite values, does not fit ``scalar``, or
         ``log_transform`` disagrees with its attributes. Nothing is written then.
 
     Notes
     -----
-    The file is first written to a temporary sibling and then moved onto ``path`` with ``os.replace``, so
-    ``path`` is either absent, the old file or the complete new one.
+    The file is first written into a hidden sibling folder and then renamed onto ``path`` (see
+    :mod:`btfdist.btf.output`), so ``path`` is either absent, the old file or the complete new one. It is
+    created as ``open()`` creates files: mode ``0o666`` less the umask.
     """
     path = Path(path)
     if scalar not in _SCALARS:
         raise ValueError(f"scalar must be one of {sorted(_SCALARS)}, got {scalar!r}")
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
-    dfmf = _from_dataset(compressed, _SCALARS[scalar], log_transform)
-    _write_atomic(path, dfmf, overwrite)
+    with AtomicOutput(path, [compressed], overwrite=overwrite, kind="file", magic=_MAGIC) as tmp:
+        dfmf = _from_dataset(compressed, _SCALARS[scalar], log_transform)
+        with open(tmp, "wb") as fh:
+            _write(fh, dfmf)
+            fh.flush()
+            os.fsync(fh.fileno())
     return path
 
 
@@ -228,7 +235,9 @@ def import_dfmf(path, *, orthonormalize: bool = False) -> xr.Dataset:
     """
     path = Path(path)
     dfmf = _read(path)
-    return _to_dataset(dfmf, path, orthonormalize=orthonormalize)
+    ds = _to_dataset(dfmf, path, orthonormalize=orthonormalize)
+    ds.encoding["source"] = str(path)  # as xarray's readers do: writers then refuse to write over the file
+    return ds
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -335,22 +344,6 @@ def _encode(text, size: int | None, what: str) -> bytes:
     if size is not None and len(data) > size:
         raise ValueError(f"the {what} string is {len(data)} bytes long; the DFMF header holds {size}")
     return data
-
-
-def _write_atomic(path: Path, dfmf: _DFMF, overwrite: bool) -> None:
-    """Write to a temporary sibling, then ``os.replace`` it onto ``path`` (same directory, so atomic)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            _write(fh, dfmf)
-            fh.flush()
-            os.fsync(fh.fileno())
-        if path.exists() and not overwrite:  # created by someone else while we were writing
-            raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _write(fh, f: _DFMF) -> None:

@@ -36,9 +36,7 @@ from __future__ import annotations
 import functools
 import io
 import re
-import shutil
 import threading
-import uuid
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -49,6 +47,7 @@ import numpy as np
 
 from .directions import UBO2003, UBO2014, check_angles
 from .layout import choose_tile, make_dataset, write_btf
+from .output import Scratch, check_output, compute_writes
 
 __all__ = ["ImageImportError", "import_images", "srgb_to_linear"]
 
@@ -119,8 +118,10 @@ def import_images(src, dst, *, layout: str = "auto", overwrite: bool = False, tr
     ------
     FileNotFoundError
         If ``src`` does not exist.
+    OutputError
+        If ``dst`` is, contains or lies inside ``src``.
     FileExistsError
-        If ``dst`` exists and ``overwrite`` is false.
+        If ``dst`` exists and ``overwrite`` is false, or exists and is not a store btfdist wrote.
     ImageImportError
         For a source that is neither folder nor zip, no images, names without directions, duplicate or
         missing (view, light) pairs, images of different shapes, and unreadable or truncated images.
@@ -136,8 +137,7 @@ def import_images(src, dst, *, layout: str = "auto", overwrite: bool = False, tr
         tile = _check_tile(tile)
     if not src.exists():
         raise FileNotFoundError(f"{src} does not exist")
-    if (dst.exists() or dst.is_symlink()) and not overwrite:
-        raise FileExistsError(f"{dst} already exists; pass overwrite=True to replace it")
+    check_output(dst, [src], overwrite=overwrite)
     source = _Source(src)
     try:
         return _import(source, dst, layout, overwrite, transfer, dtype, tile, sampling, attrs)
@@ -165,8 +165,7 @@ def _import(source, dst, layout, overwrite, transfer, dtype, tile, sampling, att
         sampling = _shipped_name(views, lights)
 
     dst.parent.mkdir(parents=True, exist_ok=True)  # only now: every check above has passed
-    staging = dst.with_name(f".{dst.name}.staging-{uuid.uuid4().hex[:12]}")
-    try:
+    with Scratch(dst, "staging.zarr") as staging:
         array = _stage(source, grid, staging, shape, tile, transfer)
         ds = make_dataset(
             array, [v[0] for v in views], [v[1] for v in views], [d[0] for d in lights],
@@ -176,8 +175,6 @@ def _import(source, dst, layout, overwrite, transfer, dtype, tile, sampling, att
             attrs={"image_layout": layout, "image_transfer": transfer, **(attrs or {})},
         )
         return write_btf(ds, dst, overwrite=overwrite, tile=tile, dtype=out_dtype.name)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
 
 
 def _check_tile(tile) -> tuple[int, int]:
@@ -476,7 +473,7 @@ def _stage(source: _Source, grid, staging: Path, shape, tile, transfer) -> da.Ar
     # Tasks return their error instead of raising it: a raise would let the scheduler give up while other
     # tasks still write into the staging store we are about to delete, and the first error in (view, light)
     # order is the same on every run.
-    errors = [err for err in dask.compute(*tasks) if err is not None]
+    errors = [err for err in compute_writes(*tasks) if err is not None]
     if errors:
         raise errors[0]
     return da.from_zarr(zarr.open_array(str(staging), mode="r"))

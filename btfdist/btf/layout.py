@@ -15,9 +15,6 @@ contiguous range of matrix columns and :func:`as_matrix` is a reshape without da
 
 from __future__ import annotations
 
-import os
-import shutil
-import uuid
 from pathlib import Path
 
 import dask
@@ -26,6 +23,7 @@ import numpy as np
 import xarray as xr
 
 from .directions import check_angles
+from .output import AtomicOutput, compute_writes, mark
 
 __all__ = [
     "BTFFormatError", "COLUMN_ORDER", "DIMS", "REQUIRED_ATTRS", "ROW_ORDER", "as_matrix", "choose_tile",
@@ -271,23 +269,28 @@ def is_zarr_store(path) -> bool:
 def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compute: bool = True):
     """Write a raw BTF to a Zarr v3 store, atomically and chunk by chunk.
 
-    The store is written to a temporary sibling directory and renamed into place once complete, so ``path``
-    never holds a half-written store: after a failure it is as before.
+    The store is written into a hidden sibling folder and renamed into place once complete, so ``path``
+    never holds a half-written store: after a failure it is as before (see :mod:`btfdist.btf.output`). Its
+    root attributes carry ``btfdist_written`` (the btfdist version), which later ``overwrite=True`` writes
+    require.
 
     Parameters
     ----------
     ds : xarray.Dataset
-        A raw BTF (see :func:`make_dataset`); NumPy- or dask-backed, any chunking.
+        A raw BTF (see :func:`make_dataset`); NumPy- or dask-backed, any chunking. When it was opened from a
+        store, ``path`` may not be, contain or lie inside that store.
     path : str or path-like
         Target directory (``*.zarr`` by convention). Missing parent directories are created.
     overwrite : bool
-        Replace an existing Zarr store at ``path`` (never anything that is not a Zarr store).
+        Replace an existing store at ``path``, if btfdist wrote it and it holds nothing else.
     tile : (int, int), optional
         (y, x) extent of a chunk; default :func:`choose_tile` (64-128 MiB chunks).
     dtype : {None, "float16", "float32", "float64"}
         On-disk dtype; default the data's.
     compute : bool
-        Write now (default) or return a ``dask.delayed`` object that writes and renames when computed.
+        Write now (default) or return a ``dask.delayed`` object that writes and renames when computed (until
+        then the data sits in a marked temporary that the next write to ``path`` removes if this process has
+        ended).
 
     Returns
     -------
@@ -298,13 +301,14 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compu
     ------
     BTFFormatError
         If ``ds`` is not a raw BTF.
+    OutputError
+        If ``path`` is, contains or lies inside the store ``ds`` was opened from.
     FileExistsError
-        If ``path`` exists and ``overwrite`` is false, or exists and is not a Zarr store.
+        If ``path`` exists and ``overwrite`` is false, or exists and is not a store btfdist wrote.
     """
     ds = _as_dataset(ds)
     validate_dataset(ds, check_chunks=False)
     path = Path(path)
-    _check_target(path, overwrite)
     out_dtype = np.dtype(ds["btf"].dtype if dtype is None else dtype)
     if out_dtype not in FLOAT_DTYPES:
         raise ValueError(f"dtype must be float16, float32 or float64, got {out_dtype}")
@@ -313,77 +317,24 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compu
     data = _column_chunked(ds["btf"].data, tile).astype(out_dtype)
     out = ds.drop_encoding()  # encodings of an opened store (old chunks, dtype) must not leak into the new one
     out["btf"] = (DIMS, data, ds["btf"].attrs)
+    out.attrs = mark(out.attrs)
     encoding = {"btf": {"chunks": data.chunksize}}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _sibling(path, "tmp")
+    writer = AtomicOutput(path, [ds], overwrite=overwrite)
     try:
         # consolidated=False: consolidated metadata is not part of the Zarr v3 spec (zarr warns about it).
-        delayed = out.to_zarr(tmp, mode="w-", zarr_format=3, consolidated=False, encoding=encoding,
+        delayed = out.to_zarr(writer.path, mode="w-", zarr_format=3, consolidated=False, encoding=encoding,
                               compute=False)
         if compute:
-            _compute_all(delayed)
-            _commit(tmp, path, overwrite)
-            return path
+            compute_writes(delayed)
+            return writer.commit()
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        writer.discard()
         raise
-    return dask.delayed(_commit_after, pure=False)(delayed, tmp, path, overwrite)
+    return dask.delayed(_commit_after, pure=False)(delayed, writer)
 
 
-def _compute_all(delayed) -> None:
-    """Compute ``delayed``; on the local threaded scheduler, return only once no task is running.
-
-    When a task fails, dask raises at once while other chunk writes may still be running; they would write
-    into the temporary store after it is removed. A private thread pool, shut down (waiting) on the way out,
-    closes that race. Other schedulers (distributed) are used as configured.
-    """
-    import dask.threaded
-    from concurrent.futures import ThreadPoolExecutor
-
-    if dask.base.get_scheduler(collections=[delayed]) is not dask.threaded.get:
-        dask.compute(delayed)
-        return
-    workers = dask.config.get("num_workers", None) or os.cpu_count() or 1
-    with ThreadPoolExecutor(workers) as pool:  # __exit__ waits for running tasks, also after a failure
-        dask.compute(delayed, scheduler="threads", pool=pool)
-
-
-def _check_target(path: Path, overwrite: bool) -> None:
-    if not (path.exists() or path.is_symlink()):
-        return
-    if not overwrite:
-        raise FileExistsError(f"{path} already exists; pass overwrite=True (CLI: --overwrite) to replace it")
-    if not is_zarr_store(path):
-        raise FileExistsError(f"refusing to overwrite {path}: it is not a Zarr store")
-
-
-def _sibling(path: Path, kind: str) -> Path:
-    return path.with_name(f".{path.name}.{kind}-{uuid.uuid4().hex[:12]}")
-
-
-def _commit(tmp: Path, path: Path, overwrite: bool) -> Path:
-    """Move the finished store ``tmp`` to ``path`` (renames on one file system are atomic)."""
-    if path.exists() or path.is_symlink():
-        try:
-            _check_target(path, overwrite)
-        except FileExistsError:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        old = _sibling(path, "old")
-        os.rename(path, old)
-        try:
-            os.rename(tmp, path)
-        except BaseException:
-            os.rename(old, path)
-            raise
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(tmp, path)
-    return path
-
-
-def _commit_after(_written, tmp, path, overwrite):
-    return _commit(tmp, path, overwrite)
+def _commit_after(_written, writer):
+    return writer.commit()
 
 
 def open_btf(path, *, check_chunks: bool = True) -> xr.Dataset:

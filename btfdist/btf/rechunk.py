@@ -15,7 +15,6 @@ Each input and intermediate chunk is read once; memory is bounded by ``max_mem``
 
 from __future__ import annotations
 
-import shutil
 import warnings
 from pathlib import Path
 
@@ -24,7 +23,8 @@ import numpy as np
 import xarray as xr
 from dask.utils import format_bytes, parse_bytes
 
-from .layout import DIMS, _check_target, _check_tile, _sibling, choose_tile, open_btf, validate_dataset, write_btf
+from .layout import DIMS, _check_tile, choose_tile, open_btf, validate_dataset, write_btf
+from .output import Scratch, check_output, compute_writes
 
 __all__ = ["rechunk_to_columns"]
 
@@ -56,13 +56,15 @@ def rechunk_to_columns(src, dst, *, tile=None, max_mem="1GB", overwrite: bool = 
     ------
     FileNotFoundError, BTFFormatError
         If ``src`` is missing or not a raw BTF (its chunking aside).
+    OutputError
+        If ``dst`` is, contains or lies inside ``src``.
     FileExistsError
-        If ``dst`` exists and ``overwrite`` is false.
+        If ``dst`` exists and ``overwrite`` is false, or exists and is not a store btfdist wrote.
     """
     ds = src if isinstance(src, xr.Dataset) else open_btf(src, check_chunks=False)
     validate_dataset(ds, check_chunks=False)
     dst = Path(dst)
-    _check_target(dst, overwrite)  # fail before the long first pass
+    check_output(dst, [src, ds], overwrite=overwrite)  # fail before the long first pass
     limit = parse_bytes(max_mem) if isinstance(max_mem, str) else int(max_mem)
     data = ds["btf"].data
     shape = data.shape
@@ -73,15 +75,12 @@ def rechunk_to_columns(src, dst, *, tile=None, max_mem="1GB", overwrite: bool = 
         return write_btf(ds, dst, overwrite=overwrite, tile=tile, dtype=dtype)
 
     group = _group_shape(data, limit // 3)
-    inter_path = _sibling(dst, "rechunk")
-    try:
+    with Scratch(dst, "rechunk.zarr") as inter_path:
         inter = _first_pass(data, inter_path, group, tile)
         merged = da.from_zarr(inter).rechunk(tuple(shape[:3]) + tuple(tile))
         out = ds.copy()
         out["btf"] = (DIMS, merged, ds["btf"].attrs)
         return write_btf(out, dst, overwrite=overwrite, tile=tile, dtype=dtype)
-    finally:
-        shutil.rmtree(inter_path, ignore_errors=True)
 
 
 def _group_shape(data: da.Array, budget: int) -> tuple[int, int]:
@@ -117,5 +116,5 @@ def _first_pass(data: da.Array, path: Path, group: tuple[int, int], tile: tuple[
             # One group at a time: its input chunks are all that is held, and each is read once. The pieces
             # line up with whole intermediate chunks, so the writes need no lock.
             piece = data[region].rechunk(chunks)
-            da.store(piece, inter, regions=region + (slice(None),) * 3, lock=False)
+            compute_writes(da.store(piece, inter, regions=region + (slice(None),) * 3, lock=False, compute=False))
     return inter

@@ -10,6 +10,7 @@ import numpy as np
 
 from .directions import DirectionSet, draw_directions, to_vectors
 from .layout import open_btf, validate_dataset
+from .output import AtomicOutput, check_output
 
 __all__ = ["contact_sheet", "default_pairs", "srgb_encode", "tone_map"]
 
@@ -85,6 +86,13 @@ def contact_sheet(source, out_path, *, pairs=None, max_texels: int = 256, exposu
     -------
     pathlib.Path
 
+    Raises
+    ------
+    OutputError
+        If ``out_path`` is or lies inside the BTF store.
+    FileExistsError
+        If ``out_path`` is a folder (an existing file is replaced, atomically).
+
     Notes
     -----
     All panels are computed in one dask pass, so each chunk of the store is read once.
@@ -92,6 +100,8 @@ def contact_sheet(source, out_path, *, pairs=None, max_texels: int = 256, exposu
     from matplotlib.figure import Figure
 
     ds = open_btf(source) if not hasattr(source, "data_vars") else source
+    # An existing file is replaced (as always); a folder, or a path over or inside the BTF, is refused.
+    check_output(out_path, [source], overwrite=True, kind="file")
     validate_dataset(ds, check_chunks=False)
     if pairs is None:
         pairs = default_pairs(ds)
@@ -139,8 +149,8 @@ def contact_sheet(source, out_path, *, pairs=None, max_texels: int = 256, exposu
                  fontsize=9)
     fig.tight_layout()
     out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path)
+    with AtomicOutput(out_path, [source], overwrite=True, kind="file") as tmp:
+        fig.savefig(tmp)
     return out_path
 
 

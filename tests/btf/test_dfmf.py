@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -498,7 +499,9 @@ def test_write_goes_through_a_temporary_sibling(compressed, tmp_path, monkeypatc
     monkeypatch.setattr(dfmf.os, "replace", lambda src, dst: (replaced.append((src, dst)), real_replace(src, dst)))
     export_dfmf(compressed, path, overwrite=True)
     (src, dst), = replaced
-    assert os.path.dirname(src) == str(tmp_path) and dst == path and path.read_bytes() == before
+    src = Path(src)  # written in a hidden folder beside the target, then renamed onto it
+    assert src.parent.parent == tmp_path and src.parent.name.startswith(".out.btf.partial-")
+    assert dst == path and path.read_bytes() == before
 
     def broken(fh, f):
         fh.write(b"half a file")

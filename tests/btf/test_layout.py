@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
+import btfdist
 from btfdist.btf.layout import (DIMS, MAX_CHUNK_BYTES, BTFFormatError, as_matrix, choose_tile, columns_to_image,
                                 from_matrix, make_dataset, open_btf, rows_to_directions, validate_dataset,
                                 write_btf)
@@ -60,8 +61,10 @@ def test_round_trip(store, ds, data):
     assert isinstance(opened["btf"].data, da.Array)  # lazy
     assert opened["btf"].dtype == np.float32
     np.testing.assert_array_equal(opened["btf"].values, data)
-    xr.testing.assert_identical(opened.drop_vars("btf").compute(), ds.drop_vars("btf"))
-    assert opened.attrs == ds.attrs and opened.attrs["cosine_in_data"] is False
+    # the store's attributes, plus the marker that lets a later overwrite=True replace it
+    assert opened.attrs == {**ds.attrs, "btfdist_written": btfdist.__version__}
+    xr.testing.assert_identical(opened.drop_vars("btf").compute(), ds.drop_vars("btf").assign_attrs(opened.attrs))
+    assert opened.attrs["cosine_in_data"] is False
     # dask chunks are exactly the store's chunks
     assert _chunk_shape(store) == (13, 13, 3, 2, 10)
     assert opened["btf"].data.chunks == ((13,), (13,), (3,), (2, 2, 2), (10,))
