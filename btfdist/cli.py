@@ -8,6 +8,7 @@ its temporaries are removed: one line ``error: interrupted`` (exit 130) or ``err
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import signal
 import sys
@@ -163,11 +164,30 @@ def _client(config_file, **given):
     from .config import resolve
 
     c = resolve("cluster", given, config_file=config_file)
-    client = client_from_options(c)
+    with _signals_ignored():
+        client = client_from_options(c)
     link = dashboard_link(client)
     if link:
         click.echo(f"dashboard: {link}", err=True)
     return client, c["progress"]
+
+
+@contextlib.contextmanager
+def _signals_ignored():
+    """Ignore SIGINT and SIGTERM while a LocalCluster starts its worker processes, which keep that setting.
+
+    Ctrl-C (or a SIGTERM to the process group) then reaches only this process, which cancels the work, waits
+    for running tasks, removes its temporaries and closes the cluster, instead of workers dying mid-write.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
 
 
 def _close(client):

@@ -5,7 +5,6 @@ the input's bytes unchanged (hashed before and after), and nothing left where th
 (neither the output nor a hidden temporary sibling). README.md's "Bad input" table lists the same cases.
 """
 
-import hashlib
 import re
 import shutil
 from pathlib import Path
@@ -14,6 +13,7 @@ import numpy as np
 import pytest
 import xarray as xr
 import zarr
+from _helpers import tree_hash
 from click.testing import CliRunner
 
 from btfdist.btf.layout import make_dataset, write_btf
@@ -165,6 +165,37 @@ def _case_existing_output(tmp, rng):
     return ["compress", raw, out, "-k", "2"], [raw, out], None, r"out.zarr already exists; pass overwrite=True"
 
 
+def _case_output_is_the_input(tmp, rng):
+    raw = _raw(tmp, rng)
+    return ["compress", raw, raw, "-k", "2", "--overwrite"], [raw], None, r"raw.zarr: it is the input .*raw.zarr"
+
+
+def _case_output_inside_the_input(tmp, rng):
+    raw = _raw(tmp, rng)
+    return ["compress", raw, raw / "sub.zarr", "-k", "2"], [raw], raw / "sub.zarr", \
+        r"raw.zarr/sub.zarr: it lies inside the input .*raw.zarr"
+
+
+def _case_overwrite_a_store_btfdist_did_not_write(tmp, rng):
+    raw = _raw(tmp, rng)
+    theirs = _xarray_store(tmp, _dataset(rng), "theirs.zarr")
+    return ["compress", raw, theirs, "-k", "2", "--overwrite"], [raw, theirs], None, \
+        r"refusing to overwrite .*theirs.zarr: btfdist did not write it"
+
+
+def _case_overwrite_a_store_holding_other_files(tmp, rng):
+    raw = _raw(tmp, rng)
+    mine = _raw(tmp, rng, "mine.zarr")
+    (mine / "notes.txt").write_text("precious")
+    return ["compress", raw, mine, "-k", "2", "--overwrite"], [raw, mine], None, \
+        r"mine.zarr: it holds files that are not part of its Zarr store \(notes.txt\)"
+
+
+def _case_export_inside_the_compressed_store(tmp, rng):
+    comp = _compressed(tmp, rng)
+    return ["export-dfmf", comp, comp / "x.btf"], [comp], comp / "x.btf", r"c.zarr/x.btf: it lies inside the input"
+
+
 def _case_config_unknown_key(tmp, rng):
     raw = _raw(tmp, rng)
     (tmp / "c.yaml").write_text("compress:\n  kay: 3\n")
@@ -242,15 +273,6 @@ def _case_evaluate_mismatch(tmp, rng):
 
 
 CASES = {name[len("_case_"):]: fn for name, fn in sorted(globals().items()) if name.startswith("_case_")}
-
-
-def tree_hash(path: Path) -> str:
-    h = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    for p in files:
-        h.update(str(p.relative_to(path.parent)).encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 def test_there_are_at_least_twenty_cases():

@@ -199,28 +199,26 @@ def _foreign_entries(node: Path, meta: dict, found: list, limit: int = 4) -> Non
                     found.append(path)
                 else:
                     _foreign_entries(path, child, found, limit)
-            elif node_type == "array" and _is_chunk_tree(path):
-                continue
+            elif node_type == "array":
+                found.extend(_not_chunks(path)[:limit - len(found)])
             else:
                 found.append(path)
 
 
-def _is_chunk_tree(path: Path) -> bool:
-    """True if ``path`` is a chunk file or a folder of chunk folders and files (no links, zarr's names)."""
-    if not _CHUNK_NAME.fullmatch(path.name) or path.is_symlink():
-        return False
+def _not_chunks(path: Path) -> list[Path]:
+    """What under ``path`` (a chunk file or folder of an array) is not a chunk: zarr's names, no links."""
+    if not _CHUNK_NAME.fullmatch(path.name) or path.is_symlink() or not (path.is_file() or path.is_dir()):
+        return [path]
     if path.is_file():
-        return True
-    if not path.is_dir():
-        return False
+        return []
+    odd = []
     for root, dirs, files in os.walk(path):
-        for name in dirs + files:
-            full = os.path.join(root, name)
-            if not _CHUNK_NAME.fullmatch(name) or os.path.islink(full):
-                return False
-            if name in files and not os.path.isfile(full):
-                return False
-    return True
+        for name in sorted(dirs + files):
+            full = Path(root, name)
+            if not _CHUNK_NAME.fullmatch(name) or full.is_symlink() or not (full.is_file() or full.is_dir()):
+                odd.append(full)
+        dirs[:] = [d for d in dirs if _CHUNK_NAME.fullmatch(d) and not Path(root, d).is_symlink()]
+    return sorted(odd)
 
 
 def _file_refusal(path: Path, magic: bytes | None) -> str | None:
@@ -542,9 +540,11 @@ def compute_writes(*collections) -> tuple:
     import dask
     import dask.threaded
 
+    from distributed import Client
+
     scheduler = dask.base.get_scheduler(collections=list(collections))
-    client = getattr(scheduler, "__self__", None)
-    if client is not None and type(client).__name__ == "Client":
+    client = getattr(scheduler, "__self__", None)  # a distributed Client's bound .get
+    if isinstance(client, Client):
         futures = client.compute(list(collections))
         try:
             return tuple(client.gather(futures))
