@@ -229,7 +229,8 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, ove
     ds = open_btf(raw)
     n_view, n_light, n_channel, ny, nx = ds["btf"].shape
     check_rank(resolve("compress", {"k": k}, config_file=config_file)["k"], n_view * n_light * n_channel, ny * nx)
-    check_output(out, [raw], overwrite=bool(resolve("compress", {"overwrite": overwrite}, config_file=config_file)["overwrite"]))
+    replace = resolve("compress", {"overwrite": overwrite}, config_file=config_file)["overwrite"]
+    check_output(out, [raw], overwrite=bool(replace))
     client, progress = _client(config_file, **cluster)
     try:
         ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,

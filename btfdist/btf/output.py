@@ -119,9 +119,9 @@ def check_output(out, inputs=(), *, overwrite: bool = False, kind: str = "store"
     if kind not in ("store", "file"):
         raise ValueError(f"kind must be 'store' or 'file', got {kind!r}")
     out = Path(out)
-    target = out.resolve()
+    target = _resolve(out)
     for given in _input_paths(inputs):
-        source = given.resolve()
+        source = _resolve(given)
         if target == source:
             how = f"it is the input {given}" if out.absolute() == given.absolute() and not out.is_symlink() \
                 else f"it resolves to {target}, which is the input {given}"
@@ -143,6 +143,13 @@ def check_output(out, inputs=(), *, overwrite: bool = False, kind: str = "store"
         if reason:
             raise FileExistsError(f"refusing to overwrite {out}: {reason}")
     return out
+
+
+def _resolve(path: Path) -> Path:
+    try:
+        return path.resolve()
+    except (OSError, RuntimeError) as err:  # a symbolic link loop, an unreadable folder
+        raise OutputError(f"cannot resolve {path}: {err}") from None
 
 
 def _input_paths(inputs):
