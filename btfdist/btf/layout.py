@@ -41,6 +41,10 @@ REQUIRED_COORDS = {**DIRECTION_COORDS, "channel": "channel", "y": "y", "x": "x"}
 REQUIRED_ATTRS = ("sampling", "color_space", "cosine_in_data", "units", "source", "row_order", "column_order")
 FLOAT_DTYPES = (np.dtype(np.float16), np.dtype(np.float32), np.dtype(np.float64))
 
+# Chunks are stored uncompressed unless asked: see write_btf.
+DEFAULT_COMPRESSOR = "none"
+COMPRESSORS = ("none", "zstd")
+
 # Default chunk size: aim at 96 MiB, accept up to 128 MiB before splitting an image row.
 TARGET_CHUNK_BYTES = 96 * 2**20
 MAX_CHUNK_BYTES = 128 * 2**20
@@ -266,7 +270,8 @@ def is_zarr_store(path) -> bool:
     return path.is_dir() and ((path / "zarr.json").is_file() or (path / ".zgroup").is_file())
 
 
-def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compute: bool = True):
+def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compressor: str | None = None,
+              compute: bool = True):
     """Write a raw BTF to a Zarr v3 store, atomically and chunk by chunk.
 
     The store is written into a hidden sibling folder and renamed into place once complete, so ``path``
@@ -287,6 +292,9 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compu
         (y, x) extent of a chunk; default :func:`choose_tile` (64-128 MiB chunks).
     dtype : {None, "float16", "float32", "float64"}
         On-disk dtype; default the data's.
+    compressor : {None, "none", "zstd"}
+        Chunk compression; default :data:`DEFAULT_COMPRESSOR`. Measured BTF data saves only ~10 % with zstd
+        while decoding it caps reads (README, "On-disk layout"), so chunks are stored uncompressed by default.
     compute : bool
         Write now (default) or return a ``dask.delayed`` object that writes and renames when computed (until
         then the data sits in a marked temporary that the next write to ``path`` removes if this process has
@@ -318,7 +326,7 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compu
     out = ds.drop_encoding()  # encodings of an opened store (old chunks, dtype) must not leak into the new one
     out["btf"] = (DIMS, data, ds["btf"].attrs)
     out.attrs = mark(out.attrs)
-    encoding = {"btf": {"chunks": data.chunksize}}
+    encoding = {"btf": {"chunks": data.chunksize, "compressors": _compressors(compressor)}}
     writer = AtomicOutput(path, [ds], overwrite=overwrite)
     try:
         # consolidated=False: consolidated metadata is not part of the Zarr v3 spec (zarr warns about it).
@@ -335,6 +343,18 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compu
 
 def _commit_after(_written, writer):
     return writer.commit()
+
+
+def _compressors(name: str | None):
+    """The Zarr v3 compressor list for a ``compressor`` name."""
+    import zarr.codecs
+
+    name = DEFAULT_COMPRESSOR if name is None else name
+    if name == "none":
+        return None
+    if name == "zstd":
+        return [zarr.codecs.ZstdCodec(level=0)]
+    raise ValueError(f"compressor must be 'none' or 'zstd', got {name!r}")
 
 
 def open_btf(path, *, check_chunks: bool = True) -> xr.Dataset:
