@@ -517,7 +517,7 @@ def test_a_failed_pass_returns_only_once_its_tasks_stopped(tmp_path):
     from btfdist import progress
 
     late = tmp_path / "late.txt"
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster, \
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0") as cluster, \
             Client(cluster) as client:
         slow = dask.delayed(_slow_write, pure=False)(str(late))
         fail = dask.delayed(_fail_soon, pure=False)()
