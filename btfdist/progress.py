@@ -118,9 +118,16 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
         Every worker stayed paused on memory for ``pause_timeout`` seconds.
     ClusterError
         The connection to the scheduler was lost during the pass.
+
+    Notes
+    -----
+    On an error or an interrupt the futures are cancelled and this returns (raises) only once no task of
+    theirs still runs, so that the caller may remove what they were writing into
+    (:func:`btfdist.btf.output.stop_futures`).
     """
     from distributed.comm.core import CommClosedError
 
+    from .btf.output import stop_futures
     from .cluster import ClusterError, WorkerMemoryError
 
     start = time.perf_counter()
@@ -134,16 +141,17 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
                                   scheduler=client.scheduler.address)
             LoopRunner(loop=client.loop).run_sync(bar.listen)
         values = client.gather(futures)
-    except CancelledError as exc:
-        if watch is not None and watch.reason:
+    except BaseException as exc:
+        stop_futures(client, futures)
+        if isinstance(exc, CancelledError) and watch is not None and watch.reason:
             raise WorkerMemoryError(f"{label}: {watch.reason}") from None
-        if getattr(exc, "reason", None) == "scheduler-connection-lost":  # the client cancels on losing it
+        if isinstance(exc, CancelledError) and getattr(exc, "reason", None) == "scheduler-connection-lost":
             raise ClusterError(f"{label}: lost the connection to the scheduler at {client.scheduler.address} "
                                "(its futures were cancelled)") from None
+        if isinstance(exc, CommClosedError):
+            raise ClusterError(f"{label}: lost the connection to the scheduler at {client.scheduler.address} "
+                               f"({' '.join(str(exc).split())})") from None
         raise
-    except CommClosedError as exc:
-        raise ClusterError(f"{label}: lost the connection to the scheduler at {client.scheduler.address} "
-                           f"({' '.join(str(exc).split())})") from None
     finally:
         if watch is not None:
             watch.stop()

@@ -12,14 +12,14 @@ Directions are a spiral over the hemisphere (``sampling = "spiral-N"``), so any 
 from __future__ import annotations
 
 import os
-import shutil
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import dask.array as da
 import numpy as np
 
-from .layout import _commit, _compressors, _sibling, _check_target, _check_tile, make_dataset
+from .layout import _compressors, _check_tile, make_dataset
+from .output import AtomicOutput, mark
 
 __all__ = ["spiral_directions", "write_lowrank"]
 
@@ -104,6 +104,7 @@ def write_lowrank(path, *, size=512, directions: int = 95, channels=("R", "G", "
     threads : int, optional
         Concurrent chunk writers; default one per core, at most 16.
     overwrite : bool
+        Replace an existing store that btfdist wrote (see :mod:`btfdist.btf.output`).
 
     Returns
     -------
@@ -135,9 +136,9 @@ def write_lowrank(path, *, size=512, directions: int = 95, channels=("R", "G", "
                       attrs={"lowrank_rank": int(rank), "lowrank_decay": float(decay), "lowrank_noise": float(noise),
                              "lowrank_seed": int(seed)})
     path = Path(path)
-    _check_target(path, overwrite)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _sibling(path, "tmp")
+    ds.attrs = mark(ds.attrs)
+    writer = AtomicOutput(path, overwrite=overwrite)
+    tmp = writer.path
     try:
         ds.to_zarr(tmp, mode="w-", zarr_format=3, consolidated=False, compute=False,
                    encoding={"btf": {"chunks": (*shape[:3], *tile), "compressors": _compressors(compressor)}})
@@ -160,13 +161,12 @@ def write_lowrank(path, *, size=512, directions: int = 95, channels=("R", "G", "
                 f.write(payload)
 
         grid = [(cy, cx) for cy in range(len(chunks[3])) for cx in range(len(chunks[4]))]
-        with ThreadPoolExecutor(threads or default_read_threads()) as pool:
+        with ThreadPoolExecutor(threads or default_read_threads()) as pool:  # exits once no thread writes
             list(pool.map(write, grid))
-        _commit(tmp, path, overwrite)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        writer.discard()
         raise
-    return path
+    return writer.commit()
 
 
 def _backend(name: str):
