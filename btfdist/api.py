@@ -312,13 +312,13 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         scratch = None if out is None else Scratch(out, "W.zarr")  # marked: a killed run's is cleaned up later
         try:
             if scratch is None:
-                W = W.persist()
+                W = cl.persist(W, optimize_graph=False)   # keeps the project keys R and terms share
                 (R_val, terms_val), t_proj = _progress.compute(cl, [R, terms], label="pass 2", prefix="project",
                                                                **run)
             else:
-                store = W.to_zarr(str(scratch.path), compute=False, zarr_format=3)
+                w_write = W.to_zarr(str(scratch.path), compute=False, zarr_format=3)
                 (_, R_val, terms_val), t_proj = _progress.compute(
-                    cl, [store, R, terms], label="pass 2", prefix="project", **run)
+                    cl, [w_write, R, terms], label="pass 2", prefix="project", **run)
                 W = da.from_zarr(str(scratch.path))
             data_norm = math.sqrt(terms_val.data_sq)
             final = finish_projection(R_val, u, data_norm, compute_dtype)

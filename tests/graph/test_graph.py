@@ -95,7 +95,8 @@ def test_nan_is_named_by_view_light_channel_and_texel(rng):
         build_fit(cube, blocks, (2, 5, 3), k=3, dtype=np.float64).compute()
 
 
-def test_pass_two_runs_each_projection_once(tmp_path, rng):
+@pytest.mark.parametrize("to_disk", [True, False])
+def test_pass_two_runs_each_projection_once(tmp_path, rng, to_disk):
     """W (stored), R and the error terms come from the same project task: computing them together must run it
     once per block (graph optimization once fused copies of it into W's graph, reading every block twice)."""
     from distributed import Client, LocalCluster
@@ -112,7 +113,7 @@ def test_pass_two_runs_each_projection_once(tmp_path, rng):
         profiling.enable()
         try:
             profiling.snapshot(reset=True)
-            out = compress(raw, tmp_path / "out.zarr", k=2, block_cols=18, client=client)
+            out = compress(raw, tmp_path / "out.zarr" if to_disk else None, k=2, block_cols=18, client=client)
             stages = profiling.snapshot(reset=True)
         finally:
             profiling.enable(False)
