@@ -120,8 +120,8 @@ class ChunkStore:
         if layout is None:
             return None
         shape, chunk_shape, dtype, codec, separator = layout
-        if len(shape) != 5:
-            return None
+        if len(shape) != 5 or tuple(chunk_shape[:3]) != tuple(shape[:3]):
+            return None   # not whole-direction chunks: open_btf says why, zarr-python reads the rest
         return cls(str(array_dir), shape, chunk_shape, dtype, codec, separator, mtime)
 
     def __dask_tokenize__(self):
