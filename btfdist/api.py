@@ -20,7 +20,8 @@ from .btf.reader import checked_variable
 from .config import resolve
 from .graph import build_fit, build_projection, plan_blocks, rotate_store
 from .graph.compress import build_evaluate
-from .linalg import finish_projection, leading_basis
+from .linalg import default_keep, finish_projection, leading_basis, products
+from .linalg.project import one_pass_projections, r_factor, rotate, stack_r
 from .linalg._validation import check_rank
 
 __all__ = ["compress", "evaluate", "open_btf", "auto_block_columns", "check_written_v", "WrittenDataError"]
@@ -195,6 +196,8 @@ def _versions(backend: str) -> dict:
 
 def compress(source, out=None, *, k: int | None = None, iters: int | None = None, keep: int | None = None,
              split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
+             tol: float | None = None, oversample: int | None = None, solver: str | None = None,
+             v: str | None = None, merge: str | None = None,
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
              reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
              progress: bool = False, config_file=None) -> xr.Dataset:
@@ -212,6 +215,14 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     k, iters, keep, split_every, seed, block_cols, dtype, overwrite
         As in ``btfdist.yaml`` (section ``compress``); None takes the configured default. Checked against
         :data:`btfdist.config.OPTIONS` (e.g. ``iters >= 1``).
+    tol, oversample, solver, merge
+        The numerical knobs of pass 1 (:func:`btfdist.linalg.block_pca`): the stopping rule's tolerance (None:
+        every iteration), extra columns per block, the per-block solver ("em", "randomized", "exact"), the
+        merge order ("tree", "sequential"). None takes the configured default.
+    v : {"projection", "one-pass"}, optional
+        V by a second pass projecting the data on U (default), or in one pass from each block's coordinates
+        kept from pass 1 (half the reads; its error report is then an estimate, flagged as such: measure it
+        with :func:`evaluate`).
     reader : {"auto", "zarr"}, optional
         How blocks are read from a store: "auto" (default) reads the chunk files of the layouts btfdist
         writes itself, with many threads and, on GPU workers, through pinned memory with nvCOMP decoding
@@ -260,7 +271,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     """
     opts = resolve("compress", dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed,
                                     block_cols=block_cols, dtype=dtype, overwrite=overwrite, reader=reader,
-                                    tf32=tf32),
+                                    tf32=tf32, tol=tol, oversample=oversample, solver=solver, v=v, merge=merge),
                    config_file=config_file)
     cluster_opts = resolve("cluster", cluster, config_file=config_file)
     ds, source_name = _as_btf(source)
@@ -269,7 +280,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     m, ny, nx = cube.shape
     n = ny * nx
     k = check_rank(opts["k"], m, n)
-    keep = 2 * k if opts["keep"] is None else opts["keep"]
+    keep = default_keep(k, opts["oversample"]) if opts["keep"] is None else opts["keep"]
     if keep < k:
         raise ValueError(f"keep={keep} must be at least k={k}")
     compute_dtype = np.dtype(opts["dtype"])
@@ -294,16 +305,27 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         params = dict(k=k, iters=opts["iters"], keep=keep, split_every=opts["split-every"], seed=opts["seed"],
                       block_cols=max_cols, n_blocks=len(blocks), largest_block_cols=largest,
                       dtype=compute_dtype.name, backend=backend, reader="chunks" if store is not None else "zarr",
-                      tf32=bool(opts["tf32"]))
+                      tf32=bool(opts["tf32"]), tol=opts["tol"], oversample=opts["oversample"],
+                      solver=opts["solver"], v=opts["v"], merge=opts["merge"])
+        one_pass = opts["v"] == "one-pass"
         run = dict(n_blocks=len(blocks), block_bytes=block_bytes, show=progress,
                    pause_timeout=cluster_opts["pause-timeout"])
 
         t0 = time.perf_counter()
         fit = build_fit(cube, blocks, row_shape, k=k, iters=opts["iters"], keep=keep,
                         split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype,
-                        store=store, tf32=bool(opts["tf32"]))
+                        store=store, tf32=bool(opts["tf32"]), oversample=opts["oversample"], tol=opts["tol"],
+                        solver=opts["solver"], merge=opts["merge"], coordinates=one_pass)
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
+        if one_pass:
+            root, kept = root
         u = leading_basis(root, k, opts["seed"])
+        params["block_iterations"] = [int(i) for i in root.iterations]
+        params["products"] = sum(products(i, opts["solver"]) for i in root.iterations) + (not one_pass) * len(blocks)
+        if one_pass:
+            return _finish_one_pass(ds, blocks, kept, root, u, (ny, nx), row_shape, compute_dtype, params,
+                                    dict(source=source_name, t_fit=t_fit, t0=t0, cube=cube, backend=backend),
+                                    out, opts["overwrite"], source)
         # U and the mean go to every worker once, instead of riding inside the graph.
         mean_f, u_f = cl.scatter([root.mean, u], broadcast=True)
         W, R, terms = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
@@ -363,6 +385,48 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         finally:
             if scratch is not None:  # _progress.compute and write_compressed return once no task writes there
                 scratch.remove()
+    return xr.open_zarr(out, consolidated=False)
+
+
+def _finish_one_pass(ds, blocks, kept, root, u, texels, row_shape, dtype, params, run, out, overwrite, source):
+    """V in one pass: each block's W from the coordinates pass 1 kept (no second read), then S and V as after
+    a projection; the error report is the estimate of :func:`btfdist.linalg.project.one_pass_terms`."""
+    ny, nx = texels
+    t1 = time.perf_counter()
+    projections, terms = one_pass_projections(kept, root.mean, u)
+    final = finish_projection(stack_r([r_factor(w) for w in projections]), u, math.sqrt(terms.data_sq), dtype)
+    V = np.empty((ny, nx, u.shape[1]), dtype=dtype)
+    for b, w in zip(blocks, projections):
+        V[b.y, b.x] = rotate(w, final.rotation).reshape(b.y.stop - b.y.start, b.x.stop - b.x.start, -1)
+    report = terms.report()
+    report["computed_in"] = ("estimated in one pass (Pythagoras on the column norms pass 1 kept; "
+                             "`btfdist evaluate` measures it)")
+    attrs = {
+        "title": "btfdist compressed BTF",
+        "btfdist_version": __version__,
+        "parameters": params,
+        "versions": _versions(run["backend"]),
+        "timings_s": {"pass1_fit": run["t_fit"], "one_pass_v": time.perf_counter() - t1},
+        "passes_over_data": 1,
+        "bytes_read": int(run["cube"].nbytes),
+        "source": run["source"],
+        "error_report": report,
+        "raw_attrs": {k_: v_ for k_, v_ in ds.attrs.items() if isinstance(v_, (str, int, float, bool))},
+        "row_order": "view,light,channel", "column_order": "y,x",
+        "model": "btf = mean + sum_c U[..., c] * S[c] * V[y, x, c]",
+    }
+    result = _compressed_dataset(ds, final, root.mean, V, row_shape, dtype, attrs)
+    if out is None:
+        result.attrs["timings_s"]["total"] = time.perf_counter() - run["t0"]
+        return result
+    t2 = time.perf_counter()
+    result.attrs["timings_s"]["total"] = None
+
+    def before_commit(path):
+        check_written_v(path, np.asarray(final.S), dtype)
+        _finish_attrs(path, t2, run["t0"])
+
+    write_compressed(result, out, overwrite=overwrite, inputs=[source], before_commit=before_commit)
     return xr.open_zarr(out, consolidated=False)
 
 

@@ -4,9 +4,14 @@
 btfdist:
   compress:
     k: 120              # components
-    iters: 15           # EM-PCA iterations per block
-    keep: null          # components kept by each merge; null = 2k
+    iters: 15           # most EM-PCA iterations per block (the cap of the stopping rule)
+    tol: 1.0e-4         # stop a block once its leading-k subspace moves less (sine of the angle); null = all iters
+    oversample: 10      # extra columns per block: blocks hand k + oversample components to the merges
+    solver: em          # per-block solver: em (the seed's), randomized (Halko), exact (dense SVD, small blocks)
+    v: projection       # V by projection (second pass) or one-pass (block coordinates rotated, no second read)
+    keep: null          # components kept by each merge; null = max(2k, k + oversample)
     split-every: 2      # children per node of the merge tree
+    merge: tree         # merge order: tree, or sequential (the seed's)
     seed: 0             # seeds each block's random start with the block index
     block-cols: null    # texel columns per block; null = chosen from worker memory and k
     dtype: float32      # compute dtype of the large products (float32 or float64)

@@ -243,8 +243,22 @@ def _close(client):
 @click.option("-k", "--components", "k", type=click.IntRange(min=1), default=None,
               help="Number of components (default from the config: 120).")
 @click.option("--iters", type=click.IntRange(min=1), default=None,
-              help="EM-PCA iterations per block [15]; at least 1 (0 would keep each block's random start).")
-@click.option("--keep", type=click.IntRange(min=1), default=None, help="Components kept by each merge [2k].")
+              help="Most EM-PCA iterations per block [15]; at least 1 (0 would keep each block's random start).")
+@click.option("--tol", type=float, default=None,
+              help="Stop a block's iterations once its leading-k subspace moves less than this (sine of the "
+                   "largest principal angle between iterates) [1e-4]; 0 runs every iteration.")
+@click.option("--oversample", type=click.IntRange(min=0), default=None,
+              help="Extra columns per block; blocks hand k + oversample components to the merges [10].")
+@click.option("--solver", type=click.Choice(["em", "randomized", "exact"]), default=None,
+              help="Per-block solver: em (the seed's), randomized (Halko, QR-normalized power iterations), "
+                   "exact (dense SVD, small blocks) [em].")
+@click.option("--v", "v", type=click.Choice(["projection", "one-pass"]), default=None,
+              help="V by a second pass projecting the data on U, or in one pass from each block's kept "
+                   "coordinates (half the reads; error report estimated) [projection].")
+@click.option("--keep", type=click.IntRange(min=1), default=None,
+              help="Components kept by each merge [max(2k, k + oversample)].")
+@click.option("--merge", type=click.Choice(["tree", "sequential"]), default=None,
+              help="Merge order: a tree (--split-every children a node) or the seed's sequential chain [tree].")
 @click.option("--block-cols", type=click.IntRange(min=1), default=None,
               help="Texels per block, rounded to whole chunks [from worker memory].")
 @click.option("--split-every", type=click.IntRange(min=2), default=None, help="Children per merge node [2].")
@@ -259,8 +273,8 @@ def _close(client):
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
-def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, overwrite, as_json,
-             config_file, **cluster):
+def compress(raw, out, k, iters, tol, oversample, solver, v, keep, merge, block_cols, split_every, seed, dtype, tf32,
+             reader, overwrite, as_json, config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
     import json
 
@@ -274,12 +288,14 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     # Validate the input and k before starting a cluster.
     ds = open_btf(raw)
     n_view, n_light, n_channel, ny, nx = ds["btf"].shape
-    check_rank(resolve("compress", {"k": k}, config_file=config_file)["k"], n_view * n_light * n_channel, ny * nx)
+    check_rank(resolve("compress", {"k": k, "tol": tol}, config_file=config_file)["k"], n_view * n_light * n_channel,
+               ny * nx)
     replace = resolve("compress", {"overwrite": overwrite}, config_file=config_file)["overwrite"]
     check_output(out, [raw], overwrite=bool(replace))
     client, progress = _client(config_file, **cluster)
     try:
-        ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
+        ds = run(raw, out, k=k, iters=iters, tol=tol, oversample=oversample, solver=solver, v=v, keep=keep,
+                 merge=merge, block_cols=block_cols, split_every=split_every,
                  seed=seed, dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, client=client,
                  progress=progress,
                  config_file=config_file)
@@ -293,10 +309,19 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     p, e, t = summary["parameters"], summary["error_report"], summary["timings_s"]
     blocks = (f"1 block of {p['largest_block_cols']} texels" if p["n_blocks"] == 1
               else f"{p['n_blocks']} blocks of <= {p['largest_block_cols']} texels")
+    second = (f"pass 2 {t['pass2_project']:.1f} s" if "pass2_project" in t
+              else f"V in one pass {t['one_pass_v']:.1f} s")
     click.echo(f"wrote {out}: k={p['k']}, {blocks}, "
-               f"{p['backend']}; pass 1 {t['pass1_fit']:.1f} s, pass 2 {t['pass2_project']:.1f} s, "
+               f"{p['backend']}; iterations per block {_span(p['block_iterations'])}; "
+               f"pass 1 {t['pass1_fit']:.1f} s, {second}, "
                f"total {t['total']:.1f} s; ABRDF RMSE {e['abrdf_rmse']:.4g}, "
                f"relative Frobenius error {e['relative_frobenius_error']:.4g}")
+
+
+def _span(values) -> str:
+    """``3`` or ``3-7``: the range of a list of counts."""
+    lo, hi = min(values), max(values)
+    return str(lo) if lo == hi else f"{lo}-{hi}"
 
 
 @main.command()

@@ -53,6 +53,11 @@ def _memory_limit(value) -> str | None:
     return None if nbytes > 0 else "a positive size"
 
 
+def _below_one(value) -> str | None:
+    """None if a stopping tolerance (the sine of a principal angle) is below 1, else why not."""
+    return None if value < 1 else "below 1 (it is the sine of a principal angle)"
+
+
 @dataclass(frozen=True)
 class Option:
     """What one key accepts.
@@ -93,8 +98,13 @@ OPTIONS: dict[str, dict[str, Option]] = {
     "compress": {
         "k": Option(int, minimum=1),
         "iters": Option(int, minimum=1, why=ITERS_REASON),
+        "tol": Option(float, nullable=True, minimum=0, check=_below_one),
+        "oversample": Option(int, minimum=0),
+        "solver": Option(str, choices=("em", "randomized", "exact")),
+        "v": Option(str, choices=("projection", "one-pass")),
         "keep": Option(int, nullable=True, minimum=1),
         "split-every": Option(int, minimum=2),
+        "merge": Option(str, choices=("tree", "sequential")),
         "seed": Option(int, minimum=0, why="seeds of NumPy's SeedSequence are non-negative"),
         "block-cols": Option(int, nullable=True, minimum=1),
         "dtype": Option(str, choices=("float32", "float64")),

@@ -10,7 +10,7 @@ from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_array, check_is_fitted, validate_data
 
-from .linalg import block_pca
+from .linalg import DEFAULT_ITERS, DEFAULT_OVERSAMPLE, DEFAULT_TOL, block_pca
 
 
 class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
@@ -25,13 +25,25 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
     n_components : int, default=None
         Number of components; None keeps ``min(n_samples, n_features)``.
     iters : int, default=15
-        EM-PCA iterations per block, at least 1 (0 would leave each block's random start as its basis).
+        Most EM-PCA iterations per block, at least 1 (0 would leave each block's random start as its basis).
+    tol : float or None, default=1e-4
+        Stop a block's iterations once its leading subspace moves by less (sine of the largest principal angle
+        between successive iterates); None or 0 runs every iteration.
+    oversample : int, default=10
+        Extra columns per block: blocks hand ``n_components + oversample`` components to the merges.
+    solver : {"em", "randomized", "exact"}, default="em"
+        Per-block solver (:func:`btfdist.linalg.block_eigenspace`).
+    v : {"projection", "one-pass"}, default="projection"
+        Scores for the fitted samples by a second pass, or in one pass from each block's kept coordinates
+        (only ``fit_transform`` uses them; ``components_`` are the same either way).
+    dtype : {None, "float32", "float64"}, default=None
+        Compute dtype of the large products (None: that of ``X``).
     n_blocks : int, default=None
         Number of sample blocks (None: blocks of ``block_size`` samples).
     block_size : int, default=None
         Samples per block (None: btfdist's default width).
     keep : int, default=None
-        Components kept by each merge (None: ``2 * n_components``).
+        Components kept by each merge (None: ``max(2 * n_components, n_components + oversample)``).
     merge : {"tree", "sequential"}, default="tree"
         Merge order.
     split_every : int, default=2
@@ -50,6 +62,8 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
     explained_variance_ratio_ : ndarray of shape (n_components,)
         Share of the total variance, which the merges carry exactly (no extra pass).
     n_components_ : int
+    n_iter_ : ndarray of shape (n_blocks,)
+        Iterations each block ran (the stopping rule may end a block before ``iters``; 0 for an exact SVD).
     n_samples_ : int
     n_features_in_ : int
     feature_names_in_ : ndarray of shape (n_features_in_,)
@@ -59,6 +73,11 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
     _parameter_constraints: dict = {
         "n_components": [Interval(numbers.Integral, 1, None, closed="left"), None],
         "iters": [Interval(numbers.Integral, 1, None, closed="left")],
+        "tol": [Interval(numbers.Real, 0, 1, closed="left"), None],
+        "oversample": [Interval(numbers.Integral, 0, None, closed="left")],
+        "solver": [StrOptions({"em", "randomized", "exact"})],
+        "v": [StrOptions({"projection", "one-pass"})],
+        "dtype": [StrOptions({"float32", "float64"}), None],
         "n_blocks": [Interval(numbers.Integral, 1, None, closed="left"), None],
         "block_size": [Interval(numbers.Integral, 1, None, closed="left"), None],
         "keep": [Interval(numbers.Integral, 1, None, closed="left"), None],
@@ -67,10 +86,16 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
         "random_state": ["random_state"],
     }
 
-    def __init__(self, n_components=None, *, iters=15, n_blocks=None, block_size=None, keep=None,
+    def __init__(self, n_components=None, *, iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE,
+                 solver="em", v="projection", dtype=None, n_blocks=None, block_size=None, keep=None,
                  merge="tree", split_every=2, random_state=None):
         self.n_components = n_components
         self.iters = iters
+        self.tol = tol
+        self.oversample = oversample
+        self.solver = solver
+        self.v = v
+        self.dtype = dtype
         self.n_blocks = n_blocks
         self.block_size = block_size
         self.keep = keep
@@ -80,6 +105,15 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
 
     def fit(self, X, y=None):
         """Fit the model on ``X`` of shape (n_samples, n_features). ``y`` is ignored."""
+        self._fit(X)
+        return self
+
+    def fit_transform(self, X, y=None):
+        """Fit on ``X`` and return its scores, ``U S`` of the block method (no second product with X)."""
+        result = self._fit(X)
+        return np.ascontiguousarray((result.V * result.S[None, :]).astype(self.components_.dtype))
+
+    def _fit(self, X):
         self._validate_params()
         X = validate_data(self, X, dtype=[np.float64, np.float32], ensure_min_samples=1)
         n_samples, n_features = X.shape
@@ -89,7 +123,8 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
                              f"{min(n_samples, n_features)}")
         seed = int(check_random_state(self.random_state).randint(np.iinfo(np.int32).max))
         n_blocks = None if self.n_blocks is None else min(self.n_blocks, n_samples)
-        result = block_pca(X.T, k, n_blocks=n_blocks, block_cols=self.block_size, iters=self.iters,
+        result = block_pca(X.T, k, n_blocks=n_blocks, block_cols=self.block_size, iters=self.iters, tol=self.tol,
+                           oversample=self.oversample, solver=self.solver, v=self.v, dtype=self.dtype,
                            keep=self.keep, merge=self.merge, split_every=self.split_every, seed=seed)
         self.components_ = np.ascontiguousarray(result.U.T)
         self.singular_values_ = result.S
@@ -100,8 +135,9 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
         ratio = self.explained_variance_.astype(np.float64) / total if total > 0 else np.zeros(k)
         self.explained_variance_ratio_ = ratio.astype(X.dtype)
         self.n_components_ = k
+        self.n_iter_ = np.asarray(result.iterations, dtype=np.int64)
         self.n_samples_ = n_samples
-        return self
+        return result
 
     def transform(self, X):
         """Project ``X`` on the components: ``(X - mean_) @ components_.T``."""

@@ -14,9 +14,10 @@ from dask.base import tokenize
 from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, rotate, stack_r,
                       tree_reduce)
 from ..btf.chunks import ChunkStore
-from ..linalg._backend import is_cupy, namespace, to_numpy
+from ..linalg._backend import is_cupy, namespace, set_tf32, to_numpy
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
+from ..linalg.empca import sum_of_squares
 from .blocks import Block, block_grid
 
 BACKENDS = ("numpy", "cupy")
@@ -70,24 +71,35 @@ def check_block_finite(data, block: Block, row_shape) -> None:
     )
 
 
-def set_tf32(on: bool) -> None:
-    """Let CuPy's float32 products use the tensor cores' TF32 mode (10-bit mantissa inputs, float32
-    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice."""
-    from cupy._core import _routines_linalg
-
-    # COMPUTE_TYPE_TF32 (7) / COMPUTE_TYPE_DEFAULT (1) of cupy/_core/_routines_linalg.pyx, as CUPY_TF32 sets
-    # them, but per run instead of per process.
-    _routines_linalg.set_compute_type(np.float32, 7 if on else 1)
-
-
-def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf32=False):
+def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf32=False, oversample=0, tol=None,
+                     solver="em", coordinates=False):
     if backend == "cupy":
         set_tf32(tf32)
     with stage("read block"):
         matrix, owned = _load(data, block, backend, dtype)
     with stage("EM-PCA", device=backend == "cupy"):
         check_block_finite(matrix, block, row_shape)   # on the device: a host pass would cost more than EM-PCA
-        return block_eigenspace(matrix, k, iters, seed, block.index, check_finite=False, overwrite_block=owned)
+        if not coordinates:
+            return block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
+                                    solver=solver, check_finite=False, overwrite_block=owned)
+        # V in one pass: what the end needs of this block, taken while it is in memory (before centring).
+        xp = namespace(matrix)
+        data_sq = float(sum_of_squares(matrix))
+        peak = float(xp.max(xp.abs(matrix)))
+        space, coords = block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
+                                         solver=solver, coordinates=True, check_finite=False, overwrite_block=owned)
+        centred = matrix if owned else matrix - space.mean.astype(matrix.dtype)[:, None]
+        column_sq = xp.concatenate([xp.sum(xp.square(centred[:, j:j + 4096]), axis=0, dtype=xp.float64)
+                                    for j in range(0, centred.shape[1], 4096)])
+        return space, (_to_host(space), to_numpy(coords), to_numpy(column_sq), data_sq, peak)
+
+
+def _space_of(output):
+    return output[0]
+
+
+def _kept_of(output):
+    return output[1]
 
 
 def _merge_task(group, keep):
@@ -97,7 +109,7 @@ def _merge_task(group, keep):
 
 def _to_host(space: Eigenspace) -> Eigenspace:
     return Eigenspace(space.n, to_numpy(space.mean), to_numpy(space.U), to_numpy(space.S),
-                      float(to_numpy(space.energy)))
+                      float(to_numpy(space.energy)), tuple(space.iterations))
 
 
 def _named_tree(items, func, prefix: str, split_every: int, *args):
@@ -112,28 +124,48 @@ def _named_tree(items, func, prefix: str, split_every: int, *args):
 
 def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, keep: int | None = None,
               split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32,
-              store: ChunkStore | None = None, tf32: bool = False):
+              store: ChunkStore | None = None, tf32: bool = False, oversample: int = 0, tol: float | None = None,
+              solver: str = "em", merge: str = "tree", coordinates: bool = False):
     """Pass 1: one ``empca-block`` task per block and a ``merge`` tree over them.
 
     With ``store`` (the cube's own chunk files), each block task reads its chunks itself instead of receiving
     them through dask; ``cube`` then only gives shapes. ``tf32`` lets the float32 products of CuPy blocks
-    use TF32 tensor cores.
+    use TF32 tensor cores. ``oversample``, ``tol`` and ``solver`` go to every block's
+    :func:`~btfdist.linalg.block_eigenspace` (blocks hand ``k + oversample`` components to the merges);
+    ``merge`` is "tree" (``split_every`` children a node) or "sequential" (the seed's order, one chain).
 
-    Returns a delayed host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean. Building it
-    computes nothing.
+    Returns a delayed host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean (its
+    ``iterations`` are each block's, in block order). Building it computes nothing. With ``coordinates``
+    (V in one pass) it returns ``(root, kept)`` instead, ``kept`` a delayed list with, per block, its own
+    host eigenspace, its coordinates in it (c x s), its centred columns' squared norms, ``||M_i||_F^2`` and
+    ``max |M_i|``: all that :func:`~btfdist.linalg.coordinates_in` and
+    :func:`~btfdist.linalg.project.one_pass_terms` need, without a second read.
     """
     _check_backend(backend, tf32)
     keep = 2 * k if keep is None else keep
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], k, iters, keep, split_every, seed, backend,
-                     np.dtype(dtype).str, tf32)
+                     np.dtype(dtype).str, tf32, oversample, tol, solver, merge)
     spaces = [
         dask.delayed(_eigenspace_task, pure=True)(
             _block_data(cube, store, b), b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype), tf32,
-            dask_key_name=f"empca-block-{token}-{b.index}")
+            oversample, tol, solver, coordinates, dask_key_name=f"empca-block-{token}-{b.index}")
         for b in blocks
     ]
-    root = _named_tree(spaces, _merge_task, f"merge-{token}", split_every, keep)
-    return dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
+    kept = None
+    if coordinates:
+        outputs = spaces
+        spaces = [dask.delayed(_space_of, pure=True)(o, dask_key_name=f"space-{token}-{j}")
+                  for j, o in enumerate(outputs)]
+        kept = dask.delayed(list, pure=True)([dask.delayed(_kept_of, pure=True)(o, dask_key_name=f"kept-{token}-{j}")
+                                              for j, o in enumerate(outputs)], dask_key_name=f"kept-{token}")
+    if merge == "sequential":
+        root = spaces[0]
+        for j, other in enumerate(spaces[1:]):
+            root = dask.delayed(_merge_task, pure=True)([root, other], keep, dask_key_name=f"merge-{token}-{j}")
+    else:
+        root = _named_tree(spaces, _merge_task, f"merge-{token}", split_every, keep)
+    root = dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
+    return root if kept is None else (root, kept)
 
 
 def _project_task(data, block, mean, U, backend, dtype, tf32=False):

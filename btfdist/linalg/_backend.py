@@ -46,3 +46,13 @@ def to_numpy(array) -> np.ndarray:
 def eps(dtype) -> float:
     """Machine epsilon of a floating dtype."""
     return float(np.finfo(np.dtype(dtype)).eps)
+
+
+def set_tf32(on: bool) -> None:
+    """Let CuPy's float32 products use the tensor cores' TF32 mode (10-bit mantissa inputs, float32
+    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice."""
+    from cupy._core import _routines_linalg
+
+    # COMPUTE_TYPE_TF32 (7) / COMPUTE_TYPE_DEFAULT (1) of cupy/_core/_routines_linalg.pyx, as CUPY_TF32 sets
+    # them, but per run instead of per process.
+    _routines_linalg.set_compute_type(np.float32, 7 if on else 1)

@@ -3,21 +3,66 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
 
 import numpy as np
 
-from ._backend import namespace
+from ._backend import is_cupy, namespace, set_tf32
 from ._validation import check_iters, check_matrix, check_rank
 from .eigenspace import Eigenspace
-from .empca import block_eigenspace
+from .empca import block_eigenspace, check_oversample, check_solver, check_tol, products
 from .merge import merge_all, tree_reduce
-from .project import finish_projection, project, r_factor, rotate, stack_r
+from .project import coordinates_in, finish_projection, project, r_factor, rotate, stack_r
 
 DEFAULT_BLOCK_COLS = 16384
 MERGE_ORDERS = ("tree", "sequential")
+V_MODES = ("projection", "one-pass")
+COMPUTE_DTYPES = ("float32", "float64")
+# Defaults, chosen from the trade-off sweep (benchmarks/results/tradeoff-cpu.md): see the README.
+DEFAULT_ITERS = 15
+DEFAULT_TOL = 1e-4
+DEFAULT_OVERSAMPLE = 10
+
+
+def default_keep(k: int, oversample: int) -> int:
+    """Components each merge keeps when ``keep`` is not given: ``max(2k, k + oversample)``."""
+    return max(2 * int(k), int(k) + int(oversample))
+
+
+def check_options(k: int, m: int, n: int, *, iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE,
+                  keep=None, merge: str = "tree", split_every=2, solver: str = "em", v: str = "projection",
+                  dtype=None) -> dict:
+    """Every numerical option of the block method checked and normalized (defaults filled in).
+
+    Raises ``ValueError`` or ``TypeError`` with a one-line message naming the option.
+
+    Examples
+    --------
+    >>> check_options(8, 100, 1000)["keep"]
+    18
+    >>> check_options(8, 100, 1000, solver="svd")
+    Traceback (most recent call last):
+    ...
+    ValueError: solver must be one of em, randomized, exact, got 'svd'
+    """
+    k = check_rank(k, m, n)
+    oversample = check_oversample(oversample)
+    keep = default_keep(k, oversample) if keep is None else check_rank(keep, 10**18, 10**18, "keep")
+    if keep < k:
+        raise ValueError(f"keep={keep} must be at least k={k}")
+    if merge not in MERGE_ORDERS:
+        raise ValueError(f"merge must be one of {MERGE_ORDERS}, got {merge!r}")
+    if isinstance(split_every, bool) or int(split_every) != split_every or split_every < 2:
+        raise ValueError(f"split_every must be an integer >= 2, got {split_every!r}")
+    if v not in V_MODES:
+        raise ValueError(f"v must be one of {', '.join(V_MODES)}, got {v!r}")
+    if dtype is not None and str(np.dtype(dtype)) not in COMPUTE_DTYPES:
+        raise ValueError(f"dtype must be one of {', '.join(COMPUTE_DTYPES)}, got {dtype!r}")
+    return dict(k=k, iters=check_iters(iters), tol=check_tol(tol), oversample=oversample, keep=keep, merge=merge,
+                split_every=int(split_every), solver=check_solver(solver), v=v,
+                dtype=None if dtype is None else str(np.dtype(dtype)))
 
 
 @dataclass(frozen=True)
@@ -27,10 +72,18 @@ class PCAResult:
     Attributes
     ----------
     mean : (m,)    U : (m, k)    S : (k,)    V : (n, k)
-        In the input's dtype and on its device. U and V have orthonormal columns (V's columns for S = 0 are
-        zero), S is descending, signs are deterministic (each U column's largest entry is positive).
+        In the compute dtype and on the input's device. U and V have orthonormal columns (V's columns for
+        S = 0 are zero), S is descending, signs are deterministic (each U column's largest entry is positive).
     energy : float
         ``||M - mean||_F^2``, so ``sum(S**2) / energy`` is the captured energy.
+    iterations : tuple of int
+        Iterations each block ran (block order; 0 for an exact SVD).
+    products : int
+        Block-sized products in all (each one sweep over a block in memory), both passes.
+    passes : int
+        Passes over the data: 2 with V by projection, 1 in one pass.
+    options : dict
+        Every option the run used, after defaults (what a store's attrs record).
     """
 
     mean: Any
@@ -38,6 +91,10 @@ class PCAResult:
     S: Any
     V: Any
     energy: float
+    iterations: tuple = ()
+    products: int = 0
+    passes: int = 2
+    options: dict = field(default_factory=dict)
 
 
 def column_blocks(n: int, n_blocks: int | None = None, block_cols: int | None = None) -> list[tuple[int, int]]:
@@ -92,8 +149,10 @@ def leading_basis(space: Eigenspace, k: int, seed: int = 0):
     return xp.concatenate([u, q[:, have:k]], axis=1)
 
 
-def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None = None, iters: int = 15,
-              keep: int | None = None, merge: str = "tree", split_every: int = 2, seed: int = 0) -> PCAResult:
+def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None = None,
+              iters: int = DEFAULT_ITERS, tol: float | None = DEFAULT_TOL, oversample: int = DEFAULT_OVERSAMPLE,
+              keep: int | None = None, merge: str = "tree", split_every: int = 2, solver: str = "em",
+              v: str = "projection", dtype=None, tf32: bool = False, seed: int = 0) -> PCAResult:
     """Truncated PCA of the columns of ``M`` by the block method (EM-PCA per block, merge, project).
 
     Parameters
@@ -105,38 +164,74 @@ def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None 
     n_blocks, block_cols : int, optional
         Split the columns into this many blocks, or blocks this wide (default width
         :data:`DEFAULT_BLOCK_COLS`).
-    iters : int, default 15
-        EM-PCA iterations per block, at least 1 (0 would return the span of each block's random start).
+    iters : int, default :data:`DEFAULT_ITERS`
+        Most iterations per block, at least 1 (0 would return the span of each block's random start).
+    tol : float or None, default :data:`DEFAULT_TOL`
+        Stop a block's iterations once its leading-k subspace moves by a principal angle of sine at most
+        ``tol`` between two iterations; None runs all ``iters``.
+    oversample : int, default :data:`DEFAULT_OVERSAMPLE`
+        Extra columns p per block: blocks compute and hand ``k + p`` components to the merges, the cut to k
+        happens once, after the merge root.
     keep : int, optional
-        Components kept by every merge (default 2k; at least k).
+        Components kept by every merge (default :func:`default_keep`; at least k).
     merge : {"tree", "sequential"}
         Binary (``split_every``-ary) merge tree, or the seed's left-to-right order.
     split_every : int, default 2
         Children per node of the merge tree.
+    solver : {"em", "randomized", "exact"}
+        Per-block solver (:func:`~btfdist.linalg.block_eigenspace`).
+    v : {"projection", "one-pass"}
+        V by projecting the data on the final U (a second pass, exact within span(U)), or from each block's
+        coordinates in its own ``k + p`` subspace, kept from pass 1 and rotated into the final U (one pass;
+        loses each block's tail beyond its ``k + p`` components).
+    dtype : {None, "float32", "float64"}
+        Compute dtype of the large products (None: M's dtype). Small factors are float64 throughout.
+    tf32 : bool, default False
+        CuPy float32 only: the products on TF32 tensor cores.
     seed : int, default 0
         Seeds each block's random start together with the block index.
 
     Returns
     -------
     PCAResult
+        With the iterations each block ran, the products and passes it took, and the options used.
     """
     check_matrix(M, "M")
     m, n = M.shape
-    k = check_rank(k, m, n)
-    iters = check_iters(iters)
-    keep = 2 * k if keep is None else check_rank(keep, 10**18, 10**18, "keep")
-    if keep < k:
-        raise ValueError(f"keep={keep} must be at least k={k}")
+    opts = check_options(k, m, n, iters=iters, tol=tol, oversample=oversample, keep=keep, merge=merge,
+                         split_every=split_every, solver=solver, v=v, dtype=dtype)
+    k = opts["k"]
+    if tf32 and not (is_cupy(M) and np.dtype(opts["dtype"] or M.dtype) == np.float32):
+        raise ValueError("tf32 needs a CuPy float32 computation: NumPy has no TF32 mode")
+    compute = np.dtype(opts["dtype"] or M.dtype)
     bounds = column_blocks(n, n_blocks, block_cols)
-
-    spaces = [block_eigenspace(M[:, a:b], k, iters, seed, i, column_offset=a) for i, (a, b) in enumerate(bounds)]
-    root = reduce_eigenspaces(spaces, keep, merge, split_every)
-    u = leading_basis(root, k, seed)
-
-    projections = [project(M[:, a:b], root.mean, u, block_index=i) for i, (a, b) in enumerate(bounds)]
     xp = namespace(M)
-    data_norm = math.sqrt(float(root.energy) + n * float(xp.sum(xp.square(root.mean))))
-    final = finish_projection(stack_r([r_factor(w) for w in projections]), u, data_norm, M.dtype)
-    V = xp.concatenate([rotate(w, final.rotation) for w in projections], axis=0)
-    return PCAResult(mean=root.mean.astype(M.dtype), U=final.U.astype(M.dtype), S=final.S.astype(M.dtype),
-                     V=V, energy=float(root.energy))
+    if is_cupy(M):
+        set_tf32(bool(tf32))
+    try:
+        def block(a, b):
+            return M[:, a:b].astype(compute, copy=False)
+
+        fits = [block_eigenspace(block(a, b), k, opts["iters"], seed, i, oversample=opts["oversample"],
+                                 tol=opts["tol"], solver=opts["solver"], coordinates=opts["v"] == "one-pass",
+                                 column_offset=a)
+                for i, (a, b) in enumerate(bounds)]
+        spaces = [f[0] for f in fits] if opts["v"] == "one-pass" else fits
+        root = reduce_eigenspaces(spaces, opts["keep"], opts["merge"], opts["split_every"])
+        u = leading_basis(root, k, seed)
+        if opts["v"] == "one-pass":
+            projections = [coordinates_in(sp.U, co, sp.mean, root.mean, u) for sp, co in fits]
+        else:
+            projections = [project(block(a, b), root.mean, u, block_index=i) for i, (a, b) in enumerate(bounds)]
+        data_norm = math.sqrt(float(root.energy) + n * float(xp.sum(xp.square(root.mean))))
+        final = finish_projection(stack_r([r_factor(w) for w in projections]), u, data_norm, compute)
+        V = xp.concatenate([rotate(w, final.rotation) for w in projections], axis=0)
+    finally:
+        if is_cupy(M) and tf32:
+            set_tf32(False)
+    n_products = sum(products(i, opts["solver"]) for i in root.iterations)
+    passes = 1 if opts["v"] == "one-pass" else 2
+    opts.update(dtype=compute.name, tf32=bool(tf32), seed=int(seed), n_blocks=len(bounds))
+    return PCAResult(mean=root.mean.astype(compute), U=final.U.astype(compute), S=final.S.astype(compute),
+                     V=V, energy=float(root.energy), iterations=tuple(root.iterations),
+                     products=n_products + (passes == 2) * len(bounds), passes=passes, options=opts)

@@ -23,6 +23,8 @@ class Eigenspace:
     energy : 0-d array, float64
         Squared Frobenius norm of the centred columns (trace of their scatter matrix), exact whatever the
         truncation: ``sum(S**2) / energy`` is the fraction of the scatter the eigenspace keeps.
+    iterations : tuple of int
+        Iterations each block behind it ran, in block order (merges concatenate them; 0 for an exact SVD).
     """
 
     n: int
@@ -30,6 +32,7 @@ class Eigenspace:
     U: Any
     S: Any
     energy: Any
+    iterations: tuple = ()
 
     @property
     def rank(self) -> int:

@@ -50,9 +50,58 @@ def left_singular(p):
     return u, s
 
 
+SOLVERS = ("em", "randomized", "exact")
+
+
+def subspace_sine(prev, new) -> float:
+    """sin of the largest principal angle between span(prev) and span(new), both orthonormal m x k float64.
+
+    From the residual ``new - prev (prev^T new)`` (accurate for tiny angles, unlike the cosine form); its
+    2-norm from the k x k Gram matrix of the residual, so only k x k work follows the m x k products.
+    """
+    xp = namespace(prev, new)
+    resid = new - prev @ (prev.T @ new)
+    top = float(xp.linalg.eigvalsh(resid.T @ resid)[-1])
+    return min(1.0, max(top, 0.0) ** 0.5)
+
+
+def _texel_start(s: int, c: int, seed: int, block_index: int, xp):
+    """The seeded s x c Gaussian test matrix of the randomized range finder (Halko et al. 2011, alg. 4.4)."""
+    return random_start(s, c, seed, block_index, xp)
+
+
+def check_solver(solver) -> str:
+    """Return ``solver`` after checking it is one of :data:`SOLVERS`."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    return solver
+
+
+def check_tol(tol) -> float | None:
+    """Return ``tol`` as a float in [0, 1) or None (no stopping rule: run every iteration)."""
+    if tol is None:
+        return None
+    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating, np.integer)):
+        raise TypeError(f"tol must be a number or None, got {tol!r}")
+    tol = float(tol)
+    if not 0.0 <= tol < 1.0:
+        raise ValueError(f"tol must be in [0, 1) (the sine of a principal angle), got {tol!r}")
+    return tol
+
+
+def check_oversample(oversample) -> int:
+    """Return ``oversample`` as an int >= 0."""
+    if isinstance(oversample, bool) or not isinstance(oversample, (int, np.integer)):
+        raise TypeError(f"oversample must be an integer, got {oversample!r}")
+    if oversample < 0:
+        raise ValueError(f"oversample must be at least 0, got {int(oversample)}")
+    return int(oversample)
+
+
 def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index: int = 0,
-                     *, column_offset: int = 0, check_finite: bool = True,
-                     overwrite_block: bool = False) -> Eigenspace:
+                     *, oversample: int = 0, tol: float | None = None, solver: str = "em",
+                     coordinates: bool = False, column_offset: int = 0, check_finite: bool = True,
+                     overwrite_block: bool = False):
     """Leading eigenspace of one column block, about the block's own mean.
 
     Parameters
@@ -60,12 +109,28 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
     block : array of shape (m, s), float32 or float64, NumPy or CuPy
         Whole columns of M. Not modified unless ``overwrite_block``.
     k : int
-        Number of components to compute (fewer are returned when ``min(m, s) < k``).
+        Number of wanted components; ``k + oversample`` are computed and returned (fewer when
+        ``min(m, s) < k + oversample``).
     iters : int, default 15
-        EM-PCA iterations (each one E step and one M step), at least 1 (0 would return the random start's
-        span; see :func:`~btfdist.linalg._validation.check_iters`).
+        Largest number of subspace iterations (each one E step and one M step), at least 1 (0 would return the
+        random start's span; see :func:`~btfdist.linalg._validation.check_iters`).
     seed, block_index : int
         Together they seed the random start (:func:`random_start`).
+    oversample : int, default 0
+        Extra columns p: the trailing directions of the leading k then converge like
+        ``(s_(k+p+1) / s_k)^(2 iters)`` instead of ``(s_(k+1) / s_k)^(2 iters)``.
+    tol : float, optional
+        Stopping rule: stop once the sine of the largest principal angle between the leading-k Ritz
+        subspaces of two successive iterates is at most ``tol`` (``iters`` stays the cap). None or 0: run all
+        ``iters``.
+    solver : {"em", "randomized", "exact"}
+        "em": EM-PCA from a random m x c start (the seed's). "randomized": the randomized range finder with
+        QR-normalized power iterations (Halko et al. 2011), whose start ``A G`` (G a random s x c draw) costs
+        one more product. "exact": a dense float64 SVD of the block (for small blocks; ``iters``, ``tol``
+        unused).
+    coordinates : bool, default False
+        Also return the block's coordinates ``U^T (block - mean)`` (c x s, in the block's dtype), for V in one
+        pass (:func:`~btfdist.linalg.project.coordinates_in`).
     column_offset : int
         Column of M where the block starts; used only in error messages.
     check_finite : bool, default True
@@ -77,8 +142,10 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
 
     Returns
     -------
-    Eigenspace
-        ``(n=s, mean, U, S, energy)`` with ``U`` of shape (m, min(k, m, s)), all float64 on the block's device.
+    Eigenspace or (Eigenspace, coordinates)
+        ``(n=s, mean, U, S, energy, iterations)`` with ``U`` of shape (m, min(k + oversample, m, s)), all
+        float64 on the block's device; ``iterations`` is ``(used,)``, the M steps this block ran (0 for an
+        exact SVD).
 
     Notes
     -----
@@ -87,17 +154,25 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
     C and of the rows of X. We therefore keep C and the rows of X orthonormal (QR in float64 after each step),
     which makes the k x k solves identities and leaves the sequence of subspaces exactly that of EM-PCA, while
     multiplying by A only once between orthonormalizations, so directions down to eps * sigma_1 survive (a
-    solve with X X^T would square the condition number). The last basis Q is then rotated by the SVD of the
-    projection P = Q^T A (Rayleigh-Ritz), as in the seed paper. Large products run in the block's dtype;
-    everything of size k x k, k x s or m x k in float64.
+    solve with X X^T would square the condition number). This is the same iteration as the randomized
+    range finder's QR-normalized power iteration; the two differ only in their start. The last basis Q is
+    rotated by the SVD of the projection P = Q^T A (Rayleigh-Ritz), as in the seed paper. The stopping rule
+    needs the Ritz vectors of every iterate: they come from the R factor of X^T that the E step's QR already
+    computes (a c x c SVD and an m x c x k product per iteration, no extra pass over the block), and when it
+    fires, the E step just taken is the final projection. Large products run in the block's dtype;
+    everything of size c x c, c x s or m x c in float64.
     """
     check_matrix(block, "block")
     if check_finite:
         _check_finite(block, f"block {block_index}", column_offset=column_offset)
     iters = check_iters(iters)
+    tol = check_tol(tol)
+    solver = check_solver(solver)
+    oversample = check_oversample(oversample)
     xp = namespace(block)
     dtype = block.dtype
     m, s = block.shape
+    c = int(k) + oversample
 
     mean = xp.mean(block, axis=1, dtype=xp.float64)
     if overwrite_block:
@@ -107,16 +182,45 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
         a = block - mean.astype(dtype)[:, None]
     energy = sum_of_squares(a)
 
-    if min(m, s) <= k:
-        # The block's whole column space fits in k components: take it exactly.
-        u, sv, _ = xp.linalg.svd(a.astype(xp.float64), full_matrices=False)
-        return Eigenspace(n=s, mean=mean, U=u, S=sv, energy=energy)
+    if min(m, s) <= c or solver == "exact":
+        # The block's whole column space fits in c components, or an exact SVD is asked for.
+        a64 = a.astype(xp.float64)
+        if m <= s:
+            u, sv = left_singular(a64)
+        else:
+            u, sv, _ = xp.linalg.svd(a64, full_matrices=False)
+        u, sv = u[:, :c], sv[:c]
+        space = Eigenspace(n=s, mean=mean, U=u, S=sv, energy=energy, iterations=(0,))
+        return (space, u.T.astype(dtype) @ a) if coordinates else space
 
-    q = orthonormal_basis(random_start(m, k, seed, block_index, xp))
-    for _ in range(int(iters)):
-        x = q.astype(dtype).T @ a                      # E step, C^T C = I:    k x s
-        qx = orthonormal_basis(x.T)                    # rows of X orthonormal: s x k
-        q = orthonormal_basis(a @ qx.astype(dtype))    # M step, X X^T = I:    m x k
-    p = q.astype(dtype).T @ a                          # projection, k x s
-    up, sp = left_singular(p)
-    return Eigenspace(n=s, mean=mean, U=q @ up, S=sp, energy=energy)
+    if solver == "randomized":
+        q = orthonormal_basis(a @ _texel_start(s, c, seed, block_index, xp).astype(dtype))
+    else:
+        q = orthonormal_basis(random_start(m, c, seed, block_index, xp))
+    watch = min(int(k), c)
+    previous = None
+    used = 0
+    while True:
+        x = q.astype(dtype).T @ a                      # E step, C^T C = I:    c x s
+        if used == iters:
+            break
+        qx, r = xp.linalg.qr(x.T.astype(xp.float64))   # rows of X orthonormal: s x c
+        if tol:
+            ur, _, _ = xp.linalg.svd(r.T)              # x = ur diag(.) (..): Ritz vectors of q are q ur
+            ritz = q @ ur[:, :watch]
+            if previous is not None and subspace_sine(previous, ritz) <= tol:
+                break
+            previous = ritz
+        q = orthonormal_basis(a @ qx.astype(dtype))    # M step, X X^T = I:    m x c
+        used += 1
+    up, sp = left_singular(x)                          # x is the projection Q^T A
+    space = Eigenspace(n=s, mean=mean, U=q @ up, S=sp, energy=energy, iterations=(used,))
+    return (space, up.T.astype(dtype) @ x) if coordinates else space
+
+
+def products(iterations: int, solver: str = "em") -> int:
+    """Block-sized products (each one pass over the block in memory) that one block's eigenspace cost:
+    two per iteration and the final projection, plus the randomized start's ``A G``; 0 for an exact SVD."""
+    if solver == "exact" or iterations == 0:
+        return 0
+    return 2 * int(iterations) + 1 + (solver == "randomized")

@@ -82,7 +82,8 @@ def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
     uk, sk, _ = xp.linalg.svd(k_mat, full_matrices=False)
     c = sk.shape[0] if keep is None else min(int(keep), sk.shape[0])
     u = xp.concatenate([u1, q], axis=1) @ uk[:, :c]
-    return Eigenspace(n=n, mean=mean, U=u, S=sk[:c], energy=energy)
+    return Eigenspace(n=n, mean=mean, U=u, S=sk[:c], energy=energy,
+                      iterations=tuple(a.iterations) + tuple(b.iterations))
 
 
 def merge_all(spaces, keep: int | None = None) -> Eigenspace:

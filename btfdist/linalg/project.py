@@ -33,6 +33,35 @@ def project(block, mean, U, *, block_index: int = 0):
     return _centred(block, mean).T @ U.astype(block.dtype)
 
 
+def coordinates_in(block_U, coords, block_mean, mean, U):
+    """A block's projection W on the final basis ``U`` from what pass 1 kept of it (V in one pass).
+
+    Pass 1 keeps the block's coordinates ``C = U_i^T (M_i - mu_i)`` in its own basis ``U_i`` (c x s, from
+    :func:`~btfdist.linalg.block_eigenspace` with ``coordinates=True``). With ``M_i - mean ~ U_i C +
+    (mu_i - mean) 1^T``, ``W = (M_i - mean)^T U ~ C^T (U_i^T U) + 1 ((mu_i - mean)^T U)``: no pass over the
+    data. It is exact for the part of the block inside span(U_i); the part outside (the block's own tail
+    beyond its c components) is what the second pass would have added back.
+
+    Parameters
+    ----------
+    block_U : array (m, c), float64
+        The block's basis ``U_i`` (its eigenspace before any merge).
+    coords : array (c, s)
+        ``U_i^T (M_i - mu_i)``, in the block's dtype.
+    block_mean, mean : arrays (m,)
+        The block's mean ``mu_i`` and the global mean.
+    U : array (m, k)
+        The final (merged) orthonormal basis.
+
+    Returns
+    -------
+    W : array (s, k), in the dtype of ``coords``
+    """
+    rotation = (block_U.T @ U).astype(coords.dtype)          # c x k, small
+    offset = ((block_mean - mean) @ U).astype(coords.dtype)  # k
+    return coords.T @ rotation + offset[None, :]
+
+
 def _centred(block, mean):
     return block - mean.astype(block.dtype)[:, None]
 
@@ -156,3 +185,52 @@ def _complete(z, k):
     q = q[:, :k]
     q[:, : z.shape[1]] = z
     return q
+
+
+def one_pass_terms(column_sq, block_U, coords, block_mean, mean, U, W, *, data_sq: float, peak: float) -> ErrorTerms:
+    """A block's :class:`~btfdist.linalg.metrics.ErrorTerms` for V in one pass, estimated without the data.
+
+    The one-pass model reconstructs ``mean + U W^T``. For column j with ``a_j = M_j - mu_i`` and
+    ``d = mu_i - mean``, Pythagoras in span(U) gives ``||M_j - mean - U w_j||^2 = ||a_j + d||^2 - ||w_j||^2``
+    when ``w_j = U^T (a_j + d)``. Pass 1 kept ``||a_j||^2`` (``column_sq``) and ``c_j = U_i^T a_j``, so
+    ``||a_j + d||^2 ~ ||a_j||^2 + 2 (U_i^T d) . c_j + ||d||^2`` (exact when d lies in span(U_i)). The estimate
+    is clipped at 0 and loses what lies below ``eps * ||a_j||^2`` (a second pass measures it exactly).
+    ``centred_sq`` is exact: the ``a_j`` of a block sum to zero, so the cross terms cancel in the sum.
+    """
+    xp = namespace(coords, U)
+    d = block_mean - mean
+    d_sq = float(xp.sum(xp.square(d)))
+    cross = 2.0 * ((block_U.T @ d) @ coords.astype(xp.float64))
+    resid = column_sq + cross + d_sq - xp.sum(xp.square(W.astype(xp.float64)), axis=1)
+    resid = xp.maximum(resid, 0.0)
+    return ErrorTerms(
+        n_columns=int(coords.shape[1]), n_rows=int(U.shape[0]),
+        sum_column_rmse=float(xp.sum(xp.sqrt(resid / U.shape[0]))),
+        residual_sq=float(xp.sum(resid)),
+        data_sq=float(data_sq),
+        centred_sq=float(xp.sum(column_sq)) + coords.shape[1] * d_sq,
+        peak=float(peak),
+    )
+
+
+def one_pass_projections(kept, mean, U):
+    """Every block's W on the final basis from what pass 1 kept, and their summed estimated error terms.
+
+    Parameters
+    ----------
+    kept : sequence of (Eigenspace, coords, column_sq, data_sq, peak)
+        Per block, as :func:`btfdist.graph.build_fit` returns them with ``coordinates=True``.
+    mean, U : arrays
+        The global mean (m,) and the final basis (m, k), float64.
+
+    Returns
+    -------
+    (list of W arrays (s_i, k), ErrorTerms)
+    """
+    projections, total = [], None
+    for space, coords, column_sq, data_sq, peak in kept:
+        W = coordinates_in(space.U, coords, space.mean, mean, U)
+        terms = one_pass_terms(column_sq, space.U, coords, space.mean, mean, U, W, data_sq=data_sq, peak=peak)
+        projections.append(W)
+        total = terms if total is None else total + terms
+    return projections, total
