@@ -321,7 +321,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             root, kept = root
         u = leading_basis(root, k, opts["seed"])
         params["block_iterations"] = [int(i) for i in root.iterations]
-        params["products"] = sum(products(i, opts["solver"]) for i in root.iterations) + (not one_pass) * len(blocks)
+        # Block-sized products per block, averaged (as btfdist.linalg.PCAResult.products).
+        params["products"] = (sum(products(i, opts["solver"]) for i in root.iterations) / len(blocks)
+                              + (not one_pass))
         if one_pass:
             return _finish_one_pass(ds, blocks, kept, root, u, (ny, nx), row_shape, compute_dtype, params,
                                     dict(source=source_name, t_fit=t_fit, t0=t0, cube=cube, backend=backend),

@@ -78,8 +78,9 @@ class PCAResult:
         ``||M - mean||_F^2``, so ``sum(S**2) / energy`` is the captured energy.
     iterations : tuple of int
         Iterations each block ran (block order; 0 for an exact SVD).
-    products : int
-        Block-sized products in all (each one sweep over a block in memory), both passes.
+    products : float
+        Block-sized products per block, averaged over the blocks (each one sweep over a block in memory),
+        both passes: ``2 iterations + 1`` for EM-PCA, one more for the projection.
     passes : int
         Passes over the data: 2 with V by projection, 1 in one pass.
     options : dict
@@ -92,7 +93,7 @@ class PCAResult:
     V: Any
     energy: float
     iterations: tuple = ()
-    products: int = 0
+    products: float = 0.0
     passes: int = 2
     options: dict = field(default_factory=dict)
 
@@ -229,9 +230,9 @@ def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None 
     finally:
         if is_cupy(M) and tf32:
             set_tf32(False)
-    n_products = sum(products(i, opts["solver"]) for i in root.iterations)
     passes = 1 if opts["v"] == "one-pass" else 2
+    n_products = sum(products(i, opts["solver"]) for i in root.iterations) / len(bounds) + (passes == 2)
     opts.update(dtype=compute.name, tf32=bool(tf32), seed=int(seed), n_blocks=len(bounds))
     return PCAResult(mean=root.mean.astype(compute), U=final.U.astype(compute), S=final.S.astype(compute),
                      V=V, energy=float(root.energy), iterations=tuple(root.iterations),
-                     products=n_products + (passes == 2) * len(bounds), passes=passes, options=opts)
+                     products=n_products, passes=passes, options=opts)
