@@ -2,7 +2,7 @@
 # (a few minutes). Every setting runs on every case; the peers run on each case with the same blocks.
 tradeoff:
   n_blocks: 4                 # column blocks of block_pca (dask chunks of svd_compressed)
-  repeats: 3                  # each time is the least of this many runs (other work on the machine only adds)
+  repeats: 2                  # each time is the least of this many runs (other work on the machine only adds)
   tf32: true                  # on CuPy, also run every float32 setting with TF32 products
   btf:                        # synthetic BTFs: every material with every noise level
     materials: [brick, grass]
@@ -22,9 +22,9 @@ tradeoff:
     seed: 0
   sweep:
     grids:                    # every combination, on top of the default setting
-      - {solver: [em, randomized], iters: [1, 2, 4, 7, 15, 30], oversample: [0, 5, 10, 20], tol: [null]}
-      - {solver: [em], iters: [30], oversample: [0, 5, 10, 20], tol: [1.0e-2, 1.0e-3, 1.0e-4, 1.0e-6]}
-      - {solver: [em], iters: [4, 7, 15], oversample: [5, 10, 20], tol: [1.0e-3, 1.0e-4]}
+      - {solver: [em, randomized], iters: [1, 2, 4, 7, 15, 30], oversample: [0, 10, 20], tol: [null]}
+      - {solver: [em], iters: [30], oversample: [0, 10, 20], tol: [1.0e-2, 1.0e-3, 1.0e-4, 1.0e-6]}
+      - {solver: [em], iters: [4, 7], oversample: [5, 10, 20], tol: [1.0e-3, 1.0e-4]}
     variants:                 # one knob changed from the default
       - {v: one-pass}
       - {v: one-pass, oversample: 24}   # 2k local columns

@@ -11,6 +11,7 @@ from _reference import (dense_pca, matrix_with_spectrum, orthonormality_error, r
                         seed_block_pca, sine_angle, tol)
 from btfdist.linalg import abrdf_rmse, block_pca, column_blocks, reconstruct
 from btfdist.linalg._backend import to_numpy
+from btfdist.linalg.project import RANK_TOL
 
 
 def host(result):
@@ -278,3 +279,142 @@ def test_iters_must_be_at_least_one(rng, iters):
 
     with pytest.raises(ValueError, match="iters"):
         BlockPCA(n_components=3, iters=iters).fit(M.T)
+
+
+# ---- more extremes (issue 11): each with its bound, under the new defaults and every solver ------------------
+
+SOLVERS = ["em", "randomized", "exact"]
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("dtype, condition", [(np.float64, 1.0), (np.float64, 1e4), (np.float64, 1e12),
+                                              (np.float32, 1.0), (np.float32, 1e6)])
+def test_condition_numbers_for_every_solver(rng, solver, dtype, condition):
+    # Rank k exactly, singular values from 1 down to 1/condition: within ||E|| of each (Weyl), no NaN.
+    m, n, k = 60, 480, 8
+    spectrum = np.logspace(0, -math.log10(condition), k) if condition > 1 else np.ones(k)
+    M, *_ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(0, 1, m), dtype=dtype)
+    mean, U, S, V = host(block_pca(M, k, n_blocks=3, solver=solver))
+    assert np.all(np.isfinite(U)) and np.all(np.isfinite(S)) and np.all(np.isfinite(V))
+    bound = tol(dtype, rounding_factor(m, n), max(spectrum[0], np.abs(M).max()))
+    # Values below RANK_TOL * eps * ||M||_F are not determined by the stored data (Weyl, with
+    # ||E||_2 <= eps/2 ||M||_F) and are reported as exactly 0 (finish_projection).
+    undetermined = RANK_TOL * tol(dtype) * np.linalg.norm(M.astype(np.float64))
+    for got, want in zip(S, spectrum):
+        assert abs(got - want) <= bound or (got == 0 and want <= undetermined + bound)
+    zeroed = spectrum[S == 0].sum()
+    assert np.abs(M - reconstruct(mean, U, S, V)).max() <= bound + zeroed
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_repeated_singular_values_beyond_k(xp, rng, dtype):
+    # s_1 = ... = s_r = 2 with r > k: no k-subspace is preferred, but every one inside span(U0) is optimal.
+    # The merged U lies in span(U0) (every block's columns do), so U^T A has all singular values 2 and the
+    # residual is (r - k) * 4 in squares, to rounding.
+    m, n, k, r = 50, 400, 4, 12
+    M, _, U0, _, _ = matrix_with_spectrum(rng, m, n, np.full(r, 2.0), mean=rng.uniform(0, 1, m), dtype=dtype)
+    mean, U, S, V = host(block_pca(xp.asarray(M), k, n_blocks=4))
+    bound = tol(dtype, rounding_factor(m, n), 2.0 * math.sqrt(r))
+    np.testing.assert_allclose(S, 2.0, rtol=0, atol=bound)
+    assert sine_angle(U0, U) <= bound / 2.0 * 10
+    resid = np.linalg.norm(M.astype(np.float64) - reconstruct(mean, U, S, V)) ** 2
+    assert abs(resid - (r - k) * 4.0) <= 2 * math.sqrt(r) * 2.0 * bound * math.sqrt(n)
+
+
+def test_clustered_singular_values_split_at_a_gap(rng):
+    # Clusters {5, 5(1-1e-9), 5(1-2e-9)} and {2, 2(1-1e-9)}, then a gap to 0.1: the 5-dimensional leading
+    # subspace is determined (gap 1.9) although no single vector of a cluster is.
+    m, n, k = 70, 500, 5
+    spectrum = np.array([5, 5 * (1 - 1e-9), 5 * (1 - 2e-9), 2, 2 * (1 - 1e-9), 0.1, 0.05])
+    M, _, U0, _, _ = matrix_with_spectrum(rng, m, n, spectrum)
+    mean, U, S, V = host(block_pca(M, k, n_blocks=3))
+    bound = tol(np.float64, rounding_factor(m, n), 5.0)
+    np.testing.assert_allclose(S, spectrum[:k], rtol=0, atol=bound)
+    assert sine_angle(U, U0[:, :k]) <= bound / 1.9
+    assert sine_angle(U[:, :3], U0[:, :3]) <= bound / 3.0
+
+
+@pytest.mark.parametrize("k, oversample, width", [(6, 10, 10), (6, 10, 16), (6, 0, 6), (12, 4, 8)])
+def test_k_plus_oversample_at_or_above_the_block_width(rng, k, oversample, width):
+    # Such blocks are taken exactly (dense SVD of the block): then only the merges truncate, at keep.
+    m, n, r = 40, 160, 5
+    spectrum = np.logspace(1, -1, r)
+    M, mu, U0, _, _ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(0, 4, m))
+    result = block_pca(M, k, block_cols=width, oversample=oversample)
+    assert all(i == 0 for i in result.iterations)
+    check_exact_low_rank(M, spectrum, U0, result, np.float64)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_single_column_blocks(rng, dtype):
+    # Every block is one column: its eigenspace is empty of scatter (S = 0) and only the merges' mean terms
+    # carry the data. The result is still exact for low-rank data.
+    m, n, k, r = 30, 40, 3, 3
+    spectrum = np.array([4.0, 2.0, 1.0])
+    M, mu, U0, _, _ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(1, 2, m), dtype=dtype)
+    result = block_pca(M, k, block_cols=1)
+    assert len(result.iterations) == n
+    check_exact_low_rank(M, spectrum, U0, result, dtype)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_zero_and_constant_blocks_among_data(xp, rng, dtype):
+    # Blocks of zeros and of one repeated column next to low-rank blocks: the centred matrix has rank at most
+    # r + 2 (the zero and constant columns add two directions), so k = r + 2 reconstructs it to rounding.
+    m, r = 40, 3
+    low, *_ = matrix_with_spectrum(rng, m, 200, np.array([3.0, 2.0, 1.0]), mean=rng.uniform(1, 2, m))
+    M = np.concatenate([np.zeros((m, 50)), np.repeat(rng.uniform(0, 5, (m, 1)), 50, axis=1), low], axis=1).astype(dtype)
+    mean, U, S, V = host(block_pca(xp.asarray(M), r + 2, block_cols=50))
+    assert np.all(np.isfinite(S)) and np.all(np.isfinite(V))
+    ref_mean, _, ref_S, _ = dense_pca(M)
+    bound = tol(dtype, rounding_factor(*M.shape), np.abs(M).max())
+    np.testing.assert_allclose(S, ref_S[: r + 2], rtol=0, atol=bound)
+    assert np.abs(M.astype(np.float64) - reconstruct(mean, U, S, V)).max() <= bound
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_block_means_that_differ_by_1e6(xp, rng, dtype):
+    # Each block is shifted by +-1e6 along its own direction: the centred matrix gains one direction per block
+    # beyond the first, with singular values ~1e6 * sqrt(block size), which the merges' mean terms must carry.
+    m, n, blocks, r = 30, 400, 4, 3
+    low, *_ = matrix_with_spectrum(rng, m, n, np.array([3.0, 2.0, 1.0]))
+    shifts = rng.standard_normal((m, blocks))
+    offsets = np.repeat(shifts * np.array([0, 1e6, -1e6, 1e6]), n // blocks, axis=1)
+    M = (low + offsets).astype(dtype)
+    k = r + blocks - 1
+    mean, U, S, V = host(block_pca(xp.asarray(M), k, n_blocks=blocks))
+    ref_mean, _, ref_S, _ = dense_pca(M)
+    bound = tol(dtype, rounding_factor(m, n), np.abs(M).max())
+    np.testing.assert_allclose(mean, ref_mean, rtol=0, atol=bound)
+    np.testing.assert_allclose(S, ref_S[:k], rtol=0, atol=bound * math.sqrt(n))
+    assert np.abs(M.astype(np.float64) - reconstruct(mean, U, S, V)).max() <= bound * math.sqrt(n)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_hdr_values_from_1e_minus_6_to_1e6(rng, dtype):
+    # Radiance spanning 12 decades (a rank-2 product of positive factors): the error is absolute, at most
+    # ||E|| ~ eps |M|_max, so the darkest texels keep no relative accuracy in linear space; in the log(x + 1e-5)
+    # mapping that Bonn's tools use the same compression keeps every value to eps * |log M|_max, relatively.
+    m, n = 40, 300
+    rows = np.exp(rng.uniform(np.log(1e-3), np.log(1e3), m))
+    cols = np.exp(rng.uniform(np.log(1e-3), np.log(1e3), n))
+    M = (np.outer(rows, cols) + 1e-3 * np.outer(rows, cols[::-1])).astype(dtype)
+    assert M.min() >= 1e-6 * 0.99 and M.max() <= 1e6 * 1.01
+    mean, U, S, V = host(block_pca(M, 3, n_blocks=3))
+    assert np.all(np.isfinite(U)) and np.all(np.isfinite(V))
+    bound = tol(dtype, rounding_factor(m, n), np.abs(M).max())
+    assert np.abs(M - reconstruct(mean, U, S, V)).max() <= bound
+    L = np.log(M.astype(np.float64) + 1e-5).astype(dtype)
+    k = min(m, 20)
+    lm, lu, ls, lv = host(block_pca(L, k, n_blocks=3))
+    _, _, ref_S, _ = dense_pca(L)
+    resid = np.abs(L - reconstruct(lm, lu, ls, lv)).max()
+    assert np.all(np.isfinite(resid))
+    # the log mapping's rank-k error is at most the exact truncation's tail plus rounding
+    assert resid <= math.sqrt(np.sum(ref_S[k:] ** 2)) + tol(dtype, rounding_factor(m, n), np.abs(L).max())
+
+
+def test_float16_storage_is_refused_in_memory_with_the_fix():
+    # float16 is a storage format: the kernels compute in float32/float64 and say how to convert.
+    with pytest.raises(TypeError, match=r"float16.*astype\(numpy.float32\)"):
+        block_pca(np.ones((10, 40), dtype=np.float16), 2)

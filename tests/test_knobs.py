@@ -1,0 +1,149 @@
+"""The numerical knobs through api.compress and `btfdist compress` on a real LocalCluster and real Zarr stores,
+and `btfdist bench tradeoff` end to end on a tiny sweep."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import yaml
+from distributed import Client, LocalCluster
+
+import btfdist
+from _helpers import error_lines, run_cli
+from _reference import orthonormality_error, rounding_factor, sine_angle, tol
+from btfdist.btf.layout import write_btf
+from btfdist.linalg import block_pca
+from test_api import low_rank_btf
+
+
+@pytest.fixture(scope="module")
+def client():
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
+            Client(cluster) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def raw_store(tmp_path_factory):
+    rng = np.random.default_rng(7)
+    M, ds = low_rank_btf(rng, spectrum=np.logspace(1, -2, 30))   # rank 30 > k + p: the tail matters
+    path = write_btf(ds, tmp_path_factory.mktemp("knobs") / "raw.zarr", tile=(4, 20))
+    return M, path
+
+
+KNOBS = [
+    dict(solver="randomized"),
+    dict(solver="exact"),
+    dict(oversample=0, tol=0.0, iters=4),
+    dict(oversample=20, tol=1e-3, iters=30),
+    dict(merge="sequential", keep=12),
+    dict(split_every=3),
+    dict(dtype="float64", iters=3, tol=0.0),
+]
+
+
+@pytest.mark.parametrize("knobs", KNOBS, ids=lambda d: ",".join(f"{k}={v}" for k, v in d.items()))
+def test_compress_equals_block_pca_with_the_same_knobs(client, raw_store, tmp_path, knobs):
+    M, raw = raw_store
+    out = btfdist.compress(raw, tmp_path / "c.zarr", k=6, client=client, block_cols=160, **knobs)
+    ref = block_pca(M, 6, block_cols=160, **knobs)     # tol=0, like None, runs every iteration
+    m, n = M.shape
+    dtype = np.dtype(knobs.get("dtype", "float32"))
+    bound = tol(dtype, rounding_factor(m, n), np.abs(M).max())
+    np.testing.assert_allclose(out.S.values, ref.S, rtol=0, atol=bound)
+    U = out.U.values.reshape(m, 6)
+    assert sine_angle(U, ref.U) <= bound / (ref.S[4] - ref.S[5]) * 10
+    assert orthonormality_error(U) <= tol(dtype, rounding_factor(m, 6))
+    p = out.attrs["parameters"]
+    for key, value in knobs.items():
+        assert p[key] == value, key
+    assert tuple(p["block_iterations"]) == ref.iterations
+    assert p["products"] == pytest.approx(ref.products)
+    assert p["keep"] == ref.options["keep"]
+
+
+def test_one_pass_reads_the_data_once_and_its_estimate_matches_evaluate(client, tmp_path, rng):
+    # Rank 8 <= k + p: every block lies in its own subspace, so the one-pass V is exact and the estimated
+    # error agrees with the measured one up to Pythagoras' cancellation, sqrt(eps) * the largest column.
+    M, ds = low_rank_btf(rng, spectrum=np.logspace(1, -1, 8))
+    raw = write_btf(ds, tmp_path / "raw.zarr", tile=(4, 20))
+    out = btfdist.compress(raw, tmp_path / "one.zarr", k=5, client=client, block_cols=160, v="one-pass")
+    two = btfdist.compress(raw, tmp_path / "two.zarr", k=5, client=client, block_cols=160)
+    assert out.attrs["passes_over_data"] == 1 and out.attrs["bytes_read"] == M.nbytes
+    assert "estimated in one pass" in out.attrs["error_report"]["computed_in"]
+    assert out.attrs["parameters"]["v"] == "one-pass"
+    m, n = M.shape
+    bound = tol(np.float32, rounding_factor(m, n), np.abs(M).max())
+    np.testing.assert_allclose(out.S.values, two.S.values, rtol=0, atol=bound)
+    measured = btfdist.evaluate(raw, tmp_path / "one.zarr", client=client)
+    column = np.sqrt((M.astype(np.float64) ** 2).sum(axis=0).max() / m)
+    slack = math.sqrt(tol(np.float32, rounding_factor(m, n))) * column
+    assert abs(out.attrs["error_report"]["abrdf_rmse"] - measured["abrdf_rmse"]) <= slack
+    assert measured["abrdf_rmse"] <= two.attrs["error_report"]["abrdf_rmse"] + bound
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--solver", "lanczos"], "'lanczos' is not one of 'em', 'randomized', 'exact'"),
+    (["--v", "two-pass"], "'two-pass' is not one of 'projection', 'one-pass'"),
+    (["--merge", "zigzag"], "'zigzag' is not one of 'tree', 'sequential'"),
+    (["--oversample", "-1"], "-1 is not in the range x>=0"),
+    (["--tol", "1.5"], "compress.tol must be below 1"),
+    (["--tol", "-0.1"], "compress.tol must be at least 0"),
+])
+def test_bad_knobs_on_the_command_line_are_one_line_errors(raw_store, tmp_path, args, message):
+    _, raw = raw_store
+    result = run_cli("compress", raw, tmp_path / "c.zarr", "-k", 4, *args)
+    assert result.returncode != 0
+    lines = error_lines(result.stderr)
+    assert len(lines) == 1 and message in lines[0], result.stderr
+    assert not (tmp_path / "c.zarr").exists()
+
+
+def test_cli_compress_records_the_knobs(raw_store, tmp_path):
+    _, raw = raw_store
+    result = run_cli("compress", raw, tmp_path / "c.zarr", "-k", 4, "--oversample", 3, "--tol", "1e-3",
+                     "--solver", "randomized", "--merge", "sequential", "--block-cols", 160, "--workers", 1,
+                     "--json")
+    assert result.returncode == 0, result.stderr
+    p = json.loads(result.stdout)["parameters"]
+    assert (p["oversample"], p["tol"], p["solver"], p["merge"], p["v"]) == (3, 1e-3, "randomized", "sequential",
+                                                                           "projection")
+    assert len(p["block_iterations"]) == p["n_blocks"] == 3 and max(p["block_iterations"]) <= p["iters"]
+
+
+TINY = {"tradeoff": {
+    "n_blocks": 2, "repeats": 1,
+    "btf": {"materials": ["lambert"], "noise": [0.0], "size": 8, "sampling": {"thetas": [0, 45], "counts": [1, 4]},
+            "k": 4},
+    "spectra": {"kinds": ["gap"], "m": 60, "n": 200, "rank": 20, "k": 4},
+    "sweep": {"grids": [{"solver": ["em"], "iters": [1, 15], "oversample": [0, 10], "tol": [None]}],
+              "variants": [{"v": "one-pass"}, {"solver": "exact"}],
+              "peers": {"n_iter": [1], "oversample": [4]}},
+}}
+
+
+def test_bench_tradeoff_writes_table_json_and_plot(tmp_path):
+    config = tmp_path / "tiny.yaml"
+    config.write_text(yaml.safe_dump(TINY))
+    prefix = tmp_path / "res" / "tradeoff-test"
+    result = run_cli("bench", "tradeoff", "--config", config, "--out", prefix)
+    assert result.returncode == 0, result.stderr
+    data = json.loads(prefix.with_suffix(".json").read_text())
+    assert {c["kind"] for c in data["cases"]} == {"btf", "spectrum"}
+    methods = {r["method"] for r in data["rows"]}
+    assert methods == {"btfdist block_pca", "sklearn randomized_svd", "dask svd_compressed"}
+    for r in data["rows"]:
+        assert math.isfinite(r["abrdf_rmse"]) and r["seconds"] > 0 and 0 <= r["largest_angle"] <= math.pi / 2
+        # no rank-k approximation beats the SVD in Frobenius norm; in ABRDF RMSE (a mean of column norms)
+        # only slightly, so excesses below -1 % would mean a wrong exact reference
+        assert r["excess_percent"] > -1.0
+    gap = next(r for r in data["rows"] if r["case"].startswith("spectrum gap") and r["setting"] == "em i15 p10 tol-")
+    # A gap of 4 at k converges within 15 iterations to the float32 rounding of the data: by Wedin the angle is
+    # then at most ||E|| / gap, with ||E|| <= eps ||M||_F (times the products' growth), ||M||_F <= 2 sqrt(m n) + 20.
+    assert gap["largest_angle"] <= tol(np.float32, rounding_factor(60, 200), 2 * math.sqrt(60 * 200) + 20) / 4
+    assert data["default_row"]["setting"] == data["default"]
+    assert "| setting |" in prefix.with_suffix(".md").read_text()
+    assert prefix.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    again = run_cli("bench", "tradeoff", "--config", config, "--out", prefix)
+    assert again.returncode != 0 and "exists; pass --overwrite" in again.stderr
