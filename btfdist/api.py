@@ -197,7 +197,7 @@ def _versions(backend: str) -> dict:
 def compress(source, out=None, *, k: int | None = None, iters: int | None = None, keep: int | None = None,
              split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
              tol: float | None = None, oversample: int | None = None, solver: str | None = None,
-             v: str | None = None, merge: str | None = None,
+             v: str | None = None, merge: str | None = None, preset: str | None = None,
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
              reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
              progress: bool = False, config_file=None) -> xr.Dataset:
@@ -219,6 +219,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         The numerical knobs of pass 1 (:func:`btfdist.linalg.block_pca`): the stopping rule's tolerance (None:
         every iteration), extra columns per block, the per-block solver ("em", "randomized", "exact"), the
         merge order ("tree", "sequential"). None takes the configured default.
+    preset : {"fast", "balanced", "exact"}, optional
+        Settings of the knobs from the trade-off sweep (:data:`btfdist.tradeoff.PRESETS`); an option given
+        explicitly wins over its preset value, a preset over the config.
     v : {"projection", "one-pass"}, optional
         V by a second pass projecting the data on U (default), or in one pass from each block's coordinates
         kept from pass 1 (half the reads; its error report is then an estimate, flagged as such: measure it
@@ -269,10 +272,14 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     >>> if __name__ == "__main__":                                    # doctest: +SKIP
     ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
-    opts = resolve("compress", dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed,
-                                    block_cols=block_cols, dtype=dtype, overwrite=overwrite, reader=reader,
-                                    tf32=tf32, tol=tol, oversample=oversample, solver=solver, v=v, merge=merge),
-                   config_file=config_file)
+    explicit = dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed, block_cols=block_cols,
+                    dtype=dtype, overwrite=overwrite, reader=reader, tf32=tf32, tol=tol, oversample=oversample,
+                    solver=solver, v=v, merge=merge)
+    if preset is not None:
+        from .tradeoff import preset_options
+
+        explicit = {**preset_options(preset), **{key: value for key, value in explicit.items() if value is not None}}
+    opts = resolve("compress", explicit, config_file=config_file)
     cluster_opts = resolve("cluster", cluster, config_file=config_file)
     ds, source_name = _as_btf(source)
     store = _chunk_store(source, opts["reader"])
@@ -306,7 +313,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                       block_cols=max_cols, n_blocks=len(blocks), largest_block_cols=largest,
                       dtype=compute_dtype.name, backend=backend, reader="chunks" if store is not None else "zarr",
                       tf32=bool(opts["tf32"]), tol=opts["tol"], oversample=opts["oversample"],
-                      solver=opts["solver"], v=opts["v"], merge=opts["merge"])
+                      solver=opts["solver"], v=opts["v"], merge=opts["merge"], preset=preset)
         one_pass = opts["v"] == "one-pass"
         run = dict(n_blocks=len(blocks), block_bytes=block_bytes, show=progress,
                    pause_timeout=cluster_opts["pause-timeout"])

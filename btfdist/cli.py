@@ -243,6 +243,8 @@ def _close(client):
 @click.argument("out", type=click.Path(file_okay=False))
 @click.option("-k", "--components", "k", type=click.IntRange(min=1), default=None,
               help="Number of components (default from the config: 120).")
+@click.option("--preset", type=click.Choice(["fast", "balanced", "exact"]), default=None,
+              help="Knob settings from the trade-off sweep (README); explicit options win over them.")
 @click.option("--iters", type=click.IntRange(min=1), default=None,
               help="Most EM-PCA iterations per block [15]; at least 1 (0 would keep each block's random start).")
 @click.option("--tol", type=float, default=None,
@@ -274,7 +276,7 @@ def _close(client):
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
-def compress(raw, out, k, iters, tol, oversample, solver, v, keep, merge, block_cols, split_every, seed, dtype, tf32,
+def compress(raw, out, k, preset, iters, tol, oversample, solver, v, keep, merge, block_cols, split_every, seed, dtype, tf32,
              reader, overwrite, as_json, config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
     import json
@@ -296,7 +298,7 @@ def compress(raw, out, k, iters, tol, oversample, solver, v, keep, merge, block_
     client, progress = _client(config_file, **cluster)
     try:
         ds = run(raw, out, k=k, iters=iters, tol=tol, oversample=oversample, solver=solver, v=v, keep=keep,
-                 merge=merge, block_cols=block_cols, split_every=split_every,
+                 merge=merge, preset=preset, block_cols=block_cols, split_every=split_every,
                  seed=seed, dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, client=client,
                  progress=progress,
                  config_file=config_file)

@@ -35,6 +35,17 @@ PRESETS: dict[str, dict[str, Any]] = {
     "exact": dict(iters=60, tol=1e-7, oversample=20, solver="em", dtype="float64"),
 }
 
+def preset_options(name: str) -> dict:
+    """The options of a preset, or ValueError naming the presets.
+
+    >>> preset_options("balanced")["oversample"] == DEFAULT_OVERSAMPLE
+    True
+    """
+    if name not in PRESETS:
+        raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {name!r}")
+    return dict(PRESETS[name])
+
+
 DEFAULT_SETTING = dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE, solver="em")
 TIME_BAND = ERROR_BAND = 1.05   # "on the Pareto front or within 5 % of it"
 
@@ -322,7 +333,7 @@ def markdown(result: dict) -> str:
              f"Command: `{result['command']}`. Cases: " + "; ".join(
                  f"{c['name']} (m={c['m']}, n={c['n']}, k={c['k']})" for c in result["cases"]) + ".",
              f"Blocks: {result['n_blocks']}. Time: seconds summed over the cases (each the least of "
-             f"{result['config'].get('repeats', 1)} runs). Excess: ABRDF RMSE above the "
+             f"{result['config'].get('repeats', 1)} runs; BLAS threads: {result['config'].get('blas_threads') or 'all'}). Excess: ABRDF RMSE above the "
              "exact float64 truncated SVD, mean and largest over the cases. Angle: largest principal angle "
              "to the exact rank-k subspace (radians, largest over the cases). Products: block-sized products "
              "per block (each a sweep over a block in memory); passes: reads of the data (out of core, every "
@@ -395,6 +406,18 @@ def run_sweep(config: dict, out_prefix, *, backend: str = "numpy", command: str 
     """
     if backend not in ("numpy", "cupy"):
         raise ValueError(f"backend must be numpy or cupy, got {backend!r}")
+    threads = config.get("blas_threads")
+    if threads:
+        # On a shared machine a multi-threaded BLAS waits on busy cores (50 times slower here under load);
+        # one thread per process measures the method, not the contention. Peers get the same limit.
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=int(threads)):
+            return _sweep(config, out_prefix, backend, command, log)
+    return _sweep(config, out_prefix, backend, command, log)
+
+
+def _sweep(config, out_prefix, backend, command, log) -> dict:
     xp = np
     if backend == "cupy":
         import cupy as xp

@@ -2,6 +2,7 @@
 # (a few minutes). Every setting runs on every case; the peers run on each case with the same blocks.
 tradeoff:
   n_blocks: 4                 # column blocks of block_pca (dask chunks of svd_compressed)
+  blas_threads: 1             # BLAS threads (null: all); one measures the method, not a shared machine's load
   repeats: 2                  # each time is the least of this many runs (other work on the machine only adds)
   tf32: true                  # on CuPy, also run every float32 setting with TF32 products
   btf:                        # synthetic BTFs: every material with every noise level

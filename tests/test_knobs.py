@@ -147,3 +147,28 @@ def test_bench_tradeoff_writes_table_json_and_plot(tmp_path):
     assert prefix.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     again = run_cli("bench", "tradeoff", "--config", config, "--out", prefix)
     assert again.returncode != 0 and "exists; pass --overwrite" in again.stderr
+
+
+def test_presets_fill_what_is_not_given_and_explicit_options_win(client, raw_store):
+    from btfdist.tradeoff import PRESETS
+
+    _, raw = raw_store
+    fast = btfdist.compress(raw, k=4, client=client, block_cols=160, preset="fast", oversample=3)
+    p = fast.attrs["parameters"]
+    assert p["preset"] == "fast" and p["oversample"] == 3
+    assert all(p[key] == value for key, value in PRESETS["fast"].items() if key != "oversample")
+    with pytest.raises(ValueError, match="preset must be one of fast, balanced, exact, got 'quick'"):
+        btfdist.compress(raw, k=4, client=client, preset="quick")
+
+
+def test_cli_preset_choices_and_config_defaults_match_the_code():
+    from btfdist.cli import compress
+    from btfdist.config import resolve
+    from btfdist.linalg import DEFAULT_ITERS, DEFAULT_OVERSAMPLE, DEFAULT_TOL
+    from btfdist.tradeoff import PRESETS
+
+    choices = next(o for o in compress.params if o.name == "preset").type.choices
+    assert list(choices) == list(PRESETS)
+    opts = resolve("compress")
+    assert (opts["iters"], opts["tol"], opts["oversample"], opts["solver"], opts["v"], opts["merge"]) == (
+        DEFAULT_ITERS, DEFAULT_TOL, DEFAULT_OVERSAMPLE, "em", "projection", "tree")
