@@ -1,11 +1,16 @@
-"""The Python entry points: open, compress and evaluate BTFs on a Dask cluster."""
+"""The Python entry points: open, compress and evaluate BTFs on a Dask cluster.
+
+Orchestration only: the data model lives in :mod:`btfdist.btf` (raw layout, readers, the compressed model
+in :mod:`btfdist.btf.compressed`, outputs in :mod:`btfdist.btf.output`), block planning in
+:mod:`btfdist.graph.blocks`, the graphs in :mod:`btfdist.graph` and the math in :mod:`btfdist.linalg`.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import math
-import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import dask.array as da
@@ -14,145 +19,22 @@ import xarray as xr
 
 from . import __version__
 from . import progress as _progress
-from .btf.layout import BTFFormatError, ROW_DIMS, is_zarr_store, open_btf, validate_dataset
-from .btf.output import AtomicOutput, Scratch, check_output, compute_writes, mark
-from .btf.reader import checked_variable
+from .btf.compressed import (KIND_PCA, WrittenDataError, build_compressed, check_written_v, open_compressed,
+                             validate_compressed, v_norm_tolerance, write_compressed)
+from .btf.layout import COLUMN_ORDER, ROW_ORDER, open_btf
+from .btf.output import Scratch, check_output
+from .btf.reader import absolute, as_cube, chunk_store_for, open_source
 from .config import resolve
 from .graph import build_fit, build_projection, plan_blocks, rotate_store
+from .graph.blocks import EVALUATE_BYTES_PER_VALUE, HOST_COPIES, auto_block_columns
 from .graph.compress import build_evaluate
-from .linalg import finish_projection, leading_basis
+from .linalg import finish_pca, leading_basis
 from .linalg._validation import check_rank
 
-__all__ = ["compress", "evaluate", "open_btf", "auto_block_columns", "check_written_v", "WrittenDataError"]
+__all__ = ["compress", "evaluate", "open_btf", "check_compress_inputs", "check_evaluate_inputs"]
 
-# Per-task working set, in copies of the block: the chunks dask holds, their concatenation and the
-# centred block, plus a copy's worth of slack for float16 stores and small temporaries (host); on a GPU the
-# block, the centred block and a slack copy.
-HOST_COPIES = 4
-GPU_COPIES = 3
-MEMORY_FRACTION = 0.5
-# evaluate's task holds the float32 block, its float64 copy, the float64 reconstruction, their difference and
-# its square (4 + 4 * 8 bytes per value), plus slack: 40 bytes per value of the block.
-EVALUATE_BYTES_PER_VALUE = 40
-
-
-def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None, threads: int = 1,
-                       gpu_memory: float | None = None, *, n_columns: int | None = None,
-                       total_threads: int | None = None, host_available: float | None = None,
-                       copies: float = HOST_COPIES) -> int:
-    """Texel columns per block so that ``threads`` concurrent blocks fit a worker's memory and, where the
-    data allows it, every thread of the cluster gets a block.
-
-    Parameters
-    ----------
-    m : int
-        Rows of the matrix (view x light x channel).
-    k : int
-        Components; never fewer than 2k columns, where EM-PCA's costs would be dominated by overheads.
-    itemsize : int
-        Bytes per value of the block as the tasks hold it.
-    host_memory : float or None
-        A worker's memory limit in bytes; half of it goes to blocks (the rest is Dask's headroom, the merges'
-        m x 2k factors and the network buffers). None: no limit.
-    threads : int
-        Tasks a worker runs at once (they share its memory).
-    gpu_memory : float, optional
-        A worker's GPU memory in bytes (GPU blocks hold :data:`GPU_COPIES` copies).
-    n_columns, total_threads : int, optional
-        Columns of the whole matrix and threads of the whole cluster: blocks are at most
-        ``n_columns // total_threads`` wide, so there are at least as many blocks as threads.
-    host_available : float, optional
-        Bytes a worker's tasks may add before distributed pauses it (its pause threshold less what its
-        process holds already); the budget never exceeds it.
-    copies : float
-        Copies of the block one task holds (:data:`HOST_COPIES` for compress).
-
-    Examples
-    --------
-    A 1.1 GB float32 store (m = 19683 rows, n = 118 x 118 = 13924 texels) on a 2-core laptop's default
-    LocalCluster (2 workers x 1 thread, 16 GiB each): memory alone allows one block of every texel, no
-    parallelism; with the cluster's threads counted there are two blocks.
-
-    >>> auto_block_columns(19683, 32, 4, 16 * 2**30)
-    27275
-    >>> auto_block_columns(19683, 32, 4, 16 * 2**30, n_columns=13924, total_threads=2)
-    6962
-
-    With 600 MiB workers, memory is the bound; one that already uses 200 MiB of it before the 80 % pause
-    threshold leaves 280 MiB for its tasks:
-
-    >>> auto_block_columns(19683, 32, 4, 600 * 2**20, n_columns=13924, total_threads=2)
-    998
-    >>> auto_block_columns(19683, 32, 4, 600 * 2**20, n_columns=13924, total_threads=2,
-    ...                    host_available=0.8 * 600 * 2**20 - 200 * 2**20)
-    932
-    """
-    budgets = []
-    if host_memory:
-        per_worker = MEMORY_FRACTION * host_memory
-        if host_available is not None:
-            per_worker = min(per_worker, host_available)
-        budgets.append(per_worker / max(threads, 1) / (copies * m * itemsize))
-    if gpu_memory:   # the worker's threads share its one GPU
-        budgets.append(MEMORY_FRACTION * gpu_memory / max(threads, 1) / (GPU_COPIES * m * itemsize))
-    cols = int(min(budgets)) if budgets else 65536
-    if n_columns and total_threads and total_threads > 1:
-        cols = min(cols, max(n_columns // total_threads, 1))
-    return max(cols, 2 * k)
-
-
-def _in_this_process():
-    """Compute small things (coordinates, U, S, the mean) here with threads, not as tasks on the cluster a
-    current client points to: no round trip, and nothing waits on workers before their memory is checked."""
-    import dask
-
-    return dask.config.set(scheduler="threads")
-
-
-def _absolute(path) -> Path:
-    """``path`` as an absolute, normalized path (symlinks kept): workers in another working directory must
-    read and write the same files as this process."""
-    return Path(os.path.abspath(Path(path).expanduser()))
-
-
-def _as_btf(source) -> tuple[xr.Dataset, str]:
-    if isinstance(source, (str, os.PathLike)):
-        source = _absolute(source)
-        with _in_this_process():
-            ds = open_btf(source)
-        # Read through the checked reader, so a damaged chunk is a one-line StoreReadError, not a codec's.
-        ds["btf"] = (ds["btf"].dims, checked_variable(source, "btf"), ds["btf"].attrs)
-        return ds, str(source)
-    if isinstance(source, xr.DataArray):
-        source = source.to_dataset(name="btf")
-    if not isinstance(source, xr.Dataset):
-        raise TypeError(f"source must be a path, an xarray Dataset or DataArray; got {type(source).__name__}")
-    validate_dataset(source)
-    return source, "<in-memory dataset>"
-
-
-def _chunk_store(source, reader: str):
-    """The raw store's chunk files when ``source`` is a store whose layout :mod:`btfdist.btf.chunks` reads
-    itself (and ``reader`` is "auto"), else None: dask then reads through zarr-python."""
-    if reader not in ("auto", "zarr"):
-        raise ValueError(f"reader must be 'auto' or 'zarr', got {reader!r}")
-    if reader == "zarr" or not isinstance(source, (str, os.PathLike)):
-        return None
-    from .btf.chunks import ChunkStore
-
-    return ChunkStore.open(_absolute(source), "btf")
-
-
-def _cube(ds: xr.Dataset):
-    data = ds["btf"].data
-    if not isinstance(data, da.Array):
-        from .btf.layout import as_matrix
-
-        data = as_matrix(ds).reshape(-1, ds.sizes["y"], ds.sizes["x"])
-    if data.dtype == np.float16:
-        data = data.astype(np.float32)
-    n_view, n_light, n_channel, ny, nx = ds["btf"].shape
-    return data.reshape(n_view * n_light * n_channel, ny, nx), (n_view, n_light, n_channel)
+# Kept importable from here for callers of earlier versions; their home is named beside each.
+_MOVED = (auto_block_columns, check_written_v, v_norm_tolerance, WrittenDataError, write_compressed)  # noqa: F841
 
 
 @contextlib.contextmanager
@@ -191,6 +73,84 @@ def _versions(backend: str) -> dict:
 
         v["cupy"] = cupy.__version__
     return v
+
+
+@dataclass(frozen=True)
+class CompressInputs:
+    """What :func:`check_compress_inputs` opened and checked.
+
+    Attributes
+    ----------
+    ds : xarray.Dataset
+        The raw BTF.
+    source_name : str
+        The absolute path of the raw store, or ``"<in-memory dataset>"``.
+    cube : dask.array.Array of shape (m, ny, nx)
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``.
+    store : btfdist.btf.chunks.ChunkStore or None
+        The chunk files blocks read directly (reader "auto"), or None.
+    options : dict
+        The resolved ``compress`` options, with ``k`` and ``keep`` checked against the matrix.
+    out : pathlib.Path or None
+        The absolute output path, checked.
+    """
+
+    ds: xr.Dataset
+    source_name: str
+    cube: da.Array
+    row_shape: tuple
+    store: object
+    options: dict
+    out: Path | None
+
+
+def check_compress_inputs(source, out=None, *, config_file=None, **options) -> CompressInputs:
+    """Open and check everything :func:`compress` reads and writes, before any cluster work.
+
+    :func:`compress` starts with it; the CLI calls it before it starts a cluster, so a bad input is a
+    one-line error without workers started.
+
+    Parameters
+    ----------
+    source : path, xarray.Dataset or xarray.DataArray
+        As in :func:`compress`.
+    out : path, optional
+        As in :func:`compress`.
+    config_file : path, optional
+        As in :func:`compress`.
+    **options
+        The ``compress`` options of :func:`compress` (``k``, ``keep``, ``overwrite``, ``reader``, ...);
+        None takes the configured default.
+
+    Returns
+    -------
+    CompressInputs
+
+    Raises
+    ------
+    ConfigError
+        An option outside its range (:data:`btfdist.config.OPTIONS`).
+    ValueError
+        ``k`` larger than the matrix allows, or ``keep < k``.
+    FileNotFoundError, BTFFormatError
+        A source that is missing or not a raw BTF.
+    OutputError, FileExistsError
+        As :func:`btfdist.btf.output.check_output`.
+    """
+    opts = resolve("compress", options, config_file=config_file)
+    ds, source_name = open_source(source)
+    store = chunk_store_for(source, opts["reader"])
+    cube, row_shape = as_cube(ds)
+    m, ny, nx = cube.shape
+    opts["k"] = k = check_rank(opts["k"], m, ny * nx)
+    opts["keep"] = 2 * k if opts["keep"] is None else opts["keep"]
+    if opts["keep"] < k:
+        raise ValueError(f"keep={opts['keep']} must be at least k={k}")
+    if out is not None:
+        out = absolute(out)
+        check_output(out, [source], overwrite=opts["overwrite"])
+    return CompressInputs(ds, source_name, cube, row_shape, store, opts, out)
 
 
 def compress(source, out=None, *, k: int | None = None, iters: int | None = None, keep: int | None = None,
@@ -258,24 +218,16 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     >>> if __name__ == "__main__":                                    # doctest: +SKIP
     ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
-    opts = resolve("compress", dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed,
-                                    block_cols=block_cols, dtype=dtype, overwrite=overwrite, reader=reader,
-                                    tf32=tf32),
-                   config_file=config_file)
+    given = dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed, block_cols=block_cols,
+                 dtype=dtype, overwrite=overwrite, reader=reader, tf32=tf32)
+    inputs = check_compress_inputs(source, out, config_file=config_file, **given)
+    opts, cube, row_shape, store, ds, out = (inputs.options, inputs.cube, inputs.row_shape, inputs.store,
+                                             inputs.ds, inputs.out)
     cluster_opts = resolve("cluster", cluster, config_file=config_file)
-    ds, source_name = _as_btf(source)
-    store = _chunk_store(source, opts["reader"])
-    cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
     n = ny * nx
-    k = check_rank(opts["k"], m, n)
-    keep = 2 * k if opts["keep"] is None else opts["keep"]
-    if keep < k:
-        raise ValueError(f"keep={keep} must be at least k={k}")
+    k, keep = opts["k"], opts["keep"]
     compute_dtype = np.dtype(opts["dtype"])
-    out = None if out is None else _absolute(out)
-    if out is not None:
-        check_output(out, [source], overwrite=opts["overwrite"])
 
     with _client_for(client, cluster_opts) as cl:
         from .cluster import worker_resources
@@ -303,9 +255,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                         split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype,
                         store=store, tf32=bool(opts["tf32"]))
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
-        u = leading_basis(root, k, opts["seed"])
+        basis = leading_basis(root, k, opts["seed"])
         # U and the mean go to every worker once, instead of riding inside the graph.
-        mean_f, u_f = cl.scatter([root.mean, u], broadcast=True)
+        mean_f, u_f = cl.scatter([root.mean, basis], broadcast=True)
         W, R, terms = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
                                        backend=backend, dtype=compute_dtype, n_components=k, store=store,
                                        tf32=bool(opts["tf32"]))
@@ -320,8 +272,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 (_, R_val, terms_val), t_proj = _progress.compute(
                     cl, [w_write, R, terms], label="pass 2", prefix="project", **run)
                 W = da.from_zarr(str(scratch.path))
-            data_norm = math.sqrt(terms_val.data_sq)
-            final = finish_projection(R_val, u, data_norm, compute_dtype)
+            final = finish_pca(root, basis, R_val, compute_dtype, data_norm=math.sqrt(terms_val.data_sq))
             V = rotate_store(W, final.rotation)
             report = terms_val.report()
             report["computed_in"] = "pass 2 (residual of the projection on U, per block)"
@@ -335,13 +286,13 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 "timings_s": {"pass1_fit": t_fit, "pass2_project": t_proj},
                 "passes_over_data": 2,
                 "bytes_read": int(2 * cube.nbytes),
-                "source": source_name,
+                "source": inputs.source_name,
                 "error_report": report,
                 "raw_attrs": {k_: v for k_, v in ds.attrs.items() if isinstance(v, (str, int, float, bool))},
-                "row_order": "view,light,channel", "column_order": "y,x",
+                "row_order": ROW_ORDER, "column_order": COLUMN_ORDER,
                 "model": "btf = mean + sum_c U[..., c] * S[c] * V[y, x, c]",
             }
-            result = _compressed_dataset(ds, final, root.mean, V, row_shape, compute_dtype, attrs)
+            result = build_compressed(ds, final.U, final.S, V, root.mean, compute_dtype, attrs)
             t2 = time.perf_counter()
             if out is None:
                 result = result.compute()
@@ -364,134 +315,6 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             if scratch is not None:  # _progress.compute and write_compressed return once no task writes there
                 scratch.remove()
     return xr.open_zarr(out, consolidated=False)
-
-
-class WrittenDataError(OSError):
-    """What a store holds after writing is not what the run computed (typically: the workers wrote to a
-    file system this process does not see)."""
-
-
-def v_norm_tolerance(S, dtype) -> np.ndarray:
-    """Per component, how far the squared column norm of a written V may be from 1 (S > 0) by rounding.
-
-    V's column j is ``W z_j / s_j`` computed in ``dtype`` from the stored projections W (k columns). Rounding
-    ``z_j / s_j`` to ``dtype`` and the k-term products err by at most ``(k + 1) u ||W||_F / s_j`` in norm
-    (u = eps / 2; ``||W||_F^2 = sum(S**2)`` up to the zeroed rank-level values), so the squared norm by
-    ``(k + 1) eps ||W||_F / s_j``; the bound is twice that, which covers the second-order terms and the
-    float64 errors of the small SVD (about eps64 ||W|| / s_j). Components near the rank tolerance get a
-    bound above 1: their V column is not determined by the data.
-
-    Parameters
-    ----------
-    S : array of shape (k,)
-        The singular values pass 2 computed (0 where at rank level).
-    dtype : numpy dtype
-        The compute dtype of the products that made V.
-
-    Returns
-    -------
-    numpy.ndarray of shape (k,)
-        The bound per component (0 where S = 0: that column must be exactly zero).
-    """
-    S = np.asarray(S, dtype=np.float64)
-    k = S.shape[0]
-    eps = float(np.finfo(np.dtype(dtype)).eps)
-    w_norm = math.sqrt(float(np.sum(S**2)))
-    with np.errstate(divide="ignore"):
-        return np.where(S > 0, 2 * (k + 1) * eps * w_norm / np.where(S > 0, S, 1.0), 0.0)
-
-
-def check_written_v(path, S, dtype) -> None:
-    """Read V back from the store at ``path`` (in this process) and check it is what pass 2 computed.
-
-    Pass 2 measured the error report from the projections W; V is ``W Z / S`` written by the workers. A V
-    written where this process cannot read it (a worker-local directory, a relative path resolved in a
-    worker's working directory) reads back as fill values, so: every column with S > 0 must have unit norm
-    to rounding (:func:`v_norm_tolerance`), every column with S = 0 must be zero, so ``||V||_F^2`` is the
-    count of S > 0.
-
-    Raises
-    ------
-    WrittenDataError
-        Naming the first component whose norm does not match, and ``||V||_F^2`` read and expected.
-    """
-    path = Path(path)
-    V = da.from_zarr(str(path / "V"))
-    sq = np.asarray((V.astype(np.float64) ** 2).sum(axis=(0, 1)).compute(scheduler="threads"))
-    S = np.asarray(S, dtype=np.float64)
-    expected = (S > 0).astype(np.float64)
-    bound = v_norm_tolerance(S, dtype)
-    ok = np.abs(sq - expected) <= bound   # NaN (fill values) is never ok
-    if ok.all():
-        return
-    j = int(np.argmin(ok))
-    raise WrittenDataError(
-        f"V as read back from {path} does not match pass 2: component {j} has squared norm {sq[j]:.6g}, expected "
-        f"{expected[j]:g} (to {bound[j]:.1g}); ||V||_F^2 = {np.nansum(sq):.6g}, expected {expected.sum():g}. The "
-        f"workers may not write where this process reads: write the output to a file system that every worker "
-        f"and this process share (with an absolute path); nothing was committed"
-    )
-
-
-def _compressed_dataset(ds, final, mean, V, row_shape, dtype, attrs) -> xr.Dataset:
-    k = final.S.shape[0]
-    comp = np.arange(k)
-    coords = {name: ds[name] for name in ("view_theta", "view_phi", "light_theta", "light_phi", "channel", "y", "x")
-              if name in ds.coords}
-    U = np.asarray(final.U, dtype=dtype).reshape(*row_shape, k)
-    return xr.Dataset(
-        {
-            "U": (ROW_DIMS + ("component",), U),
-            "S": (("component",), np.asarray(final.S, dtype=dtype)),
-            "V": (("y", "x", "component"), V.astype(dtype)),
-            "mean": (ROW_DIMS, np.asarray(mean, dtype=dtype).reshape(row_shape)),
-        },
-        coords={**coords, "component": comp},
-        attrs=attrs,
-    )
-
-
-def _finish_attrs(path: Path, t_write_start: float, t0: float) -> None:
-    import zarr
-
-    group = zarr.open_group(str(path), mode="r+")
-    timings = dict(group.attrs["timings_s"])
-    timings["finish_write"] = time.perf_counter() - t_write_start
-    timings["total"] = time.perf_counter() - t0
-    group.attrs["timings_s"] = timings
-
-
-def write_compressed(ds: xr.Dataset, out, *, overwrite: bool = False, before_commit=None, inputs=()) -> Path:
-    """Write a compressed BTF Dataset to a Zarr store, atomically (see :mod:`btfdist.btf.output`).
-
-    Parameters
-    ----------
-    ds : xarray.Dataset
-        The compressed BTF; the store or file it was read from (``ds.encoding["source"]``) counts as an input.
-    out : str or path-like
-        The store to write; its root attributes get ``btfdist_written``.
-    overwrite : bool
-        Replace an existing store that btfdist wrote (and nothing else).
-    before_commit : callable, optional
-        Called with the temporary store's path once it is written, before it is renamed onto ``out``.
-    inputs : iterable, optional
-        Further inputs that ``out`` may not be, contain or lie inside.
-
-    Returns
-    -------
-    pathlib.Path
-
-    Raises
-    ------
-    OutputError, FileExistsError, NotADirectoryError
-        As :func:`btfdist.btf.output.check_output`.
-    """
-    with AtomicOutput(out, [ds, *inputs], overwrite=overwrite) as partial:
-        compute_writes(ds.assign_attrs(mark(ds.attrs)).to_zarr(str(partial), mode="w-", zarr_format=3,
-                                                              consolidated=False, compute=False))
-        if before_commit is not None:
-            before_commit(partial)
-    return Path(out)
 
 
 def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block_cols: int | None = None,
@@ -522,14 +345,15 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         centred energy), the sizes, ``n_blocks`` and ``seconds``. Every value is JSON (``allow_nan=False``).
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
-    store = _chunk_store(raw, reader or resolve("compress")["reader"])
-    cube, row_shape = _cube(ds)
+    store = chunk_store_for(raw, reader or resolve("compress")["reader"])
+    cube, _ = as_cube(ds)
     m, ny, nx = cube.shape
     with _in_this_process():
         U = np.asarray(comp["U"].values, dtype=np.float64).reshape(m, -1)
         S = np.asarray(comp["S"].values, dtype=np.float64)
         mean = np.asarray(comp["mean"].values, dtype=np.float64).reshape(m)
-    V = comp["V"].data if isinstance(comp["V"].data, da.Array) else da.from_array(comp["V"].values)
+    V = comp["V"].transpose("y", "x", "component").data
+    V = V if isinstance(V, da.Array) else da.from_array(V)
     cluster_opts = resolve("cluster", cluster)
     with _client_for(client, cluster_opts) as cl:
         from .cluster import worker_resources
@@ -542,8 +366,8 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         largest = max(b.n_columns for b in blocks)
         res.check_fits(EVALUATE_BYTES_PER_VALUE * m * largest,
                        f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
-        mean_f, us_f = cl.scatter([mean, U * S], broadcast=True)
-        terms = build_evaluate(cube, blocks, mean_f, us_f, V, store=store)
+        mean_f, u_f, s_f = cl.scatter([mean, U, S], broadcast=True)
+        terms = build_evaluate(cube, blocks, mean_f, u_f, s_f, V, store=store)
         (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix="evaluate-block",
                                               n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                               show=progress, pause_timeout=cluster_opts["pause-timeout"])
@@ -555,24 +379,48 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
 
 
 def check_evaluate_inputs(raw, compressed) -> tuple[xr.Dataset, xr.Dataset]:
-    """Open and check a raw / compressed pair (shapes must agree) before any cluster work."""
-    ds, _ = _as_btf(raw)
-    comp = compressed if isinstance(compressed, xr.Dataset) else _open_compressed(compressed)
-    row_shape = tuple(ds["btf"].shape[:3])
-    ny, nx = ds["btf"].shape[3:]
-    for name, shape in {"U": (*row_shape, None), "V": (ny, nx, None), "mean": row_shape}.items():
-        if name not in comp:
-            raise BTFFormatError(f"compressed BTF has no {name}; is it a `btfdist compress` output?")
-        got = comp[name].shape
-        if tuple(s for s, e in zip(got, shape) if e is not None) != tuple(e for e in shape if e is not None):
-            raise BTFFormatError(f"compressed {name} has shape {got}, which does not match the raw BTF {ds['btf'].shape}")
+    """Open and check a raw / compressed pair (shapes must agree) before any cluster work.
+
+    Parameters
+    ----------
+    raw : path, xarray.Dataset or xarray.DataArray
+        The raw BTF.
+    compressed : path or xarray.Dataset
+        A compressed BTF (:func:`btfdist.btf.compressed.open_compressed` opens a path).
+
+    Returns
+    -------
+    raw : xarray.Dataset
+    compressed : xarray.Dataset
+
+    Raises
+    ------
+    FileNotFoundError, BTFFormatError
+        A missing input, one that is not a raw or compressed BTF, or a pair whose shapes do not match.
+    """
+    ds, _ = open_source(raw)
+    comp = compressed if isinstance(compressed, xr.Dataset) else open_compressed(compressed)
+    validate_compressed(comp, ds["btf"].shape, kinds=(KIND_PCA,))
     return ds, comp
 
 
-def _open_compressed(path) -> xr.Dataset:
-    path = _absolute(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path} does not exist")
-    if not is_zarr_store(path):
-        raise BTFFormatError(f"{path} is not a Zarr store; expected a `btfdist compress` output")
-    return xr.open_zarr(path, consolidated=False)
+def _in_this_process():
+    """Compute small things (coordinates, U, S, the mean) here with threads, not as tasks on the cluster a
+    current client points to: no round trip, and nothing waits on workers before their memory is checked."""
+    import dask
+
+    return dask.config.set(scheduler="threads")
+
+
+def _finish_attrs(path: Path, t_write_start: float, t0: float) -> None:
+    import zarr
+
+    group = zarr.open_group(str(path), mode="r+")
+    timings = dict(group.attrs["timings_s"])
+    timings["finish_write"] = time.perf_counter() - t_write_start
+    timings["total"] = time.perf_counter() - t0
+    group.attrs["timings_s"] = timings
+
+
+# The private name the CLI used before btfdist.btf.compressed existed.
+_open_compressed = open_compressed

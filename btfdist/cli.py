@@ -264,25 +264,15 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
     import json
 
-    from .api import compress as run
-    from .btf.layout import open_btf
+    from .api import check_compress_inputs, compress as run
 
-    from .btf.output import check_output
-    from .config import resolve
-    from .linalg._validation import check_rank
-
-    # Validate the input and k before starting a cluster.
-    ds = open_btf(raw)
-    n_view, n_light, n_channel, ny, nx = ds["btf"].shape
-    check_rank(resolve("compress", {"k": k}, config_file=config_file)["k"], n_view * n_light * n_channel, ny * nx)
-    replace = resolve("compress", {"overwrite": overwrite}, config_file=config_file)["overwrite"]
-    check_output(out, [raw], overwrite=bool(replace))
+    # The API's own checks of RAW, OUT and the options, before a cluster starts.
+    options = dict(k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every, seed=seed,
+                   dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite)
+    check_compress_inputs(raw, out, config_file=config_file, **options)
     client, progress = _client(config_file, **cluster)
     try:
-        ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
-                 seed=seed, dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, client=client,
-                 progress=progress,
-                 config_file=config_file)
+        ds = run(raw, out, client=client, progress=progress, config_file=config_file, **options)
     finally:
         _close(client)
     summary = {"out": str(out), "parameters": ds.attrs["parameters"], "timings_s": ds.attrs["timings_s"],
@@ -369,12 +359,12 @@ def _range(text):
 @click.option("--overwrite", is_flag=True, help="Replace an existing OUT.")
 def decode(compressed, out, view, light, view_dir, light_dir, y, x, exposure, overwrite):
     """Decode part of the compressed BTF COMPRESSED into OUT (.png for one view/light pair, or .npy)."""
-    from .api import _open_compressed
+    from .btf.compressed import open_compressed
     from .btf.decode import check_decoded_output, decode as run, nearest_direction, write_decoded
 
     if view is not None and view_dir is not None or light is not None and light_dir is not None:
         raise click.UsageError("give an index or a direction for view and light, not both")
-    ds = _open_compressed(compressed)
+    ds = open_compressed(compressed)
     check_decoded_output(out, [compressed], overwrite=overwrite)  # before decoding
     v = nearest_direction(ds, "view", *view_dir) if view_dir else _range(view)
     l_ = nearest_direction(ds, "light", *light_dir) if light_dir else _range(light)
@@ -405,10 +395,10 @@ def import_images(src, out, layout, transfer, overwrite):
 @click.option("--overwrite", is_flag=True, help="Replace an existing file at OUT.")
 def export_dfmf(compressed, out, scalar, overwrite):
     """Write the compressed BTF COMPRESSED as a Bonn DFMF file OUT (readable by btflib and pysmtb)."""
-    from .api import _open_compressed
+    from .btf.compressed import open_compressed
     from .btf.dfmf import export_dfmf as run
 
-    click.echo(f"wrote {run(_open_compressed(compressed), out, scalar=scalar, overwrite=overwrite)}")
+    click.echo(f"wrote {run(open_compressed(compressed), out, scalar=scalar, overwrite=overwrite)}")
 
 
 @main.command("import-dfmf")
@@ -418,7 +408,7 @@ def export_dfmf(compressed, out, scalar, overwrite):
 @click.option("--overwrite", is_flag=True, help="Replace an existing store at OUT.")
 def import_dfmf(src, out, orthonormalize, overwrite):
     """Read the Bonn DFMF file SRC into a compressed-BTF Zarr store OUT."""
-    from .api import write_compressed
+    from .btf.compressed import write_compressed
     from .btf.dfmf import import_dfmf as run
     from .btf.output import check_output
 

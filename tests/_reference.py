@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from sklearn.utils.extmath import svd_flip
 
 from btfdist.linalg._backend import to_numpy
 
@@ -53,9 +54,8 @@ def dense_pca(M):
     M = to_numpy(M).astype(np.float64)
     mean = M.mean(axis=1)
     u, s, vt = np.linalg.svd(M - mean[:, None], full_matrices=False)
-    signs = np.sign(u[np.argmax(np.abs(u), axis=0), np.arange(u.shape[1])])
-    signs[signs == 0] = 1
-    return mean, u * signs, s, vt.T * signs
+    u, vt = svd_flip(u, vt)  # scikit-learn's rule itself, independent of btfdist's call path
+    return mean, u, s, vt.T
 
 
 def sine_angle(U1, U2) -> float:

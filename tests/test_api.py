@@ -188,22 +188,23 @@ def test_default_blocks_use_every_worker_thread(client, raw_store, tmp_path):
     (16 * 2**30, 1, 64, 10, 64),         # more threads than texels: 2k
 ])
 def test_auto_block_columns_on_numbers(host, threads, total, n, expected):
-    assert btfdist.api.auto_block_columns(19683, 32, 4, host, threads, n_columns=n, total_threads=total) == expected
+    assert btfdist.graph.blocks.auto_block_columns(19683, 32, 4, host, threads, n_columns=n, total_threads=total) == expected
 
 
 def test_block_planning_examples_hold():
     import doctest
 
     import btfdist.config
+    import btfdist.graph.blocks
 
-    for module in (btfdist.api, btfdist.config):
+    for module in (btfdist.graph.blocks, btfdist.config):
         result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
         assert result.attempted > 0 and result.failed == 0, module.__name__
 
 
 def test_evaluate_budget_is_its_bytes_per_value():
     # evaluate's task holds the float32 block and four float64 temporaries: 40 B a value, 2.5x compress's.
-    cols = btfdist.api.auto_block_columns(19683, 32, 1, 16 * 2**30, copies=btfdist.api.EVALUATE_BYTES_PER_VALUE)
+    cols = btfdist.graph.blocks.auto_block_columns(19683, 32, 1, 16 * 2**30, copies=btfdist.graph.blocks.EVALUATE_BYTES_PER_VALUE)
     assert cols == int(0.5 * 16 * 2**30 / (40 * 19683))
 
 
@@ -217,13 +218,13 @@ def test_a_store_opened_by_a_relative_path_reads_from_another_directory(raw_stor
     with dask.config.set(scheduler="threads"):
         values = ds["btf"].values
     np.testing.assert_array_equal(values.reshape(M.shape), M)
-    from btfdist.api import _absolute
+    from btfdist.btf.layout import absolute
 
-    assert _absolute(os.path.relpath(raw, elsewhere)) == raw
+    assert absolute(os.path.relpath(raw, elsewhere)) == raw
 
 
 def test_written_v_is_checked_against_pass_2(client, raw_store, tmp_path):
-    from btfdist.api import WrittenDataError, check_written_v, v_norm_tolerance
+    from btfdist.btf.compressed import WrittenDataError, check_written_v, v_norm_tolerance
 
     M, raw = raw_store
     out = tmp_path / "c.zarr"

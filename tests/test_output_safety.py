@@ -28,7 +28,7 @@ import zarr
 from _helpers import (BIN, all_hidden, compressed_dataset, error_lines, hidden_siblings, raw_dataset, run_cli,
                       tree_hash)
 
-from btfdist.api import write_compressed
+from btfdist.btf.compressed import write_compressed
 from btfdist.btf.layout import make_dataset, open_btf, write_btf
 
 

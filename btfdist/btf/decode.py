@@ -7,6 +7,9 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
+import imageio.v3 as iio
+
+from .compressed import KIND_PCA, validate_compressed
 from .directions import to_vectors
 from .output import AtomicOutput, check_output
 
@@ -65,10 +68,11 @@ def decode(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=Non
     ------
     IndexError
         A selector out of range, naming the axis and its size.
+    BTFFormatError
+        If ``compressed`` is not a compressed BTF this function decodes
+        (:func:`btfdist.btf.compressed.validate_compressed`).
     """
-    for name in ("U", "S", "V", "mean"):
-        if name not in compressed:
-            raise ValueError(f"not a compressed BTF: no variable {name!r}")
+    validate_compressed(compressed, kinds=(KIND_PCA,))
     sizes = {d: compressed["U"].sizes[d] for d in ("view", "light", "channel")}
     sizes.update({d: compressed["V"].sizes[d] for d in ("y", "x")})
     sel = {d: _indices(s, sizes[d], d) for d, s in zip(SELECTABLE, (view, light, channel, y, x))}
@@ -161,14 +165,28 @@ def write_decoded(decoded: xr.DataArray, path, *, exposure: float | None = None,
             if decoded.sizes["view"] != 1 or decoded.sizes["light"] != 1 or decoded.sizes["channel"] not in (1, 3):
                 raise ValueError("a PNG holds one view/light pair with 1 or 3 channels; select one --view and "
                                  "one --light, or write .npy")
-            import matplotlib
-
-            matplotlib.use("Agg")
-            import matplotlib.pyplot as plt
-
-            from .show import tone_map
-
-            image = np.moveaxis(decoded.values[0, 0], 0, -1)
-            encoded, _ = tone_map(image, exposure)
-            plt.imsave(tmp, encoded[..., 0] if encoded.shape[-1] == 1 else encoded, cmap="gray")
+            iio.imwrite(tmp, png_pixels(decoded, exposure), extension=".png")
     return path
+
+
+def png_pixels(decoded: xr.DataArray, exposure: float | None = None) -> np.ndarray:
+    """The 8-bit pixels :func:`write_decoded` puts in a PNG: one view/light pair tone-mapped to sRGB.
+
+    Parameters
+    ----------
+    decoded : xarray.DataArray
+        A :func:`decode` result of one view and one light, 1 or 3 channels.
+    exposure : float, optional
+        Linear scale before sRGB encoding (default from the data, :func:`btfdist.btf.show.tone_map`).
+
+    Returns
+    -------
+    numpy.ndarray of uint8, shape (ny, nx, 3) or (ny, nx)
+        ``round(255 * srgb(exposure * value))``.
+    """
+    from .show import tone_map
+
+    image = np.moveaxis(decoded.values[0, 0], 0, -1)
+    encoded, _ = tone_map(image, exposure)
+    pixels = np.round(255.0 * encoded).astype(np.uint8)
+    return pixels[..., 0] if pixels.shape[-1] == 1 else pixels

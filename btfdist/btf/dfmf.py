@@ -75,6 +75,8 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
+from ..linalg._backend import svd_flip
+from .compressed import KIND_PCA, factors, validate_compressed
 from .output import AtomicOutput
 
 __all__ = ["DFMFError", "LOG_TRANSFORM", "export_dfmf", "import_dfmf"]
@@ -246,25 +248,14 @@ def import_dfmf(path, *, orthonormalize: bool = False) -> xr.Dataset:
 
 def _from_dataset(ds: xr.Dataset, dtype: np.dtype, log_transform: bool | None) -> _DFMF:
     """Check a compressed Dataset and lay its factors out per channel, cast to ``dtype``."""
-    missing = [name for name in ("U", "S", "V", "mean") if name not in ds.variables]
-    if missing:
-        raise ValueError(f"not a compressed BTF: variables {missing} are missing (need U, S, V, mean)")
-    try:
-        U = ds["U"].transpose("view", "light", "channel", "component")
-        S = ds["S"].transpose("component")
-        V = ds["V"].transpose("y", "x", "component")
-        mean = ds["mean"].transpose("view", "light", "channel")
-    except ValueError as err:
-        raise ValueError(f"not a compressed BTF: {err}") from None
+    validate_compressed(ds, kinds=(KIND_PCA,))
     for name in ("view_theta", "view_phi", "light_theta", "light_phi", "channel"):
         if name not in ds.coords:
             raise ValueError(f"not a compressed BTF: coordinate {name!r} is missing")
 
-    U, S, V, mean = (np.asarray(a.values, dtype=np.float64) for a in (U, S, V, mean))
+    U, S, V, mean = factors(ds)
     n_view, n_light, n_channel, k = U.shape
     ny, nx, _ = V.shape
-    if mean.shape != (n_view, n_light, n_channel):
-        raise ValueError(f"mean has shape {mean.shape}, U needs {(n_view, n_light, n_channel)}")
     for name, value in (("U", U), ("S", S), ("V", V), ("mean", mean)):
         if not np.isfinite(value).all():
             raise ValueError(f"{name} holds non-finite values: a DFMF file cannot carry them")
@@ -656,6 +647,5 @@ def _refactor(f: _DFMF, mix: np.ndarray, offset: np.ndarray):
     U = qa @ w[:, :keep]
     V = qb @ zt[:keep].T
     # Deterministic signs: the largest-magnitude entry of each U column is positive.
-    signs = np.sign(U[np.argmax(np.abs(U), axis=0), np.arange(keep)])
-    signs[signs == 0] = 1
-    return U * signs, s[:keep], V * signs, mean
+    U, Vt = svd_flip(U, V.T)
+    return U, s[:keep], Vt.T, mean

@@ -46,7 +46,7 @@ import dask.array as da
 import numpy as np
 
 from .directions import UBO2003, UBO2014, check_angles
-from .layout import choose_tile, make_dataset, write_btf
+from .layout import check_tile, choose_tile, make_dataset, write_btf
 from .output import Scratch, check_output, compute_writes
 
 __all__ = ["ImageImportError", "import_images", "srgb_to_linear"]
@@ -134,7 +134,7 @@ def import_images(src, dst, *, layout: str = "auto", overwrite: bool = False, tr
     if dtype not in ("float16", "float32", "float64"):
         raise ValueError(f"dtype must be 'float16', 'float32' or 'float64', got {dtype!r}")
     if tile is not None:
-        tile = _check_tile(tile)
+        tile = check_tile(tile)  # before any work: the staging array is chunked by the same tile
     if not src.exists():
         raise FileNotFoundError(f"{src} does not exist")
     check_output(dst, [src], overwrite=overwrite)
@@ -175,15 +175,6 @@ def _import(source, dst, layout, overwrite, transfer, dtype, tile, sampling, att
             attrs={"image_layout": layout, "image_transfer": transfer, **(attrs or {})},
         )
         return write_btf(ds, dst, overwrite=overwrite, tile=tile, dtype=out_dtype.name)
-
-
-def _check_tile(tile) -> tuple[int, int]:
-    # Checked before any work: the staging array is chunked by the same tile.
-    tile = tuple(tile)
-    if len(tile) != 2 or not all(isinstance(t, (int, np.integer)) and not isinstance(t, bool) and t > 0
-                                 for t in tile):
-        raise ValueError(f"tile must be a (y, x) pair of positive integers, got {tile!r}")
-    return int(tile[0]), int(tile[1])
 
 
 # --------------------------------------------------------------------------------------------------------

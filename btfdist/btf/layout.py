@@ -24,10 +24,10 @@ import numpy as np
 import xarray as xr
 
 from .directions import check_angles
-from .output import AtomicOutput, compute_writes, mark
+from .output import write_store
 
 __all__ = [
-    "BTFFormatError", "COLUMN_ORDER", "DIMS", "REQUIRED_ATTRS", "ROW_ORDER", "as_matrix", "choose_tile",
+    "BTFFormatError", "COLUMN_ORDER", "DIMS", "REQUIRED_ATTRS", "ROW_ORDER", "as_matrix", "check_tile", "choose_tile",
     "columns_to_image", "from_matrix", "is_zarr_store", "make_dataset", "open_btf", "rows_to_directions",
     "validate_dataset", "write_btf",
 ]
@@ -243,14 +243,52 @@ def choose_tile(shape, itemsize: int = 4, target_bytes: int = TARGET_CHUNK_BYTES
     return 1, max(1, min(nx, round(target_bytes / column)))
 
 
-def _check_tile(tile, ny: int, nx: int) -> tuple[int, int]:
+def check_tile(tile, ny: int | None = None, nx: int | None = None) -> tuple[int, int]:
+    """A chunk tile as a ``(y, x)`` pair of positive ints, cut to the image size ``(ny, nx)`` where given.
+
+    Parameters
+    ----------
+    tile : pair of int
+        The (y, x) extent of a chunk.
+    ny, nx : int, optional
+        The image size; a larger tile is cut to it.
+
+    Returns
+    -------
+    tuple of (int, int)
+
+    Raises
+    ------
+    ValueError
+        If ``tile`` is not a pair of positive integers.
+
+    Examples
+    --------
+    >>> check_tile((64, 512), 32, 32)
+    (32, 32)
+    >>> check_tile((0, 4))
+    Traceback (most recent call last):
+    ...
+    ValueError: tile must be a (y, x) pair of positive integers, got (0, 4)
+    """
+    if isinstance(tile, (str, bytes)) or any(isinstance(t, bool) for t in _iterable(tile)):
+        raise ValueError(f"tile must be a (y, x) pair of positive integers, got {tile!r}")
     try:
         ty, tx = (int(t) for t in tile)
     except (TypeError, ValueError):
         raise ValueError(f"tile must be a (y, x) pair of positive integers, got {tile!r}") from None
     if ty < 1 or tx < 1 or (ty, tx) != tuple(tile):
         raise ValueError(f"tile must be a (y, x) pair of positive integers, got {tile!r}")
-    return min(ty, ny), min(tx, nx)
+    return (ty if ny is None else min(ty, ny)), (tx if nx is None else min(tx, nx))
+
+
+def _iterable(value):
+    try:
+        return tuple(value)
+    except TypeError:
+        return ()
+
+
 
 
 def _column_chunked(data, tile):
@@ -322,28 +360,12 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compr
     if out_dtype not in FLOAT_DTYPES:
         raise ValueError(f"dtype must be float16, float32 or float64, got {out_dtype}")
     shape = ds["btf"].shape
-    tile = choose_tile(shape, out_dtype.itemsize) if tile is None else _check_tile(tile, *shape[3:])
+    tile = choose_tile(shape, out_dtype.itemsize) if tile is None else check_tile(tile, *shape[3:])
     data = _column_chunked(ds["btf"].data, tile).astype(out_dtype)
     out = ds.drop_encoding()  # encodings of an opened store (old chunks, dtype) must not leak into the new one
     out["btf"] = (DIMS, data, ds["btf"].attrs)
-    out.attrs = mark(out.attrs)
     encoding = {"btf": {"chunks": data.chunksize, "compressors": _compressors(compressor)}}
-    writer = AtomicOutput(path, [ds], overwrite=overwrite)
-    try:
-        # consolidated=False: consolidated metadata is not part of the Zarr v3 spec (zarr warns about it).
-        delayed = out.to_zarr(writer.path, mode="w-", zarr_format=3, consolidated=False, encoding=encoding,
-                              compute=False)
-        if compute:
-            compute_writes(delayed)
-            return writer.commit()
-    except BaseException:
-        writer.discard()
-        raise
-    return dask.delayed(_commit_after, pure=False)(delayed, writer)
-
-
-def _commit_after(_written, writer):
-    return writer.commit()
+    return write_store(out, path, inputs=[ds], overwrite=overwrite, encoding=encoding, compute=compute)
 
 
 def _compressors(name: str | None):
@@ -356,6 +378,18 @@ def _compressors(name: str | None):
     if name == "zstd":
         return [zarr.codecs.ZstdCodec(level=0)]
     raise ValueError(f"compressor must be 'none' or 'zstd', got {name!r}")
+
+
+def absolute(path) -> Path:
+    """``path`` as an absolute, normalized path (symbolic links kept): workers in another working directory
+    must read and write the same files as this process.
+
+    Examples
+    --------
+    >>> absolute("/data/../data/raw.zarr").as_posix()
+    '/data/raw.zarr'
+    """
+    return Path(os.path.abspath(Path(path).expanduser()))
 
 
 def open_btf(path, *, check_chunks: bool = True) -> xr.Dataset:
@@ -378,8 +412,7 @@ def open_btf(path, *, check_chunks: bool = True) -> xr.Dataset:
     BTFFormatError
         If it is not a Zarr store or not in the raw BTF layout; the message names the path and the problem.
     """
-    # Absolute: the dataset's dask tasks may run on workers in another working directory.
-    path = Path(os.path.abspath(Path(path).expanduser()))
+    path = absolute(path)  # the dataset's dask tasks may run on workers in another working directory
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist")
     if not is_zarr_store(path):

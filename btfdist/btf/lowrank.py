@@ -18,8 +18,8 @@ from pathlib import Path
 import dask.array as da
 import numpy as np
 
-from .layout import _compressors, _check_tile, make_dataset
-from .output import AtomicOutput, mark
+from .layout import _compressors, check_tile, make_dataset
+from .output import write_store
 
 __all__ = ["spiral_directions", "write_lowrank"]
 
@@ -125,7 +125,7 @@ def write_lowrank(path, *, size=512, directions: int = 95, channels=("R", "G", "
     theta, phi = spiral_directions(directions)
     shape = (directions, directions, len(channels), ny, nx)
     m, n = directions * directions * len(channels), ny * nx
-    tile = choose_tile(shape, out_dtype.itemsize) if tile is None else _check_tile(tile, ny, nx)
+    tile = choose_tile(shape, out_dtype.itemsize) if tile is None else check_tile(tile, ny, nx)
     chunks = tuple((c,) for c in shape[:3]) + tuple(tuple(min(t, s - a) for a in range(0, s, t))
                                                    for t, s in zip(tile, (ny, nx)))
     lazy = da.zeros(shape, chunks=chunks, dtype=out_dtype)   # metadata only: chunks are written below
@@ -135,13 +135,8 @@ def write_lowrank(path, *, size=512, directions: int = 95, channels=("R", "G", "
                       color_space="linear sRGB", units="relative radiance", source=source,
                       attrs={"lowrank_rank": int(rank), "lowrank_decay": float(decay), "lowrank_noise": float(noise),
                              "lowrank_seed": int(seed)})
-    path = Path(path)
-    ds.attrs = mark(ds.attrs)
-    writer = AtomicOutput(path, overwrite=overwrite)
-    tmp = writer.path
-    try:
-        ds.to_zarr(tmp, mode="w-", zarr_format=3, consolidated=False, compute=False,
-                   encoding={"btf": {"chunks": (*shape[:3], *tile), "compressors": _compressors(compressor)}})
+    def fill(tmp):
+        """Write every chunk file of the (metadata-only) store at ``tmp``, many at once."""
         store = ChunkStore.open(tmp)
         mean, a = _factors(m, rank, seed, xp)
         a_s = a * (100.0 * xp.arange(1, rank + 1, dtype=xp.float64) ** -float(decay))[None, :]
@@ -163,10 +158,10 @@ def write_lowrank(path, *, size=512, directions: int = 95, channels=("R", "G", "
         grid = [(cy, cx) for cy in range(len(chunks[3])) for cx in range(len(chunks[4]))]
         with ThreadPoolExecutor(threads or default_read_threads()) as pool:  # exits once no thread writes
             list(pool.map(write, grid))
-    except BaseException:
-        writer.discard()
-        raise
-    return writer.commit()
+
+    encoding = {"btf": {"chunks": (*shape[:3], *tile), "compressors": _compressors(compressor)}}
+    return write_store(ds, Path(path), overwrite=overwrite, encoding=encoding, before_commit=fill,
+                       metadata_only=True)
 
 
 def _backend(name: str):

@@ -41,7 +41,7 @@ from pathlib import Path
 
 __all__ = [
     "LEGACY_MARKER_ATTR", "MARKER_ATTR", "WRITER_FILE", "AtomicOutput", "LeftoverWarning", "OutputError",
-    "Scratch", "check_output", "clean_leftovers", "compute_writes", "mark", "stop_futures",
+    "Scratch", "check_output", "clean_leftovers", "compute_writes", "mark", "stop_futures", "write_store",
 ]
 
 #: Root attribute of every Zarr store btfdist writes; its value is the btfdist version that wrote it.
@@ -520,6 +520,92 @@ class AtomicOutput:
         finally:
             if old_folder is not None:
                 _remove(old_folder)  # the replaced store, or only the marker if it was put back
+
+
+# --------------------------------------------------------------------------------------------------------
+# the one store writer
+
+
+def write_store(ds, out, *, inputs=(), overwrite: bool = False, encoding: dict | None = None,
+                before_commit=None, metadata_only: bool = False, compute: bool = True):
+    """Write an xarray Dataset to the Zarr v3 store ``out`` atomically, marked as written by btfdist.
+
+    Every store btfdist writes (raw, compressed, synthetic) goes through here: :class:`AtomicOutput` checks
+    ``out`` first, the Dataset (with :func:`mark`'s attribute) goes into the temporary, its dask tasks are
+    computed with :func:`compute_writes`, and the temporary is renamed onto ``out``.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        What to write; NumPy- or dask-backed. The store it was opened from counts as an input.
+    out : str or path-like
+        The store to write.
+    inputs : iterable, optional
+        Further inputs (as in :func:`check_output`).
+    overwrite : bool, default False
+        As in :func:`check_output`.
+    encoding : dict, optional
+        Per-variable Zarr encoding, as :meth:`xarray.Dataset.to_zarr` takes it.
+    before_commit : callable, optional
+        Called with the temporary store's path once it is written, before the rename (a check that raises
+        leaves ``out`` as it was).
+    metadata_only : bool, default False
+        Write the metadata only and leave the chunks to ``before_commit`` (a writer that fills chunk files
+        itself, such as :func:`btfdist.btf.lowrank.write_lowrank`).
+    compute : bool, default True
+        Write now, or return a ``dask.delayed`` object that writes and commits when computed (until then the
+        data sits in a marked temporary that the next write to ``out`` removes if this process has ended).
+
+    Returns
+    -------
+    pathlib.Path or dask.delayed.Delayed
+        ``out``, or the delayed write.
+
+    Raises
+    ------
+    OutputError, FileExistsError, NotADirectoryError
+        As :func:`check_output`.
+
+    Examples
+    --------
+    >>> import tempfile, xarray as xr
+    >>> out = Path(tempfile.mkdtemp()) / "a.zarr"
+    >>> write_store(xr.Dataset({"a": ("x", [1.0, 2.0])}), out).name
+    'a.zarr'
+    >>> xr.open_zarr(out, consolidated=False).attrs[MARKER_ATTR] != ""
+    True
+    """
+    import dask
+
+    writer = AtomicOutput(out, [ds, *inputs], overwrite=overwrite)
+    try:
+        # consolidated=False: consolidated metadata is not part of the Zarr v3 spec (zarr warns about it).
+        delayed = ds.assign_attrs(mark(ds.attrs)).to_zarr(str(writer.path), mode="w-", zarr_format=3,
+                                                          consolidated=False, encoding=encoding, compute=False)
+        if metadata_only:
+            delayed = None
+        if compute:
+            if delayed is not None:
+                compute_writes(delayed)
+            return _commit(writer, before_commit)
+    except BaseException:
+        writer.discard()
+        raise
+    return dask.delayed(_commit_after, pure=False)(delayed, writer, before_commit)
+
+
+def _commit(writer: AtomicOutput, before_commit) -> Path:
+    try:
+        if before_commit is not None:
+            before_commit(writer.path)
+    except BaseException:
+        writer.discard()
+        raise
+    return writer.commit()
+
+
+def _commit_after(_written, writer: AtomicOutput, before_commit) -> Path:
+    return _commit(writer, before_commit)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ import numpy as np
 import xarray as xr
 from dask.utils import format_bytes, parse_bytes
 
-from .layout import DIMS, _check_tile, choose_tile, open_btf, validate_dataset, write_btf
+from .layout import DIMS, check_tile, choose_tile, open_btf, validate_dataset, write_btf
 from .output import Scratch, check_output, compute_writes
 
 __all__ = ["rechunk_to_columns"]
@@ -69,7 +69,7 @@ def rechunk_to_columns(src, dst, *, tile=None, max_mem="1GB", overwrite: bool = 
     data = ds["btf"].data
     shape = data.shape
     out_dtype = np.dtype(data.dtype if dtype is None else dtype)
-    tile = choose_tile(shape, out_dtype.itemsize) if tile is None else _check_tile(tile, *shape[3:])
+    tile = choose_tile(shape, out_dtype.itemsize) if tile is None else check_tile(tile, *shape[3:])
     if not isinstance(data, da.Array) or all(len(c) == 1 for c in data.chunks[:3]):
         # Already whole (view, light, channel) per chunk: regrouping tiles needs no intermediate.
         return write_btf(ds, dst, overwrite=overwrite, tile=tile, dtype=dtype)

@@ -1,4 +1,4 @@
-"""Column blocks made of whole store chunks: rectangles of (y, x) tiles."""
+"""Column blocks made of whole store chunks: rectangles of (y, x) tiles, and how wide they may be."""
 
 from __future__ import annotations
 
@@ -76,3 +76,82 @@ def block_grid(blocks: list[Block]) -> list[list[Block]]:
     for b in blocks:
         rows.setdefault((b.y.start, b.y.stop), []).append(b)
     return [sorted(row, key=lambda b: b.x.start) for _, row in sorted(rows.items())]
+
+
+# --------------------------------------------------------------------------------------------------------
+# block planning: how many texels a block may hold
+
+# Per-task working set, in copies of the block: the chunks dask holds, their concatenation and the
+# centred block, plus a copy's worth of slack for float16 stores and small temporaries (host); on a GPU the
+# block, the centred block and a slack copy.
+HOST_COPIES = 4
+GPU_COPIES = 3
+MEMORY_FRACTION = 0.5
+# evaluate's task holds the float32 block, its float64 copy, the float64 reconstruction, their difference and
+# its square (4 + 4 * 8 bytes per value), plus slack: 40 bytes per value of the block.
+EVALUATE_BYTES_PER_VALUE = 40
+
+
+def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None, threads: int = 1,
+                       gpu_memory: float | None = None, *, n_columns: int | None = None,
+                       total_threads: int | None = None, host_available: float | None = None,
+                       copies: float = HOST_COPIES) -> int:
+    """Texel columns per block so that ``threads`` concurrent blocks fit a worker's memory and, where the
+    data allows it, every thread of the cluster gets a block.
+
+    Parameters
+    ----------
+    m : int
+        Rows of the matrix (view x light x channel).
+    k : int
+        Components; never fewer than 2k columns, where EM-PCA's costs would be dominated by overheads.
+    itemsize : int
+        Bytes per value of the block as the tasks hold it.
+    host_memory : float or None
+        A worker's memory limit in bytes; half of it goes to blocks (the rest is Dask's headroom, the merges'
+        m x 2k factors and the network buffers). None: no limit.
+    threads : int
+        Tasks a worker runs at once (they share its memory).
+    gpu_memory : float, optional
+        A worker's GPU memory in bytes (GPU blocks hold :data:`GPU_COPIES` copies).
+    n_columns, total_threads : int, optional
+        Columns of the whole matrix and threads of the whole cluster: blocks are at most
+        ``n_columns // total_threads`` wide, so there are at least as many blocks as threads.
+    host_available : float, optional
+        Bytes a worker's tasks may add before distributed pauses it (its pause threshold less what its
+        process holds already); the budget never exceeds it.
+    copies : float
+        Copies of the block one task holds (:data:`HOST_COPIES` for compress).
+
+    Examples
+    --------
+    A 1.1 GB float32 store (m = 19683 rows, n = 118 x 118 = 13924 texels) on a 2-core laptop's default
+    LocalCluster (2 workers x 1 thread, 16 GiB each): memory alone allows one block of every texel, no
+    parallelism; with the cluster's threads counted there are two blocks.
+
+    >>> auto_block_columns(19683, 32, 4, 16 * 2**30)
+    27275
+    >>> auto_block_columns(19683, 32, 4, 16 * 2**30, n_columns=13924, total_threads=2)
+    6962
+
+    With 600 MiB workers, memory is the bound; one that already uses 200 MiB of it before the 80 % pause
+    threshold leaves 280 MiB for its tasks:
+
+    >>> auto_block_columns(19683, 32, 4, 600 * 2**20, n_columns=13924, total_threads=2)
+    998
+    >>> auto_block_columns(19683, 32, 4, 600 * 2**20, n_columns=13924, total_threads=2,
+    ...                    host_available=0.8 * 600 * 2**20 - 200 * 2**20)
+    932
+    """
+    budgets = []
+    if host_memory:
+        per_worker = MEMORY_FRACTION * host_memory
+        if host_available is not None:
+            per_worker = min(per_worker, host_available)
+        budgets.append(per_worker / max(threads, 1) / (copies * m * itemsize))
+    if gpu_memory:   # the worker's threads share its one GPU
+        budgets.append(MEMORY_FRACTION * gpu_memory / max(threads, 1) / (GPU_COPIES * m * itemsize))
+    cols = int(min(budgets)) if budgets else 65536
+    if n_columns and total_threads and total_threads > 1:
+        cols = min(cols, max(n_columns // total_threads, 1))
+    return max(cols, 2 * k)

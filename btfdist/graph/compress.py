@@ -11,10 +11,11 @@ import dask.array as da
 import numpy as np
 from dask.base import tokenize
 
-from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, rotate, stack_r,
-                      tree_reduce)
+from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, reconstruct, rotate,
+                      stack_r, tree_reduce)
 from ..btf.chunks import ChunkStore
 from ..linalg._backend import is_cupy, namespace, to_numpy
+from ..linalg._validation import first_non_finite
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
 from .blocks import Block, block_grid
@@ -52,18 +53,13 @@ def _load(data, block: Block, backend: str, dtype):
 
 def check_block_finite(data, block: Block, row_shape) -> None:
     """Raise ValueError naming the first NaN/Inf of a block (an (m, by, bx) or (m, by*bx) array, NumPy or
-    CuPy) by view, light, channel and texel."""
-    xp = namespace(data)
-    finite = xp.isfinite(data)
-    if bool(finite.all()):
+    CuPy) by view, light, channel and texel (the scan is :func:`btfdist.linalg._validation.first_non_finite`)."""
+    found = first_non_finite(data.reshape(data.shape[0], -1))
+    if found is None:
         return
-    count = int(finite.size - int(xp.count_nonzero(finite)))
-    width = block.x.stop - block.x.start
-    row, col = np.unravel_index(int(xp.argmin(finite.ravel())), (data.shape[0], finite.size // data.shape[0]))
-    yy, xx = divmod(int(col), width)
+    count, row, col, kind = found
+    yy, xx = divmod(col, block.x.stop - block.x.start)
     view, light, channel = np.unravel_index(row, row_shape)
-    value = float(data.reshape(data.shape[0], -1)[row, col])
-    kind = "NaN" if np.isnan(value) else ("+Inf" if value > 0 else "-Inf")
     raise ValueError(
         f"{block.label()} contains {count} non-finite value(s); the first is {kind} at view {view}, "
         f"light {light}, channel {channel}, texel y={block.y.start + yy}, x={block.x.start + xx}"
@@ -199,21 +195,23 @@ def rotate_store(W, rotation):
     return W.map_blocks(rotate, rotation, dtype=W.dtype, name="rotate-v")
 
 
-def _evaluate_task(data, V, mean, US, block):
+def _evaluate_task(data, V, mean, U, S, block):
     m, _ = _load(data, block, "numpy", np.promote_types(data.dtype, np.float32))
-    approx = mean[:, None] + US @ V.reshape(-1, V.shape[-1]).T
+    approx = reconstruct(mean, U, S, V.reshape(-1, V.shape[-1]))
     return error_terms(m, approx, mean)
 
 
-def build_evaluate(cube, blocks: list[Block], mean, US, V, *, store: ChunkStore | None = None):
-    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + (U S) V^T`` against the cube, one
-    ``evaluate-block`` task per block. ``mean`` (m,) and ``US`` (m, k) float64 are arrays or scattered
-    futures; V is a dask array (ny, nx, k)."""
-    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, US)
+def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStore | None = None):
+    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + U diag(S) V^T``
+    (:func:`btfdist.linalg.reconstruct`) against the cube, one ``evaluate-block`` task per block. ``mean``
+    (m,), ``U`` (m, k) and ``S`` (k,), float64, are arrays or scattered futures; V is a dask array
+    (ny, nx, k)."""
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, S)
     mean_d = _shared(mean, f"eval-mean-{token}")
-    us_d = _shared(US, f"eval-us-{token}")
+    u_d = _shared(U, f"eval-u-{token}")
+    s_d = _shared(S, f"eval-s-{token}")
     terms = [
-        dask.delayed(_evaluate_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, us_d, b,
+        dask.delayed(_evaluate_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, u_d, s_d, b,
                                                 dask_key_name=f"evaluate-block-{token}-{b.index}")
         for b in blocks
     ]

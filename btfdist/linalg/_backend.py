@@ -46,3 +46,52 @@ def to_numpy(array) -> np.ndarray:
 def eps(dtype) -> float:
     """Machine epsilon of a floating dtype."""
     return float(np.finfo(np.dtype(dtype)).eps)
+
+
+def svd_flip(u, v=None):
+    """scikit-learn's sign rule for singular vectors, in the namespace of ``u``: each column of ``u`` gets
+    the sign that makes its largest-magnitude entry positive; the same rows of ``v`` (``vt``) flip with it.
+
+    scikit-learn's :func:`sklearn.utils.extmath.svd_flip` decides; it runs on NumPy arrays only unless its
+    array-API dispatch is on, which needs ``SCIPY_ARRAY_API=1`` before SciPy is imported. So the decision is
+    made on a host copy of ``u`` (for CuPy: an m x k transfer, once per fit) and the k signs are applied in
+    ``u``'s namespace. A column of zeros keeps its sign (scikit-learn would zero the matching row of ``v``).
+
+    Parameters
+    ----------
+    u : array of shape (m, k), NumPy or CuPy
+        Left singular vectors (not modified).
+    v : array of shape (k, n), optional
+        The matching right singular vectors as rows (``vt`` of an SVD), same namespace as ``u`` (not
+        modified).
+
+    Returns
+    -------
+    u, v : arrays
+        ``u`` and ``v`` with the signs applied (``v`` is None if not given).
+
+    References
+    ----------
+    .. [1] R. Bro, E. Acar and T. G. Kolda, "Resolving the sign ambiguity in the singular value
+       decomposition", J. Chemometrics 22 (2008): the problem; scikit-learn's rule is the simple
+       largest-entry one.
+
+    Examples
+    --------
+    >>> u = np.array([[0.6, -0.8], [-0.8, -0.6]])
+    >>> svd_flip(u)[0]
+    array([[-0.6, -0.8],
+           [ 0.8,  0.6]])
+    """
+    from sklearn.utils.extmath import svd_flip as _svd_flip
+
+    xp = namespace(u, v)
+    host = np.array(to_numpy(u), dtype=np.float64, copy=True)
+    _, signs = _svd_flip(host, np.ones((host.shape[1], 1)))
+    signs = signs[:, 0]
+    signs[signs == 0] = 1.0
+    signs = xp.asarray(signs, dtype=u.dtype)
+    u = u * signs[None, :]
+    if v is not None:
+        v = v * signs[:, None]
+    return u, v

@@ -31,21 +31,32 @@ def check_matrix(array, what: str = "M") -> None:
         )
 
 
+def first_non_finite(array):
+    """Where a 2-D ``array`` (NumPy or CuPy) is not finite: ``(count, row, column, kind)`` of its first
+    NaN/Inf in C order (``kind`` is "NaN", "+Inf" or "-Inf"), or None if every entry is finite. The scan
+    runs in the array's namespace (on the device for CuPy); only the answer comes to the host."""
+    xp = namespace(array)
+    finite = xp.isfinite(array)
+    if bool(finite.all()):
+        return None
+    count = int(array.size - int(xp.count_nonzero(finite)))
+    first = int(xp.argmin(finite.ravel()))  # index of the first False
+    row, col = np.unravel_index(first, array.shape)
+    value = float(array[row, col])
+    kind = "NaN" if np.isnan(value) else ("+Inf" if value > 0 else "-Inf")
+    return count, int(row), int(col), kind
+
+
 def check_finite(array, what: str = "M", column_offset: int = 0) -> None:
     """Raise ``ValueError`` naming the first non-finite entry of a 2-D ``array``.
 
     ``column_offset`` is added to the reported column so that a block's error names the column of the whole
     matrix.
     """
-    xp = namespace(array)
-    finite = xp.isfinite(array)
-    if bool(finite.all()):
+    found = first_non_finite(array)
+    if found is None:
         return
-    count = int(array.size - int(xp.count_nonzero(finite)))
-    first = int(xp.argmin(finite.ravel()))  # index of the first False
-    row, col = np.unravel_index(first, array.shape)
-    value = float(array[row, col])
-    kind = "NaN" if np.isnan(value) else ("+Inf" if value > 0 else "-Inf")
+    count, row, col, kind = found
     raise ValueError(
         f"{what} contains {count} non-finite value(s); the first is {kind} at row {row}, "
         f"column {col + column_offset}"

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -14,7 +13,7 @@ from ._validation import check_iters, check_matrix, check_rank
 from .eigenspace import Eigenspace
 from .empca import block_eigenspace
 from .merge import merge_all, tree_reduce
-from .project import finish_projection, project, r_factor, rotate, stack_r
+from .project import finish_pca, project, r_factor, rotate, stack_r
 
 DEFAULT_BLOCK_COLS = 16384
 MERGE_ORDERS = ("tree", "sequential")
@@ -134,9 +133,8 @@ def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None 
     u = leading_basis(root, k, seed)
 
     projections = [project(M[:, a:b], root.mean, u, block_index=i) for i, (a, b) in enumerate(bounds)]
+    final = finish_pca(root, u, stack_r([r_factor(w) for w in projections]), M.dtype)
     xp = namespace(M)
-    data_norm = math.sqrt(float(root.energy) + n * float(xp.sum(xp.square(root.mean))))
-    final = finish_projection(stack_r([r_factor(w) for w in projections]), u, data_norm, M.dtype)
     V = xp.concatenate([rotate(w, final.rotation) for w in projections], axis=0)
     return PCAResult(mean=root.mean.astype(M.dtype), U=final.U.astype(M.dtype), S=final.S.astype(M.dtype),
                      V=V, energy=float(root.energy))

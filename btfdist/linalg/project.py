@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
-from ._backend import eps, namespace
+from ._backend import eps, namespace, svd_flip
 from ._validation import check_matrix
 from .empca import sum_of_squares
 from .metrics import ErrorTerms
@@ -128,24 +129,67 @@ def finish_projection(R, U, data_norm: float, dtype) -> Projection:
         s = xp.concatenate([s, xp.zeros(k - s.shape[0], dtype=s.dtype)])
     tol = RANK_TOL * eps(dtype) * float(data_norm)
     s = xp.where(s > tol, s, 0.0)
-    u = U @ z
-    signs = _signs(u)
-    u *= signs
+    u, zt = svd_flip(U @ z, z.T)
     inv = xp.where(s > 0, 1.0 / xp.where(s > 0, s, 1.0), 0.0)
-    return Projection(U=u, S=s, rotation=z * (signs * inv)[None, :])
+    return Projection(U=u, S=s, rotation=zt.T * inv[None, :])
+
+
+def finish_pca(space, basis, R, dtype, *, data_norm: float | None = None) -> Projection:
+    """The method's last step, shared by :func:`~btfdist.linalg.block_pca` and the graph path: the final
+    ``U``, ``S`` and the rotation that turns every block's projection into its rows of ``V``.
+
+    Pass 1 gives the merged eigenspace ``space`` (its mean and ``basis``, the first k columns of its U, see
+    :func:`~btfdist.linalg.leading_basis`); pass 2 projects every block on ``basis`` about ``space.mean``
+    and combines the R factors of the projections (:func:`r_factor`, :func:`stack_r`) into ``R``. This
+    takes the exact SVD of the projected data from ``R`` (:func:`finish_projection`).
+
+    Parameters
+    ----------
+    space : Eigenspace
+        The root of the merge tree (all columns, about their mean).
+    basis : array of shape (m, k)
+        The orthonormal basis pass 2 projected on.
+    R : array of shape (r, k), r <= k
+        R factor of all the projections stacked, float64.
+    dtype : numpy dtype
+        Dtype of the data's products (sets the rank tolerance).
+    data_norm : float, optional
+        ``||M||_F`` (uncentred). Default: from ``space``, ``sqrt(energy + n ||mean||^2)``; pass 2's summed
+        ``data_sq`` gives the same to rounding.
+
+    Returns
+    -------
+    Projection
+        ``U`` (m x k, deterministic signs), ``S`` (k,), ``rotation`` (k x k), all float64; V of a block is
+        ``rotate(W_block, rotation)``.
+
+    References
+    ----------
+    .. [1] A. R. Benson, D. F. Gleich and J. Demmel, "Direct QR factorizations for tall-and-skinny matrices
+       in MapReduce architectures", IEEE BigData 2013: the SVD of a tall matrix from its (TSQR) R factor.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from btfdist.linalg import block_eigenspace, leading_basis
+    >>> M = np.random.default_rng(0).standard_normal((6, 40))
+    >>> space = block_eigenspace(M, 2, 15, 0, 0)
+    >>> basis = leading_basis(space, 2)
+    >>> W = project(M, space.mean, basis)
+    >>> final = finish_pca(space, basis, r_factor(W), M.dtype)
+    >>> V = rotate(W, final.rotation)
+    >>> bool(np.allclose(V.T @ V, np.eye(2)))
+    True
+    """
+    if data_norm is None:
+        xp = namespace(space.mean)
+        data_norm = math.sqrt(float(space.energy) + space.n * float(xp.sum(xp.square(space.mean))))
+    return finish_projection(R, basis, data_norm, dtype)
 
 
 def rotate(W, rotation):
     """A block's rows of V from its projection ``W`` (in W's dtype)."""
     return W @ rotation.astype(W.dtype)
-
-
-def _signs(u):
-    """+-1 per column so that each column's largest-magnitude entry is positive (deterministic signs)."""
-    xp = namespace(u)
-    idx = xp.argmax(xp.abs(u), axis=0)
-    signs = xp.sign(u[idx, xp.arange(u.shape[1])])
-    return xp.where(signs == 0, 1.0, signs)
 
 
 def _complete(z, k):

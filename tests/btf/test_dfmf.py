@@ -484,7 +484,7 @@ def test_failed_export_writes_nothing(rng, tmp_path):
     nan["V"][0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="V holds non-finite"):
         export(nan, tmp_path)
-    with pytest.raises(ValueError, match="variables \\['V'\\] are missing"):
+    with pytest.raises(ValueError, match="compressed BTF has no V"):  # btfdist.btf.compressed's check
         export(nan.drop_vars("V"), tmp_path)
     with pytest.raises(ValueError, match="scalar must be one of"):
         export(nan, tmp_path, scalar="int8")
