@@ -6,13 +6,11 @@ on one synthetic Zarr store (CPU).
 
 import argparse
 import os
-import sys
 import tempfile
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from btfdist.bench.distributed import run, write  # noqa: E402
-from btfdist.btf.synth import write_synthetic  # noqa: E402
+from benchlib.distributed import run, write
+from btfdist.btf.synth import write_synthetic
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "results")
 

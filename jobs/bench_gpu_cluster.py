@@ -8,10 +8,8 @@ both use GPU 0 through CuPy), numpy (a LocalCluster of 4 x 4 NumPy workers).
 import argparse
 import json
 import os
-import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 
 def main():

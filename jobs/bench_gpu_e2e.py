@@ -17,16 +17,14 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from btfdist.btf.chunks import ChunkStore  # noqa: E402
-from btfdist.btf.lowrank import write_lowrank  # noqa: E402
+from btfdist.btf.chunks import ChunkStore
+from btfdist.btf.lowrank import write_lowrank
 
 GB = 1e9
 

@@ -7,11 +7,9 @@
 
 import argparse
 import os
-import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from btfdist.bench.inmemory import run, write  # noqa: E402
+from benchlib.inmemory import run, write
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "results")
 
@@ -24,7 +22,7 @@ def main():
     p.add_argument("-k", type=int)
     p.add_argument("--rank", type=int, help="rank of the test matrix (> k)")
     p.add_argument("--blocks", default=None, help="comma-separated block counts for block_pca")
-    p.add_argument("--peers", default=None, help="comma-separated peers (see btfdist.bench.inmemory.PEERS)")
+    p.add_argument("--peers", default=None, help="comma-separated peers (see jobs/benchlib/inmemory.py PEERS)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--quick", action="store_true", help="a small matrix, for a smoke run")
     p.add_argument("--out", default=None, help="output stem (default benchmarks/results/inmemory-<device>)")

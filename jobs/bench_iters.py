@@ -9,12 +9,10 @@ import argparse
 import json
 import math
 import os
-import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from btfdist.bench.inmemory import _timed, abrdf_rmse_blocked, device_name, exact_abrdf_rmse, test_matrix  # noqa: E402
-from btfdist.linalg import block_pca  # noqa: E402
+from benchlib.inmemory import _timed, abrdf_rmse_blocked, device_name, exact_abrdf_rmse, test_matrix
+from btfdist.linalg import block_pca
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "results")
 

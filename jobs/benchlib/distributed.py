@@ -16,8 +16,8 @@ import dask
 import dask.array as da
 import numpy as np
 
-from ..btf.layout import as_matrix, open_btf
-from ..linalg import abrdf_rmse_columns
+from btfdist.btf.layout import as_matrix, open_btf
+from btfdist.linalg import abrdf_rmse_columns
 
 
 @dataclass
@@ -47,7 +47,7 @@ def error(M, mean, U, S, V):
 def run_btfdist(raw, out, k, workers, threads):
     from distributed import Client, LocalCluster
 
-    from ..api import compress
+    from btfdist.api import compress
 
     with LocalCluster(n_workers=workers, threads_per_worker=threads, processes=True,
                       dashboard_address=None) as cluster, Client(cluster) as client:

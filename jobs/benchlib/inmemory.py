@@ -16,8 +16,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..linalg import block_pca, column_blocks
-from ..linalg._backend import namespace
+from btfdist.linalg import block_pca, column_blocks
+from btfdist.linalg._backend import namespace
 
 
 @dataclass

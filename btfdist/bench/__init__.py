@@ -1,1 +1,0 @@
-"""Benchmarks (run as scripts under jobs/; never as timed tests)."""
