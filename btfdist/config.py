@@ -6,11 +6,12 @@ The package YAML is registered with ``dask.config.update_defaults`` at import; v
 Every value, whether it comes from a file, the environment or an explicit argument, is checked against one
 table, :data:`OPTIONS` (type, range, choices), by :func:`validate`.
 
-Environment variables are parsed here rather than by ``donfig``/``dask.config.collect_env``: those read
-``BTFDIST_*`` once, at import (btfdist reads at call time), accept any key without a word (a typo would be
-a silently ignored option), and type values with ``ast.literal_eval`` whatever the key, so ``true`` and
-``yes`` stay strings and ``1`` becomes an int even for a boolean key. :func:`env_options` parses each value
-by its key's type instead: ``yes/no/true/false/1/0`` are booleans only for boolean keys.
+Environment variables ``BTFDIST_<SECTION>__<KEY>`` are collected by ``donfig.config_obj.collect_env`` (the
+library behind ``dask.config``, already a dependency of zarr), at call time, and then checked against
+:data:`OPTIONS` like every other layer, so a misspelt key is an error, not an ignored option. One step stays
+here: collect_env types values with ``ast.literal_eval`` whatever the key (``yes`` stays a string, ``1``
+becomes an int even for a boolean key), so :func:`env_options` re-reads each value by its key's type:
+``yes/no/true/false/1/0`` are booleans only for boolean keys, ``null``/``none`` is None only where allowed.
 """
 
 from __future__ import annotations
@@ -239,25 +240,44 @@ def _parse_env(option: Option, raw: str, where: str):
 def env_options(environ=None) -> dict:
     """Options from ``BTFDIST_<SECTION>__<KEY>=value`` variables, each parsed by its key's type and checked.
 
+    Parameters
+    ----------
+    environ : mapping of str to str, optional
+        The environment (default ``os.environ``, read at each call).
+
+    Returns
+    -------
+    dict
+        ``{section: {key: value}}`` with keys spelled with ``-``.
+
+    Raises
+    ------
+    ConfigError
+        Naming the variable: an unknown section or key, a name without ``__``, or a value its key refuses.
+
     Examples
     --------
     >>> env_options({"BTFDIST_COMPRESS__OVERWRITE": "yes", "BTFDIST_CLUSTER__SCHEDULER": "no"})
     {'compress': {'overwrite': True}, 'cluster': {'scheduler': 'no'}}
     """
+    from donfig.config_obj import collect_env
+
     environ = os.environ if environ is None else environ
+    ours = {name: value for name, value in environ.items() if name.startswith(ENV_PREFIX)}
     found: dict = {}
-    for name, raw in environ.items():
-        if not name.startswith(ENV_PREFIX):
-            continue
-        parts = name[len(ENV_PREFIX):].lower().split("__")
-        if len(parts) != 2:
-            raise ConfigError(f"environment variable {name}: expected {ENV_PREFIX}<SECTION>__<KEY>")
-        section, key = parts[0], parts[1].replace("_", "-")
-        where = f"environment variable {name}"
-        if section not in OPTIONS or key not in OPTIONS[section]:
-            validate({section: {parts[1]: None}}, where)   # raises, naming the unknown section or key
-        value = _parse_env(OPTIONS[section][key], raw, f"{where}: {section}.{parts[1]}")
-        found.setdefault(section, {}).update(validate({section: {parts[1]: value}}, where)[section])
+    for section, values in collect_env(ENV_PREFIX, ours).items():
+        if not isinstance(values, dict) or any(isinstance(v, dict) for v in values.values()):
+            names = ", ".join(sorted(n for n in ours if n[len(ENV_PREFIX):].lower().startswith(section)))
+            raise ConfigError(f"environment variable {names}: expected {ENV_PREFIX}<SECTION>__<KEY>")
+        for raw_key, value in values.items():
+            name = f"{ENV_PREFIX}{section.upper()}__{raw_key.upper()}"
+            where = f"environment variable {name}"
+            key = raw_key.replace("_", "-")
+            if section not in OPTIONS or key not in OPTIONS[section]:
+                validate({section: {raw_key: None}}, where)   # raises, naming the unknown section or key
+            text = ours.get(name, value if isinstance(value, str) else repr(value))
+            value = _parse_env(OPTIONS[section][key], text, f"{where}: {section}.{raw_key}")
+            found.setdefault(section, {}).update(validate({section: {raw_key: value}}, where)[section])
     return found
 
 
