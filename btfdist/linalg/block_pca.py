@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
@@ -14,7 +13,7 @@ from ._validation import check_iters, check_matrix, check_rank
 from .eigenspace import Eigenspace
 from .empca import block_eigenspace, check_oversample, check_solver, check_tol, products
 from .merge import merge_all, tree_reduce
-from .project import coordinates_in, finish_projection, project, r_factor, rotate, stack_r
+from .project import coordinates_in, finish_pca, project, r_factor, rotate, stack_r
 
 DEFAULT_BLOCK_COLS = 16384
 MERGE_ORDERS = ("tree", "sequential")
@@ -224,8 +223,7 @@ def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None 
             projections = [coordinates_in(sp.U, co, sp.mean, root.mean, u) for sp, co in fits]
         else:
             projections = [project(block(a, b), root.mean, u, block_index=i) for i, (a, b) in enumerate(bounds)]
-        data_norm = math.sqrt(float(root.energy) + n * float(xp.sum(xp.square(root.mean))))
-        final = finish_projection(stack_r([r_factor(w) for w in projections]), u, data_norm, compute)
+        final = finish_pca(root, u, stack_r([r_factor(w) for w in projections]), compute)
         V = xp.concatenate([rotate(w, final.rotation) for w in projections], axis=0)
     finally:
         if is_cupy(M) and tf32:

@@ -172,3 +172,13 @@ def test_cli_preset_choices_and_config_defaults_match_the_code():
     opts = resolve("compress")
     assert (opts["iters"], opts["tol"], opts["oversample"], opts["solver"], opts["v"], opts["merge"]) == (
         DEFAULT_ITERS, DEFAULT_TOL, DEFAULT_OVERSAMPLE, "em", "projection", "tree")
+
+
+def test_the_shipped_sweep_config_defines_every_part():
+    from btfdist.tradeoff import default_config_path, load_config, settings
+
+    config = load_config(default_config_path())
+    assert {"btf", "spectra", "sweep", "n_blocks"} <= set(config)
+    labels = [s for s in settings(config)]
+    assert any(o.get("v") == "one-pass" for o in labels) and any(o.get("solver") == "randomized" for o in labels)
+    assert config["sweep"]["peers"]["n_iter"]
