@@ -249,9 +249,9 @@ def _close(client):
               help="Most EM-PCA iterations per block [15]; at least 1 (0 would keep each block's random start).")
 @click.option("--tol", type=float, default=None,
               help="Stop a block's iterations once its leading-k subspace moves less than this (sine of the "
-                   "largest principal angle between iterates) [1e-4]; 0 runs every iteration.")
+                   "largest principal angle between iterates) [1e-3]; 0 runs every iteration.")
 @click.option("--oversample", type=click.IntRange(min=0), default=None,
-              help="Extra columns per block; blocks hand k + oversample components to the merges [10].")
+              help="Extra columns per block; blocks hand k + oversample components to the merges [20].")
 @click.option("--solver", type=click.Choice(["em", "randomized", "exact"]), default=None,
               help="Per-block solver: em (the seed's), randomized (Halko, QR-normalized power iterations), "
                    "exact (dense SVD, small blocks) [em].")

@@ -26,10 +26,10 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
         Number of components; None keeps ``min(n_samples, n_features)``.
     iters : int, default=15
         Most EM-PCA iterations per block, at least 1 (0 would leave each block's random start as its basis).
-    tol : float or None, default=1e-4
+    tol : float or None, default=1e-3
         Stop a block's iterations once its leading subspace moves by less (sine of the largest principal angle
         between successive iterates); None or 0 runs every iteration.
-    oversample : int, default=10
+    oversample : int, default=20
         Extra columns per block: blocks hand ``n_components + oversample`` components to the merges.
     solver : {"em", "randomized", "exact"}, default="em"
         Per-block solver (:func:`btfdist.linalg.block_eigenspace`).

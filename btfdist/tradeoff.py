@@ -30,9 +30,9 @@ from .linalg._backend import namespace, to_numpy
 
 # What `btfdist compress --preset` means (chosen from benchmarks/results/tradeoff-cpu.md; see the README).
 PRESETS: dict[str, dict[str, Any]] = {
-    "fast": dict(iters=4, tol=1e-3, oversample=10, solver="em"),
+    "fast": dict(iters=4, tol=0.0, oversample=10, solver="randomized"),
     "balanced": dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE, solver="em"),
-    "exact": dict(iters=60, tol=1e-7, oversample=20, solver="em", dtype="float64"),
+    "exact": dict(iters=30, tol=1e-4, oversample=20, solver="em"),
 }
 
 def preset_options(name: str) -> dict:
@@ -197,11 +197,16 @@ def run_block(case: Case, option: dict, *, n_blocks: int, xp=np, repeats: int = 
         return out
 
     result, seconds = _best_of(repeats, call)
+    m, n = case.M.shape
+    if result.options["solver"] == "exact":      # Householder QR and SVD of each block, then the projection
+        gflop = (4 * m * n * min(m, -(-n // result.options["n_blocks"])) + 2 * m * n * case.k) / 1e9
+    else:
+        gflop = 2 * m * n * (case.k + result.options["oversample"]) * result.products / 1e9
     approx = result.mean[:, None].astype(xp.float64) + (result.U.astype(xp.float64) * result.S.astype(xp.float64)) \
         @ result.V.astype(xp.float64).T
     rmse = abrdf_rmse_columns(M, approx)
     return dict(case=case.name, method="btfdist block_pca", setting=label(option), options=result.options,
-                seconds=seconds, products=result.products, passes=result.passes,
+                seconds=seconds, gflop=gflop, products=result.products, passes=result.passes,
                 mean_iterations=float(np.mean(result.iterations)), **_measure(case, rmse, result.U))
 
 
@@ -221,8 +226,13 @@ def run_sklearn(case: Case, n_iter: int, oversample: int, repeats: int = 1) -> d
     approx = mean[:, None] + (u.astype(np.float64) * s) @ vt.astype(np.float64)
     return dict(case=case.name, method="sklearn randomized_svd", setting=f"sklearn q{n_iter} p{oversample}",
                 options=dict(n_iter=n_iter, n_oversamples=oversample, power_iteration_normalizer="QR"),
-                seconds=seconds, products=2 * n_iter + 2, passes=2 * n_iter + 2, mean_iterations=float(n_iter),
-                **_measure(case, abrdf_rmse_columns(M, approx), u))
+                seconds=seconds, gflop=_peer_gflop(case, n_iter, oversample), products=2 * n_iter + 2,
+                passes=2 * n_iter + 2, mean_iterations=float(n_iter), **_measure(case, abrdf_rmse_columns(M, approx), u))
+
+
+def _peer_gflop(case: Case, n_iter: int, oversample: int) -> float:
+    m, n = case.M.shape
+    return 2 * m * n * (case.k + oversample) * (2 * n_iter + 2) / 1e9
 
 
 def run_dask(case: Case, n_iter: int, oversample: int, n_blocks: int, repeats: int = 1) -> dict:
@@ -244,8 +254,8 @@ def run_dask(case: Case, n_iter: int, oversample: int, n_blocks: int, repeats: i
     approx = mean[:, None] + (u.astype(np.float64) * s) @ v.astype(np.float64)
     return dict(case=case.name, method="dask svd_compressed", setting=f"dask q{n_iter} p{oversample}",
                 options=dict(n_power_iter=n_iter, n_oversamples=oversample, iterator="QR"),
-                seconds=seconds, products=2 * n_iter + 2, passes=2 * n_iter + 2, mean_iterations=float(n_iter),
-                **_measure(case, abrdf_rmse_columns(M, approx), u))
+                seconds=seconds, gflop=_peer_gflop(case, n_iter, oversample), products=2 * n_iter + 2,
+                passes=2 * n_iter + 2, mean_iterations=float(n_iter), **_measure(case, abrdf_rmse_columns(M, approx), u))
 
 
 def summarize(rows: list[dict]) -> list[dict]:
@@ -256,20 +266,22 @@ def summarize(rows: list[dict]) -> list[dict]:
     out = []
     for name, group in by.items():
         out.append(dict(setting=name, method=group[0]["method"], n_cases=len(group),
-                        seconds=sum(r["seconds"] for r in group),
+                        seconds=sum(r["seconds"] for r in group), gflop=sum(r["gflop"] for r in group),
                         mean_excess_percent=float(np.mean([r["excess_percent"] for r in group])),
                         max_excess_percent=float(np.max([r["excess_percent"] for r in group])),
                         max_angle=float(np.max([r["largest_angle"] for r in group])),
                         products=float(np.mean([r["products"] for r in group])),
                         passes=float(np.mean([r["passes"] for r in group])),
                         mean_iterations=float(np.mean([r["mean_iterations"] for r in group]))))
+    mark_front(out, cost="gflop", suffix="_gflop")
     return mark_front(out)
 
 
-def mark_front(summary: list[dict], floor: float = 1e-6) -> list[dict]:
+def mark_front(summary: list[dict], floor: float = 1e-6, *, cost: str = "seconds", suffix: str = "") -> list[dict]:
     """Mark each setting ``pareto`` (no other is at least as fast and as accurate, and better in one) and
     ``within_5_percent`` (no other is both 5 % faster and 5 % more accurate). Errors below ``floor`` percent
-    count as equal (rounding).
+    count as equal (rounding). ``cost`` names the cost (``seconds``, or ``gflop`` of the products' model) and
+    ``suffix`` is appended to the two keys.
 
     >>> rows = mark_front([dict(seconds=1, mean_excess_percent=1.0), dict(seconds=2, mean_excess_percent=0.1),
     ...                    dict(seconds=2.02, mean_excess_percent=0.5)])
@@ -280,47 +292,49 @@ def mark_front(summary: list[dict], floor: float = 1e-6) -> list[dict]:
         return max(r["mean_excess_percent"], floor)
 
     for r in summary:
-        r["pareto"] = not any((o["seconds"] <= r["seconds"] and err(o) <= err(r))
-                              and (o["seconds"] < r["seconds"] or err(o) < err(r)) for o in summary if o is not r)
-        r["within_5_percent"] = not any(o["seconds"] * TIME_BAND <= r["seconds"] and err(o) * ERROR_BAND <= err(r)
-                                        for o in summary if o is not r)
+        r["pareto" + suffix] = not any((o[cost] <= r[cost] and err(o) <= err(r)) and (o[cost] < r[cost] or err(o) < err(r))
+                                       for o in summary if o is not r)
+        r["within_5_percent" + suffix] = not any(o[cost] * TIME_BAND <= r[cost] and err(o) * ERROR_BAND <= err(r)
+                                                 for o in summary if o is not r)
     return summary
 
 
 def plot(summary: list[dict], default: str, path, title: str) -> None:
-    """Time against mean excess error over the exact truncated SVD, one point per setting; the front drawn,
-    the default starred."""
+    """Mean excess error over the exact truncated SVD against time (left) and against the products' GFLOP
+    (right, the cost model that holds at scale), one point per setting; each front drawn, the default starred."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(8, 5.5))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
     styles = {"btfdist block_pca": "o", "sklearn randomized_svd": "s", "dask svd_compressed": "^"}
     colours = {"em": "tab:blue", "randomized": "tab:green", "exact": "tab:purple"}
-    for r in summary:
-        solver = r["setting"].split()[0]
-        colour = colours.get(solver, "tab:red" if "sklearn" in r["method"] else "tab:orange")
-        ax.scatter(r["seconds"], max(r["mean_excess_percent"], 1e-6), marker=styles.get(r["method"], "o"),
-                   s=22, color=colour, alpha=0.7)
-    front = sorted((r for r in summary if r["pareto"]), key=lambda r: r["seconds"])
-    ax.plot([r["seconds"] for r in front], [max(r["mean_excess_percent"], 1e-6) for r in front], "k-", lw=1,
-            label="Pareto front")
     d = next(r for r in summary if r["setting"] == default)
-    ax.scatter(d["seconds"], max(d["mean_excess_percent"], 1e-6), marker="*", s=260, color="gold",
-               edgecolor="k", zorder=5, label=f"default ({default})")
-    for name, colour, marker in (("block_pca em", "tab:blue", "o"), ("block_pca randomized", "tab:green", "o"),
-                                 ("block_pca exact", "tab:purple", "o"),
-                                 ("sklearn randomized_svd (QR)", "tab:red", "s"),
-                                 ("dask svd_compressed (QR)", "tab:orange", "^")):
-        ax.scatter([], [], color=colour, marker=marker, label=name)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("time over all cases (s)")
-    ax.set_ylabel("mean ABRDF RMSE above the exact truncated SVD (%)")
-    ax.set_title(title, fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8, loc="upper right")
+    for ax, cost, suffix, xlabel in ((axes[0], "seconds", "", "time over all cases (s)"),
+                                     (axes[1], "gflop", "_gflop", "GFLOP of the large products over all cases")):
+        for r in summary:
+            solver = r["setting"].split()[0]
+            colour = colours.get(solver, "tab:red" if "sklearn" in r["method"] else "tab:orange")
+            ax.scatter(r[cost], max(r["mean_excess_percent"], 1e-4), marker=styles.get(r["method"], "o"),
+                       s=22, color=colour, alpha=0.7)
+        front = sorted((r for r in summary if r["pareto" + suffix]), key=lambda r: r[cost])
+        ax.step([r[cost] for r in front], [max(r["mean_excess_percent"], 1e-4) for r in front], "k-", lw=1,
+                where="post", label="Pareto front")
+        ax.scatter(d[cost], max(d["mean_excess_percent"], 1e-4), marker="*", s=260, color="gold",
+                   edgecolor="k", zorder=5, label=f"default ({default})")
+        for name, colour, marker in (("block_pca em", "tab:blue", "o"), ("block_pca randomized", "tab:green", "o"),
+                                     ("block_pca exact", "tab:purple", "o"),
+                                     ("sklearn randomized_svd (QR)", "tab:red", "s"),
+                                     ("dask svd_compressed (QR)", "tab:orange", "^")):
+            ax.scatter([], [], color=colour, marker=marker, label=name)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("mean ABRDF RMSE above the exact truncated SVD (%)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -338,16 +352,22 @@ def markdown(result: dict) -> str:
              "to the exact rank-k subspace (radians, largest over the cases). Products: block-sized products "
              "per block (each a sweep over a block in memory); passes: reads of the data (out of core, every "
              "product of a peer is one).", "",
-             f"Default `{result['default']}`: on the Pareto front: {result['default_row']['pareto']}; within 5 % "
-             f"of it: {result['default_row']['within_5_percent']}.", "",
-             "| setting | method | time s | mean excess % | max excess % | max angle | products | passes | "
-             "iterations | Pareto |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in sorted(result["summary"], key=lambda r: r["seconds"]):
-        mark = "front" if r["pareto"] else ("5 %" if r["within_5_percent"] else "")
+             f"Default `{result['default']}`: in time, on the Pareto front: {result['default_row']['pareto']}, "
+             f"within 5 % of it: {result['default_row']['within_5_percent']}; in GFLOP of the products (the cost "
+             f"at scale, free of this machine's load), on the front: {result['default_row']['pareto_gflop']}, "
+             f"within 5 %: {result['default_row']['within_5_percent_gflop']}.", "",
+             "| setting | method | time s | GFLOP | mean excess % | max excess % | max angle | products | passes | "
+             "iterations | front (time) | front (GFLOP) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def mark(r, suffix):
+        return "front" if r["pareto" + suffix] else ("5 %" if r["within_5_percent" + suffix] else "")
+
+    for r in sorted(result["summary"], key=lambda r: r["gflop"]):
         star = " **(default)**" if r["setting"] == result["default"] else ""
-        lines.append(f"| {r['setting']}{star} | {r['method']} | {r['seconds']:.3f} | {r['mean_excess_percent']:.4g} | "
-                     f"{r['max_excess_percent']:.4g} | {r['max_angle']:.2e} | {r['products']:.1f} | "
-                     f"{r['passes']:.0f} | {r['mean_iterations']:.1f} | {mark} |")
+        lines.append(f"| {r['setting']}{star} | {r['method']} | {r['seconds']:.3f} | {r['gflop']:.2f} | "
+                     f"{r['mean_excess_percent']:.4g} | {r['max_excess_percent']:.4g} | {r['max_angle']:.2e} | "
+                     f"{r['products']:.1f} | {r['passes']:.0f} | {r['mean_iterations']:.1f} | {mark(r, '')} | "
+                     f"{mark(r, '_gflop')} |")
     lines += ["", "Per case, the default and the peers:", "",
               "| case | setting | time s | ABRDF RMSE | exact | excess % | angle | iterations |",
               "|---|---|---|---|---|---|---|---|"]

@@ -21,8 +21,8 @@ V_MODES = ("projection", "one-pass")
 COMPUTE_DTYPES = ("float32", "float64")
 # Defaults, chosen from the trade-off sweep (benchmarks/results/tradeoff-cpu.md): see the README.
 DEFAULT_ITERS = 15
-DEFAULT_TOL = 1e-4
-DEFAULT_OVERSAMPLE = 10
+DEFAULT_TOL = 1e-3
+DEFAULT_OVERSAMPLE = 20
 
 
 def default_keep(k: int, oversample: int) -> int:
