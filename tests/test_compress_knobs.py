@@ -182,3 +182,12 @@ def test_the_shipped_sweep_config_defines_every_part():
     labels = [s for s in settings(config)]
     assert any(o.get("v") == "one-pass" for o in labels) and any(o.get("solver") == "randomized" for o in labels)
     assert config["sweep"]["peers"]["n_iter"]
+
+
+def test_examples_in_the_knobs_docstrings_hold():
+    import doctest
+    import importlib
+
+    for module in map(importlib.import_module, ("btfdist.linalg.block_pca", "btfdist.tradeoff")):
+        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+        assert result.attempted > 0 and result.failed == 0, module.__name__

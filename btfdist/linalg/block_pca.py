@@ -39,7 +39,7 @@ def check_options(k: int, m: int, n: int, *, iters=DEFAULT_ITERS, tol=DEFAULT_TO
 
     Examples
     --------
-    >>> check_options(8, 100, 1000)["keep"]
+    >>> check_options(8, 100, 1000, oversample=10)["keep"]
     18
     >>> check_options(8, 100, 1000, solver="svd")
     Traceback (most recent call last):

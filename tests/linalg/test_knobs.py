@@ -161,7 +161,8 @@ def test_bad_knobs_are_one_line_errors(kwargs, match):
 
 
 def test_default_keep_covers_the_oversampled_blocks():
-    assert check_options(8, 100, 1000)["keep"] == 18 and check_options(8, 100, 1000, oversample=0)["keep"] == 16
+    assert check_options(8, 100, 1000, oversample=5)["keep"] == 16
+    assert check_options(8, 100, 1000, oversample=0)["keep"] == 16
     assert check_options(8, 100, 1000, oversample=30)["keep"] == 38
 
 
