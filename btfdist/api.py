@@ -169,9 +169,17 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         Zarr store to write the compressed BTF to (atomically: a temporary sibling renamed into place), made
         absolute like ``source``. Before the rename, V is read back in this process and checked against pass
         2 (:func:`check_written_v`). Without ``out`` the result is computed into memory.
-    k, iters, keep, split_every, seed, block_cols, dtype, overwrite
-        As in ``btfdist.yaml`` (section ``compress``); None takes the configured default. Checked against
+    k, iters, keep, split_every, seed, block_cols : int, optional
+        As in ``btfdist.yaml`` (section ``compress``): components (120), EM-PCA iterations per block (15),
+        components each merge keeps (2k), children per merge node (2), the seed (0) and texels per block
+        (from the workers' memory). None takes the configured default. Checked against
         :data:`btfdist.config.OPTIONS` (e.g. ``iters >= 1``).
+    dtype : {"float32", "float64"}, optional
+        Dtype of the large products (configured default float32).
+    overwrite : bool, optional
+        Replace an existing ``out`` that btfdist wrote (configured default false).
+    backend : {"numpy", "cupy"}, optional
+        Array library of the workers' blocks (default: CuPy on a ``gpu`` cluster, else NumPy).
     reader : {"auto", "zarr"}, optional
         How blocks are read from a store: "auto" (default) reads the chunk files of the layouts btfdist
         writes itself, with many threads and, on GPU workers, through pinned memory with nvCOMP decoding
@@ -179,14 +187,12 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     tf32 : bool, optional
         GPU only: float32 products on TF32 tensor cores (faster, inputs rounded to 10-bit mantissas; the error
         against float32 is in the README). Default from the config (false).
-    backend : {"numpy", "cupy"}, optional
-        Array library of the workers' blocks (default: CuPy on a ``gpu`` cluster, else NumPy).
     client : distributed.Client, optional
         Cluster to run on; default the current client, else a new one from ``cluster`` options (section
         ``cluster`` of the config: workers, memory_limit, scheduler, gpu, ...).
     cluster : dict, optional
         Options of the ``cluster`` section for a new cluster (and ``pause-timeout`` for any).
-    progress : bool
+    progress : bool, default False
         Draw progress bars on stderr.
     config_file : path, optional
         YAML file of options (sections ``compress`` and ``cluster``).
@@ -327,14 +333,16 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         The raw BTF.
     compressed : path or xarray.Dataset
         A ``btfdist compress`` output.
-    client, cluster
+    client : distributed.Client, optional
+        As in :func:`compress`.
+    cluster : dict, optional
         As in :func:`compress`.
     block_cols : int, optional
         Texels per block; default from the workers' memory (:data:`EVALUATE_BYTES_PER_VALUE` per value) and
         at least one block per worker thread where the chunks allow it.
     reader : {"auto", "zarr"}, optional
         As in :func:`compress`.
-    progress : bool
+    progress : bool, default False
         Draw a progress bar on stderr.
 
     Returns

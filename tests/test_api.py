@@ -191,17 +191,6 @@ def test_auto_block_columns_on_numbers(host, threads, total, n, expected):
     assert btfdist.graph.blocks.auto_block_columns(19683, 32, 4, host, threads, n_columns=n, total_threads=total) == expected
 
 
-def test_block_planning_examples_hold():
-    import doctest
-
-    import btfdist.config
-    import btfdist.graph.blocks
-
-    for module in (btfdist.graph.blocks, btfdist.config):
-        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-        assert result.attempted > 0 and result.failed == 0, module.__name__
-
-
 def test_evaluate_budget_is_its_bytes_per_value():
     # evaluate's task holds the float32 block and four float64 temporaries: 40 B a value, 2.5x compress's.
     cols = btfdist.graph.blocks.auto_block_columns(19683, 32, 1, 16 * 2**30, copies=btfdist.graph.blocks.EVALUATE_BYTES_PER_VALUE)

@@ -84,7 +84,22 @@ KINDS: dict[str, CompressedKind] = {}
 
 
 def register_kind(kind: CompressedKind) -> CompressedKind:
-    """Make ``kind`` known to :func:`validate_compressed` and :func:`kind_of` (returns it)."""
+    """Make ``kind`` known to :func:`validate_compressed` and :func:`kind_of`.
+
+    Parameters
+    ----------
+    kind : CompressedKind
+
+    Returns
+    -------
+    CompressedKind
+        ``kind`` (so a module can keep it: ``LOCALPCA = register_kind(CompressedKind(...))``).
+
+    Raises
+    ------
+    ValueError
+        If another kind of that name is registered.
+    """
     if kind.name in KINDS and KINDS[kind.name] != kind:
         raise ValueError(f"a compressed kind named {kind.name!r} is registered already")
     KINDS[kind.name] = kind
@@ -101,6 +116,14 @@ register_kind(CompressedKind(
 
 def kind_of(ds: xr.Dataset) -> str:
     """The kind of the compressed BTF ``ds`` (its :data:`KIND_ATTR`, ``"pca"`` if absent).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+
+    Returns
+    -------
+    str
 
     Raises
     ------
@@ -187,9 +210,23 @@ def _row_major(ds: xr.Dataset, var: str) -> xr.DataArray:
 
 
 def factors(ds: xr.Dataset, dtype=np.float64):
-    """``(U, S, V, mean)`` of a ``"pca"`` compressed BTF as NumPy arrays of ``dtype``, in the kind's dim
-    order: U (view, light, channel, component), S (component,), V (y, x, component), mean (view, light,
-    channel). Reads everything (the factors are small next to the raw BTF)."""
+    """The factors of a ``"pca"`` compressed BTF as NumPy arrays, in the kind's dim order.
+
+    Reads everything (the factors are small next to the raw BTF).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A ``"pca"`` compressed BTF (its variables may be stored in another dim order).
+    dtype : numpy dtype, default float64
+
+    Returns
+    -------
+    U : numpy.ndarray of shape (n_view, n_light, n_channel, k)
+    S : numpy.ndarray of shape (k,)
+    V : numpy.ndarray of shape (ny, nx, k)
+    mean : numpy.ndarray of shape (n_view, n_light, n_channel)
+    """
     validate_compressed(ds, kinds=(KIND_PCA,))
     return tuple(np.asarray(_row_major(ds, v).values, dtype=dtype) for v in ("U", "S", "V", "mean"))
 
@@ -331,8 +368,10 @@ def v_norm_tolerance(S, dtype) -> np.ndarray:
 
     Examples
     --------
-    >>> v_norm_tolerance([2.0, 1.0, 0.0], np.float32)
-    array([2.13162821e-06, 4.26325641e-06, 0.00000000e+00])
+    In units of eps: ``2 (k + 1) ||S|| / s_j`` with k = 3 and ``||S|| = sqrt(5)``.
+
+    >>> v_norm_tolerance([2.0, 1.0, 0.0], np.float32) / np.finfo(np.float32).eps
+    array([ 8.94427191, 17.88854382,  0.        ])
     """
     S = np.asarray(S, dtype=np.float64)
     k = S.shape[0]

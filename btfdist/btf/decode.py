@@ -39,7 +39,20 @@ def _indices(selector, size: int, dim: str) -> np.ndarray:
 
 
 def nearest_direction(ds: xr.Dataset, which: str, theta: float, phi: float) -> int:
-    """Index of the view (``which="view"``) or light closest in angle to (theta, phi), in degrees."""
+    """Index of the view (``which="view"``) or light closest in angle to (theta, phi), in degrees.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A raw or compressed BTF with direction coordinates.
+    which : {"view", "light"}
+    theta, phi : float
+        The direction, degrees (theta in [0, 90]).
+
+    Returns
+    -------
+    int
+    """
     if which not in ("view", "light"):
         raise ValueError(f"which must be 'view' or 'light', got {which!r}")
     if not (0 <= theta <= 90 and np.isfinite(phi)):

@@ -75,9 +75,14 @@ def make_dataset(data, view_theta, view_phi, light_theta, light_phi, channels=("
         View directions, degrees (theta in [0, 90]).
     light_theta, light_phi : array-like of shape (n_light,)
         Light directions, degrees.
-    channels : sequence of str, length n_channel
-    sampling, color_space, cosine_in_data, units, source
-        The dataset's attributes (see the module docstring).
+    channels : sequence of str, length n_channel, default ("R", "G", "B")
+        Channel names.
+    sampling, color_space : str
+        The dataset's attributes (see the module docstring); defaults "custom" and "linear sRGB".
+    cosine_in_data : bool, default False
+        Whether the radiance includes the cosine of the light's incidence angle (an attribute).
+    units, source : str
+        Attributes; defaults "relative radiance" and "".
     attrs : dict, optional
         Further attributes to carry (JSON-serialisable); they cannot change ``row_order``/``column_order``.
 
@@ -232,8 +237,23 @@ def choose_tile(shape, itemsize: int = 4, target_bytes: int = TARGET_CHUNK_BYTES
     ----------
     shape : tuple of 5 ints
         (view, light, channel, y, x).
-    itemsize : int
+    itemsize : int, default 4
         Bytes per value (4 for float32, 2 for float16).
+    target_bytes : int, default TARGET_CHUNK_BYTES
+        Chunk size to aim at.
+
+    Returns
+    -------
+    tuple of (int, int)
+        The (y, x) extent of a chunk.
+
+    Examples
+    --------
+    UBO2003's 81 x 81 directions, RGB, 256 x 256 texels, float32: a row of texels is 19.2 MiB, so a chunk
+    holds 5 whole rows (96 MiB).
+
+    >>> choose_tile((81, 81, 3, 256, 256))
+    (5, 256)
     """
     n_view, n_light, n_channel, ny, nx = (int(s) for s in shape)
     column = n_view * n_light * n_channel * itemsize
@@ -304,7 +324,16 @@ def _column_chunked(data, tile):
 
 
 def is_zarr_store(path) -> bool:
-    """True if ``path`` is a directory holding Zarr group metadata (v3 ``zarr.json`` or v2 ``.zgroup``)."""
+    """True if ``path`` is a directory holding Zarr group metadata (v3 ``zarr.json`` or v2 ``.zgroup``).
+
+    Parameters
+    ----------
+    path : str or path-like
+
+    Returns
+    -------
+    bool
+    """
     path = Path(path)
     return path.is_dir() and ((path / "zarr.json").is_file() or (path / ".zgroup").is_file())
 
@@ -405,6 +434,11 @@ def open_btf(path, *, check_chunks: bool = True) -> xr.Dataset:
         Require column-tile chunks (default). :func:`~btfdist.btf.rechunk_to_columns` opens stores chunked
         one image per chunk with ``False``.
 
+    Returns
+    -------
+    xarray.Dataset
+        Dask-backed, one dask chunk per Zarr chunk; coordinates in memory.
+
     Raises
     ------
     FileNotFoundError
@@ -500,6 +534,13 @@ def from_matrix(matrix, like, *, name: str = "btf") -> xr.DataArray:
         NumPy, CuPy or dask; e.g. a reconstruction.
     like : xarray.Dataset or DataArray
         The raw BTF that gives sizes and coordinates.
+    name : str, default "btf"
+        Name of the result.
+
+    Returns
+    -------
+    xarray.DataArray
+        ``btf[view, light, channel, y, x]`` with ``like``'s coordinates.
     """
     sizes = _sizes(like)
     shape = tuple(sizes[d] for d in DIMS)
@@ -510,7 +551,21 @@ def from_matrix(matrix, like, *, name: str = "btf") -> xr.DataArray:
 
 
 def columns_to_image(columns, like, *, name: str = "V") -> xr.DataArray:
-    """Per-column results (n,) or (n, k), e.g. V, as an image ``[y, x]`` or ``[y, x, component]``."""
+    """Per-column results (n,) or (n, k), e.g. V, as an image ``[y, x]`` or ``[y, x, component]``.
+
+    Parameters
+    ----------
+    columns : array of shape (n,) or (n, k)
+        One value (or row) per matrix column, in (y, x) C order.
+    like : xarray.Dataset or DataArray
+        The raw BTF that gives sizes and coordinates.
+    name : str, default "V"
+        Name of the result.
+
+    Returns
+    -------
+    xarray.DataArray
+    """
     sizes = _sizes(like)
     ny, nx = sizes["y"], sizes["x"]
     if columns.ndim not in (1, 2) or columns.shape[0] != ny * nx:
@@ -523,7 +578,21 @@ def columns_to_image(columns, like, *, name: str = "V") -> xr.DataArray:
 
 
 def rows_to_directions(rows, like, *, name: str = "U") -> xr.DataArray:
-    """Per-row results (m,) or (m, k), e.g. the mean or U, as ``[view, light, channel(, component)]``."""
+    """Per-row results (m,) or (m, k), e.g. the mean or U, as ``[view, light, channel(, component)]``.
+
+    Parameters
+    ----------
+    rows : array of shape (m,) or (m, k)
+        One value (or row) per matrix row, in (view, light, channel) C order.
+    like : xarray.Dataset or DataArray
+        The raw BTF that gives sizes and coordinates.
+    name : str, default "U"
+        Name of the result.
+
+    Returns
+    -------
+    xarray.DataArray
+    """
     sizes = _sizes(like)
     shape = tuple(sizes[d] for d in ROW_DIMS)
     m = shape[0] * shape[1] * shape[2]

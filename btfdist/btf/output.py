@@ -256,6 +256,15 @@ def _read_json(path: Path):
 def mark(attrs: dict) -> dict:
     """``attrs`` with the :data:`MARKER_ATTR` that makes a store "written by btfdist" (a new dict).
 
+    Parameters
+    ----------
+    attrs : dict
+        A store's root attributes (not modified).
+
+    Returns
+    -------
+    dict
+
     Examples
     --------
     >>> sorted(mark({"title": "x"}))
@@ -421,7 +430,13 @@ class AtomicOutput:
     ----------
     out : str or path-like
         The final store or file.
-    inputs, overwrite, kind, magic
+    inputs : iterable, optional
+        As in :func:`check_output`.
+    overwrite : bool, default False
+        As in :func:`check_output`.
+    kind : {"store", "file"}, default "store"
+        As in :func:`check_output`.
+    magic : bytes, optional
         As in :func:`check_output`.
 
     Attributes
@@ -460,6 +475,11 @@ class AtomicOutput:
 
     def commit(self) -> Path:
         """Move the finished output onto ``out`` and remove every temporary.
+
+        Returns
+        -------
+        pathlib.Path
+            ``out``.
 
         Raises
         ------

@@ -70,7 +70,19 @@ class _CheckedArray:
 
 def checked_variable(path, name: str = "btf") -> da.Array:
     """The variable ``name`` of the Zarr store at ``path`` as a dask array, one task per store chunk, whose
-    read errors are :class:`StoreReadError`. Upcasts float16 to float32 (as the linear algebra needs)."""
+    read errors are :class:`StoreReadError`. Upcasts float16 to float32 (as the linear algebra needs).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The Zarr store.
+    name : str, default "btf"
+        The array inside it.
+
+    Returns
+    -------
+    dask.array.Array
+    """
     checked = _CheckedArray(str(path), name)
     token = tokenize(str(Path(path).resolve()), name, checked.shape, checked.chunks, str(checked.dtype),
                      _mtime(Path(path) / name))

@@ -35,7 +35,17 @@ def _nearest(theta, phi, target) -> int:
 
 def default_pairs(ds) -> list[tuple[int, int, str]]:
     """(view index, light index, caption) of the contact sheet's panels: the nearest directions to
-    ``_TARGETS`` in this BTF's sampling, duplicates dropped."""
+    ``_TARGETS`` in this BTF's sampling, duplicates dropped.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A raw BTF (its direction coordinates).
+
+    Returns
+    -------
+    list of (int, int, str)
+    """
     vt, vp = ds["view_theta"].values, ds["view_phi"].values
     lt, lp = ds["light_theta"].values, ds["light_phi"].values
     pairs, seen = [], set()
@@ -48,7 +58,23 @@ def default_pairs(ds) -> list[tuple[int, int, str]]:
 
 
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """The sRGB transfer function on linear values in [0, 1] (clipped)."""
+    """The sRGB transfer function on linear values in [0, 1] (clipped).
+
+    Parameters
+    ----------
+    linear : numpy.ndarray
+        Linear values.
+
+    Returns
+    -------
+    numpy.ndarray
+        sRGB-encoded values in [0, 1].
+
+    Examples
+    --------
+    >>> srgb_encode(np.array([0.0, 0.0031308, 1.0, 2.0])).round(6)
+    array([0.     , 0.04045, 1.     , 1.     ])
+    """
     x = np.clip(linear, 0.0, 1.0)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
 
@@ -57,7 +83,21 @@ def tone_map(images: np.ndarray, exposure: float | None = None) -> tuple[np.ndar
     """Scale linear HDR images by one common exposure and sRGB-encode them.
 
     The default exposure puts the 99.5th percentile of all values at 0.9, so every panel shares one scale
-    and a dim light looks dim. Returns the encoded images and the exposure used.
+    and a dim light looks dim.
+
+    Parameters
+    ----------
+    images : numpy.ndarray
+        Linear HDR values (NaN and Inf count as 0 after scaling).
+    exposure : float, optional
+        The linear scale; default from the data.
+
+    Returns
+    -------
+    encoded : numpy.ndarray
+        sRGB values in [0, 1], the shape of ``images``.
+    exposure : float
+        The scale used.
     """
     finite = images[np.isfinite(images)]
     if exposure is None:

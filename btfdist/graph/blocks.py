@@ -8,7 +8,15 @@ from itertools import accumulate
 
 @dataclass(frozen=True)
 class Block:
-    """A rectangle of whole chunks in texel space; its columns are its texels in (y, x) C order."""
+    """A rectangle of whole chunks in texel space; its columns are its texels in (y, x) C order.
+
+    Parameters
+    ----------
+    index : int
+        Position in the plan (seeds the block's random start).
+    y, x : slice
+        Texel ranges, on chunk boundaries.
+    """
 
     index: int
     y: slice
@@ -19,6 +27,12 @@ class Block:
         return (self.y.stop - self.y.start) * (self.x.stop - self.x.start)
 
     def label(self) -> str:
+        """The block as messages name it: ``block 3 (y 0:16, x 16:32)``.
+
+        Returns
+        -------
+        str
+        """
         return f"block {self.index} (y {self.y.start}:{self.y.stop}, x {self.x.start}:{self.x.stop})"
 
 
@@ -39,6 +53,18 @@ def plan_blocks(y_chunks, x_chunks, max_columns: int) -> list[Block]:
         Chunk sizes along y and x (as in ``dask.array.Array.chunks``).
     max_columns : int
         Largest block, in texels.
+
+    Returns
+    -------
+    list of Block
+        Covering every texel once, numbered in order.
+
+    Examples
+    --------
+    Four 8 x 8 tiles of a 16 x 16 image, at most 128 texels a block: one band of tile rows each.
+
+    >>> [b.label() for b in plan_blocks([8, 8], [8, 8], 128)]
+    ['block 0 (y 0:8, x 0:16)', 'block 1 (y 8:16, x 0:16)']
     """
     if max_columns < 1:
         raise ValueError(f"max_columns must be positive, got {max_columns}")
@@ -71,7 +97,18 @@ def plan_blocks(y_chunks, x_chunks, max_columns: int) -> list[Block]:
 
 
 def block_grid(blocks: list[Block]) -> list[list[Block]]:
-    """Blocks arranged as rows of equal y range (the layout ``dask.array.block`` needs)."""
+    """Blocks arranged as rows of equal y range (the layout ``dask.array.block`` needs).
+
+    Parameters
+    ----------
+    blocks : list of Block
+        A plan of :func:`plan_blocks`.
+
+    Returns
+    -------
+    list of list of Block
+        Rows by y, each sorted by x.
+    """
     rows: dict[tuple[int, int], list[Block]] = {}
     for b in blocks:
         rows.setdefault((b.y.start, b.y.stop), []).append(b)
@@ -122,6 +159,11 @@ def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None,
         process holds already); the budget never exceeds it.
     copies : float
         Copies of the block one task holds (:data:`HOST_COPIES` for compress).
+
+    Returns
+    -------
+    int
+        Texel columns per block, at least ``2 * k``.
 
     Examples
     --------

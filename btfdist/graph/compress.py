@@ -52,8 +52,22 @@ def _load(data, block: Block, backend: str, dtype):
 
 
 def check_block_finite(data, block: Block, row_shape) -> None:
-    """Raise ValueError naming the first NaN/Inf of a block (an (m, by, bx) or (m, by*bx) array, NumPy or
-    CuPy) by view, light, channel and texel (the scan is :func:`btfdist.linalg._validation.first_non_finite`)."""
+    """Raise ValueError naming the first NaN/Inf of a block by view, light, channel and texel.
+
+    Parameters
+    ----------
+    data : array of shape (m, by, bx) or (m, by * bx), NumPy or CuPy
+        The block as read (scanned on its device, :func:`btfdist.linalg._validation.first_non_finite`).
+    block : Block
+        Where it lies.
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``.
+
+    Raises
+    ------
+    ValueError
+        With the count of non-finite values and the first one's place.
+    """
     found = first_non_finite(data.reshape(data.shape[0], -1))
     if found is None:
         return
@@ -68,7 +82,13 @@ def check_block_finite(data, block: Block, row_shape) -> None:
 
 def set_tf32(on: bool) -> None:
     """Let CuPy's float32 products use the tensor cores' TF32 mode (10-bit mantissa inputs, float32
-    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice."""
+    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice.
+
+    Parameters
+    ----------
+    on : bool
+        TF32 on or off.
+    """
     from cupy._core import _routines_linalg
 
     # COMPUTE_TYPE_TF32 (7) / COMPUTE_TYPE_DEFAULT (1) of cupy/_core/_routines_linalg.pyx, as CUPY_TF32 sets
@@ -111,12 +131,40 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
               store: ChunkStore | None = None, tf32: bool = False):
     """Pass 1: one ``empca-block`` task per block and a ``merge`` tree over them.
 
-    With ``store`` (the cube's own chunk files), each block task reads its chunks itself instead of receiving
-    them through dask; ``cube`` then only gives shapes. ``tf32`` lets the float32 products of CuPy blocks
-    use TF32 tensor cores.
+    Building it computes nothing.
 
-    Returns a delayed host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean. Building it
-    computes nothing.
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        The raw BTF (:func:`btfdist.btf.reader.as_cube`).
+    blocks : list of Block
+        The plan (:func:`~btfdist.graph.blocks.plan_blocks`).
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``, for error messages.
+    k : int
+        Components per block.
+    iters : int, default 15
+        EM-PCA iterations per block.
+    keep : int, optional
+        Components each merge keeps (default 2k).
+    split_every : int, default 2
+        Children per merge node.
+    seed : int, default 0
+        Seeds every block's start together with its index.
+    backend : {"numpy", "cupy"}, default "numpy"
+        Array library of the block tasks.
+    dtype : numpy dtype, default float32
+        Dtype of the big products.
+    store : ChunkStore, optional
+        The cube's own chunk files: each block task reads its chunks itself instead of receiving them
+        through dask (``cube`` then only gives shapes).
+    tf32 : bool, default False
+        Let the float32 products of CuPy blocks use TF32 tensor cores.
+
+    Returns
+    -------
+    dask.delayed.Delayed
+        Of the host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean.
     """
     _check_backend(backend, tf32)
     keep = 2 * k if keep is None else keep
@@ -159,12 +207,40 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
                      tf32: bool = False):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
 
-    ``mean`` and ``U`` are arrays (delayed once into the graph) or futures of them scattered to the
-    workers (then pass ``n_components``). ``store`` and ``tf32`` as in :func:`build_fit`.
+    Compute the three results together so each block is read once.
 
-    Returns ``(W, R, terms)``: W, a dask array (ny, nx, k) of the projections (V S before the final
-    rotation); R, the delayed R factor of all of W (a tree of small QRs); terms, the delayed summed
-    :class:`~btfdist.linalg.ErrorTerms`. Compute them together so each block is read once.
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        As in :func:`build_fit`.
+    blocks : list of Block
+        As in :func:`build_fit`.
+    mean : array of shape (m,) or a future of one
+        The global mean (an array is delayed once into the graph; a future, already scattered to the
+        workers, keeps it out of the graph).
+    U : array of shape (m, k) or a future of one
+        The basis to project on.
+    split_every : int, default 2
+        Children per node of the R-factor tree.
+    backend : {"numpy", "cupy"}, default "numpy"
+        As in :func:`build_fit`.
+    dtype : numpy dtype, default float32
+        As in :func:`build_fit`.
+    n_components : int, optional
+        k, needed when ``U`` is a future.
+    store : ChunkStore, optional
+        As in :func:`build_fit`.
+    tf32 : bool, default False
+        As in :func:`build_fit`.
+
+    Returns
+    -------
+    W : dask.array.Array of shape (ny, nx, k)
+        The projections (V S before the final rotation).
+    R : dask.delayed.Delayed
+        The R factor of all of W (a tree of small QRs).
+    terms : dask.delayed.Delayed
+        The summed :class:`~btfdist.linalg.ErrorTerms`.
     """
     k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
     _check_backend(backend, tf32)
@@ -190,7 +266,19 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
 
 
 def rotate_store(W, rotation):
-    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data)."""
+    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data).
+
+    Parameters
+    ----------
+    W : dask.array.Array of shape (ny, nx, k)
+        The projections of pass 2.
+    rotation : array of shape (k, k)
+        :attr:`btfdist.linalg.Projection.rotation`.
+
+    Returns
+    -------
+    dask.array.Array of shape (ny, nx, k)
+    """
     rotation = np.asarray(rotation)
     return W.map_blocks(rotate, rotation, dtype=W.dtype, name="rotate-v")
 
@@ -202,10 +290,31 @@ def _evaluate_task(data, V, mean, U, S, block):
 
 
 def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStore | None = None):
-    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + U diag(S) V^T``
-    (:func:`btfdist.linalg.reconstruct`) against the cube, one ``evaluate-block`` task per block. ``mean``
-    (m,), ``U`` (m, k) and ``S`` (k,), float64, are arrays or scattered futures; V is a dask array
-    (ny, nx, k)."""
+    """The error of ``mean + U diag(S) V^T`` (:func:`btfdist.linalg.reconstruct`) against the cube, one
+    ``evaluate-block`` task per block.
+
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        As in :func:`build_fit`.
+    blocks : list of Block
+        As in :func:`build_fit`.
+    mean : array of shape (m,) or a future of one
+        float64.
+    U : array of shape (m, k) or a future of one
+        float64.
+    S : array of shape (k,) or a future of one
+        float64.
+    V : dask.array.Array of shape (ny, nx, k)
+        The compressed BTF's V.
+    store : ChunkStore, optional
+        As in :func:`build_fit`.
+
+    Returns
+    -------
+    dask.delayed.Delayed
+        Of the summed :class:`~btfdist.linalg.ErrorTerms`.
+    """
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, S)
     mean_d = _shared(mean, f"eval-mean-{token}")
     u_d = _shared(U, f"eval-u-{token}")

@@ -79,8 +79,8 @@ def svd_flip(u, v=None):
     Examples
     --------
     >>> u = np.array([[0.6, -0.8], [-0.8, -0.6]])
-    >>> svd_flip(u)[0]
-    array([[-0.6, -0.8],
+    >>> svd_flip(u)[0]          # both columns' largest entries (-0.8) become positive
+    array([[-0.6,  0.8],
            [ 0.8,  0.6]])
     """
     from sklearn.utils.extmath import svd_flip as _svd_flip

@@ -87,7 +87,19 @@ def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
 
 def merge_all(spaces, keep: int | None = None) -> Eigenspace:
     """Merge a sequence of eigenspaces left to right (one node of the merge tree, or the seed's sequential
-    order)."""
+    order).
+
+    Parameters
+    ----------
+    spaces : iterable of Eigenspace
+        At least one.
+    keep : int, optional
+        Components each merge keeps (default: all, as :func:`merge`).
+
+    Returns
+    -------
+    Eigenspace
+    """
     spaces = list(spaces)
     if not spaces:
         raise ValueError("nothing to merge")
@@ -102,6 +114,25 @@ def tree_reduce(items, combine, split_every: int = 2):
 
     ``combine`` takes a list of items; a group of one passes up unchanged. Works on plain values and on
     ``dask.delayed`` values alike (this module imports no dask).
+
+    Parameters
+    ----------
+    items : iterable
+        At least one.
+    combine : callable
+        ``combine(list_of_items) -> item``.
+    split_every : int, default 2
+        Children per node, at least 2.
+
+    Returns
+    -------
+    object
+        The root: what the last ``combine`` returned (the item itself when there is one).
+
+    Examples
+    --------
+    >>> tree_reduce(range(7), sum, 2)
+    21
     """
     if isinstance(split_every, bool) or int(split_every) != split_every or split_every < 2:
         raise ValueError(f"split_every must be an integer >= 2, got {split_every!r}")

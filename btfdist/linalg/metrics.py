@@ -13,7 +13,25 @@ from ._backend import namespace
 
 @dataclass(frozen=True)
 class ErrorTerms:
-    """Sums over columns that every error measure needs; ``a + b`` combines two disjoint column sets."""
+    """Sums over columns that every error measure needs; ``a + b`` combines two disjoint column sets.
+
+    Parameters
+    ----------
+    n_columns : int
+        Columns summed.
+    n_rows : int
+        Rows m of every column.
+    sum_column_rmse : float
+        ``sum_j sqrt(||M_j - M~_j||^2 / m)``.
+    residual_sq : float
+        ``||M - M~||_F^2``.
+    data_sq : float
+        ``||M||_F^2``.
+    centred_sq : float
+        ``||M - mean||_F^2``.
+    peak : float
+        ``max |M|``.
+    """
 
     n_columns: int
     n_rows: int
@@ -38,6 +56,12 @@ class ErrorTerms:
         Every value is finite or None, so the report is valid JSON (``json.dumps(..., allow_nan=False)``) in
         attrs and on ``--json``: ``psnr_db`` is None where it would be infinite (an exact reconstruction, or
         all-zero data).
+
+        Returns
+        -------
+        dict
+            ``abrdf_rmse``, ``relative_frobenius_error``, ``captured_energy``, ``psnr_db``, ``n_columns`` and
+            ``n_rows``.
         """
         mse = self.residual_sq / (self.n_columns * self.n_rows)
         return {
@@ -51,7 +75,21 @@ class ErrorTerms:
 
 
 def error_terms(block, approx, mean) -> ErrorTerms:
-    """Error terms of one column block against its reconstruction ``approx`` (same shape), in float64."""
+    """Error terms of one column block against its reconstruction ``approx`` (same shape), in float64.
+
+    Parameters
+    ----------
+    block : array of shape (m, s)
+        Columns of M.
+    approx : array of shape (m, s)
+        Their reconstruction.
+    mean : array of shape (m,)
+        The mean the centred energy is taken about.
+
+    Returns
+    -------
+    ErrorTerms
+    """
     xp = namespace(block, approx)
     b = block.astype(xp.float64)
     resid = xp.sum(xp.square(b - approx.astype(xp.float64)), axis=0)
@@ -66,12 +104,38 @@ def error_terms(block, approx, mean) -> ErrorTerms:
 
 
 def reconstruct(mean, U, S, V):
-    """``mean + U diag(S) V^T`` (V may be any block of rows of V)."""
+    """``mean + U diag(S) V^T`` (V may be any block of rows of V).
+
+    Parameters
+    ----------
+    mean : array of shape (m,)
+    U : array of shape (m, k)
+    S : array of shape (k,)
+    V : array of shape (s, k)
+        Rows of V for the columns to reconstruct.
+
+    Returns
+    -------
+    array of shape (m, s)
+        In the namespace and promoted dtype of the inputs.
+    """
     return mean[:, None] + (U * S[None, :]) @ V.T
 
 
 def abrdf_rmse_columns(M, approx, width: int = 4096) -> float:
-    """:func:`abrdf_rmse` a slab of columns at a time (no full-size float64 temporaries)."""
+    """:func:`abrdf_rmse` a slab of columns at a time (no full-size float64 temporaries).
+
+    Parameters
+    ----------
+    M, approx : arrays of shape (m, n)
+        The data and its reconstruction.
+    width : int, default 4096
+        Columns per slab.
+
+    Returns
+    -------
+    float
+    """
     xp = namespace(M, approx)
     total = 0.0
     for j in range(0, M.shape[1], width):
@@ -81,14 +145,34 @@ def abrdf_rmse_columns(M, approx, width: int = 4096) -> float:
 
 
 def abrdf_rmse(M, approx) -> float:
-    """ABRDF RMSE (seed paper eq. 7): mean over columns j of sqrt(||M_j - M~_j||^2 / m)."""
+    """ABRDF RMSE (seed paper eq. 7): mean over columns j of sqrt(||M_j - M~_j||^2 / m).
+
+    Parameters
+    ----------
+    M, approx : arrays of shape (m, n)
+        The data and its reconstruction.
+
+    Returns
+    -------
+    float
+    """
     xp = namespace(M, approx)
     resid = xp.sum(xp.square(M.astype(xp.float64) - approx.astype(xp.float64)), axis=0)
     return float(xp.mean(xp.sqrt(resid / M.shape[0])))
 
 
 def relative_frobenius_error(M, approx) -> float:
-    """||M - M~||_F / ||M||_F (0 for the zero matrix reconstructed exactly)."""
+    """||M - M~||_F / ||M||_F (0 for the zero matrix reconstructed exactly).
+
+    Parameters
+    ----------
+    M, approx : arrays of shape (m, n)
+        The data and its reconstruction.
+
+    Returns
+    -------
+    float
+    """
     xp = namespace(M, approx)
     den = float(xp.linalg.norm(M.astype(xp.float64)))
     num = float(xp.linalg.norm(M.astype(xp.float64) - approx.astype(xp.float64)))
@@ -96,7 +180,20 @@ def relative_frobenius_error(M, approx) -> float:
 
 
 def captured_energy(S, energy) -> float:
-    """Fraction of the centred data's energy ``||M - mean||_F^2`` that the singular values ``S`` capture."""
+    """Fraction of the centred data's energy ``||M - mean||_F^2`` that the singular values ``S`` capture.
+
+    Parameters
+    ----------
+    S : array of shape (k,)
+        Singular values.
+    energy : float
+        ``||M - mean||_F^2``.
+
+    Returns
+    -------
+    float
+        ``sum(S**2) / energy`` (1 for zero energy).
+    """
     xp = namespace(S)
     energy = float(energy)
     return float(xp.sum(xp.square(S.astype(xp.float64)))) / energy if energy else 1.0
@@ -108,6 +205,16 @@ def largest_principal_angle(U1, U2) -> float:
     Computed from the sine, ``||(I - Q1 Q1^T) Q2||_2``, which stays accurate for tiny angles where the
     cosine form loses everything below sqrt(eps). With different dimensions the smaller subspace is compared
     against the larger.
+
+    Parameters
+    ----------
+    U1, U2 : arrays of shape (m, k1) and (m, k2)
+        Bases (need not be orthonormal).
+
+    Returns
+    -------
+    float
+        In [0, pi / 2].
     """
     xp = namespace(U1, U2)
     if U2.shape[1] > U1.shape[1]:

@@ -23,11 +23,13 @@ def project(block, mean, U, *, block_index: int = 0):
         The global mean.
     U : array of shape (m, k)
         Orthonormal basis.
+    block_index : int, default 0
+        Names the block in error messages.
 
     Returns
     -------
-    W : array of shape (s, k), in the block's dtype
-        ``(block - mean)^T U``: the block's rows of V S before the final rotation.
+    array of shape (s, k), in the block's dtype
+        ``W = (block - mean)^T U``: the block's rows of V S before the final rotation.
     """
     # Finiteness was checked when pass 1 read the same block; only the shape and dtype are checked here.
     check_matrix(block, f"block {block_index}")
@@ -45,6 +47,24 @@ def project_and_measure(block, mean, U, *, block_index: int = 0):
     The residual ``a - U W^T`` costs one more m x s x k product, a few percent of pass 1's work, and no
     extra pass over the data; its column norms are summed in float64. (Pythagoras,
     ``||a||^2 - ||W||^2``, would save the product but loses everything below ``eps * ||a||^2``.)
+
+    Parameters
+    ----------
+    block : array of shape (m, s)
+        As in :func:`project`.
+    mean : array of shape (m,)
+        As in :func:`project`.
+    U : array of shape (m, k)
+        As in :func:`project`.
+    block_index : int, default 0
+        As in :func:`project`.
+
+    Returns
+    -------
+    W : array of shape (s, k)
+        As :func:`project` returns it.
+    terms : ErrorTerms
+        Of the block against ``mean + U W^T``.
     """
     check_matrix(block, f"block {block_index}")
     xp = namespace(block, U)
@@ -70,13 +90,33 @@ def project_and_measure(block, mean, U, *, block_index: int = 0):
 
 
 def r_factor(W):
-    """R factor (float64) of a block's projection W, so that stacked blocks combine as one tall QR (TSQR)."""
+    """R factor (float64) of a block's projection W, so that stacked blocks combine as one tall QR (TSQR).
+
+    Parameters
+    ----------
+    W : array of shape (s, k)
+
+    Returns
+    -------
+    array of shape (min(s, k), k), float64
+    """
     xp = namespace(W)
     return xp.linalg.qr(W.astype(xp.float64), mode="r")
 
 
 def stack_r(factors):
-    """Combine R factors of row blocks into the R factor of their stack."""
+    """Combine R factors of row blocks into the R factor of their stack.
+
+    Parameters
+    ----------
+    factors : iterable of arrays of shape (r_i, k)
+        R factors of row blocks (:func:`r_factor`), one namespace.
+
+    Returns
+    -------
+    array of shape (min(sum r_i, k), k)
+        ``R`` with ``R^T R = sum_i R_i^T R_i``.
+    """
     factors = list(factors)
     xp = namespace(*factors)
     if len(factors) == 1:
@@ -92,7 +132,7 @@ SLAB = 4096  # columns per slab when temporaries would otherwise be the size of 
 class Projection:
     """The finishing step of pass 2.
 
-    Attributes
+    Parameters
     ----------
     U : array (m, k), float64
         Final left singular vectors, ``U_merged @ Z`` with deterministic signs.
@@ -119,6 +159,21 @@ def finish_projection(R, U, data_norm: float, dtype) -> Projection:
     zero, so rank-deficient data gives zeros, never NaN. ``data_norm`` is ``||M||_F`` (uncentred): storing M
     in ``dtype`` perturbs it by up to ``eps / 2 * ||M||_F`` in norm, so by Weyl's theorem smaller singular
     values are not determined by the stored data at all; the factor covers centring and product rounding.
+
+    Parameters
+    ----------
+    R : array of shape (r, k), float64
+        R factor of all the projections W stacked.
+    U : array of shape (m, k)
+        The basis the data was projected on.
+    data_norm : float
+        ``||M||_F`` (uncentred), for the rank tolerance.
+    dtype : numpy dtype
+        Dtype of the data's products.
+
+    Returns
+    -------
+    Projection
     """
     xp = namespace(R, U)
     m, k = U.shape
@@ -188,7 +243,19 @@ def finish_pca(space, basis, R, dtype, *, data_norm: float | None = None) -> Pro
 
 
 def rotate(W, rotation):
-    """A block's rows of V from its projection ``W`` (in W's dtype)."""
+    """A block's rows of V from its projection ``W`` (in W's dtype).
+
+    Parameters
+    ----------
+    W : array of shape (s, k)
+        The block's projection (:func:`project`).
+    rotation : array of shape (k, k)
+        :attr:`Projection.rotation`.
+
+    Returns
+    -------
+    array of shape (s, k)
+    """
     return W @ rotation.astype(W.dtype)
 
 
