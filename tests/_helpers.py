@@ -68,6 +68,31 @@ def raw_dataset(rng, shape=(3, 4, 3, 8, 6)):
     return make_dataset(data, np.linspace(0, 60, nv), np.zeros(nv), np.linspace(0, 75, nl), np.linspace(-90, 90, nl))
 
 
+#: A small raw BTF: view, light, channel, y, x, so m = 60 rows and n = 480 texels.
+LOW_RANK_SHAPE = (4, 5, 3, 24, 20)
+
+
+def low_rank_btf(rng, shape=LOW_RANK_SHAPE, spectrum=np.logspace(1, -1, 6)):
+    """A raw BTF whose matrix is ``mean 1^T + U diag(spectrum) V^T`` exactly (before float32 rounding).
+
+    Returns
+    -------
+    M : numpy.ndarray of shape (m, n), float32
+        The matrix.
+    ds : xarray.Dataset
+        The raw BTF of ``M``.
+    """
+    from _reference import matrix_with_spectrum
+    from btfdist.btf.layout import make_dataset
+
+    nv, nl, nc, ny, nx = shape
+    M, *_ = matrix_with_spectrum(rng, nv * nl * nc, ny * nx, spectrum, mean=rng.uniform(1, 2, nv * nl * nc),
+                                 dtype=np.float32)
+    ds = make_dataset(M.reshape(shape), np.linspace(0, 60, nv), np.zeros(nv), np.linspace(0, 70, nl),
+                      np.linspace(-90, 90, nl), source="test: low rank")
+    return M, ds
+
+
 def compressed_dataset(rng, shape=(3, 4, 3, 8, 6), k: int = 2) -> xr.Dataset:
     """A small compressed BTF (U, S, V, mean and the raw coordinates), as `btfdist compress` lays it out."""
     nv, nl, nc, ny, nx = shape

@@ -1,6 +1,5 @@
 """compress() and evaluate() end to end on real LocalClusters and real Zarr stores."""
 
-import hashlib
 import os
 from pathlib import Path
 
@@ -12,29 +11,12 @@ import xarray as xr
 from distributed import Client, LocalCluster
 
 import btfdist
-from _reference import matrix_with_spectrum, orthonormality_error, rounding_factor, sine_angle, tol
+from _helpers import LOW_RANK_SHAPE, low_rank_btf, tree_hash
+from _reference import orthonormality_error, rounding_factor, sine_angle, tol
 from btfdist.btf.layout import make_dataset, write_btf
 from btfdist.linalg import abrdf_rmse, block_pca, reconstruct
 
-SHAPE = (4, 5, 3, 24, 20)   # view, light, channel, y, x: m = 60, n = 480
-
-
-def tree_hash(path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(Path(path).rglob("*")):
-        if p.is_file():
-            h.update(str(p.relative_to(path)).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
-
-
-def low_rank_btf(rng, shape=SHAPE, spectrum=np.logspace(1, -1, 6)):
-    nv, nl, nc, ny, nx = shape
-    M, *_ = matrix_with_spectrum(rng, nv * nl * nc, ny * nx, spectrum, mean=rng.uniform(1, 2, nv * nl * nc),
-                                 dtype=np.float32)
-    ds = make_dataset(M.reshape(shape), np.linspace(0, 60, nv), np.zeros(nv), np.linspace(0, 70, nl),
-                      np.linspace(-90, 90, nl), source="test: low rank")
-    return M, ds
+SHAPE = LOW_RANK_SHAPE   # view, light, channel, y, x: m = 60, n = 480
 
 
 @pytest.fixture(scope="module")

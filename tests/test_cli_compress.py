@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from btfdist.btf.layout import write_btf
 from btfdist.cli import main
-from test_api import low_rank_btf, tree_hash
+from _helpers import low_rank_btf, tree_hash
 
 BIN = Path(sys.executable).with_name("btfdist")
 DASK = Path(sys.executable).with_name("dask")

@@ -17,7 +17,7 @@ from distributed.diagnostics.plugin import WorkerPlugin
 import btfdist
 from btfdist.btf.layout import write_btf
 from btfdist.cluster import RunLog, WorkerMemoryError, WorkerResources, dashboard_link, make_client
-from test_api import low_rank_btf
+from _helpers import low_rank_btf
 
 
 def _listening(pid):

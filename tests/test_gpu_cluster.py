@@ -6,7 +6,7 @@ import pytest
 from _reference import rounding_factor, sine_angle, tol
 from btfdist.btf.layout import write_btf
 from btfdist.linalg import block_pca
-from test_api import low_rank_btf
+from _helpers import low_rank_btf
 
 pytestmark = pytest.mark.gpu
 

@@ -41,3 +41,18 @@ def test_ci_runs_the_readme_test_command_with_ci_set():
     assert "pip install -e '.[test]' && python -m pytest -q" in run
     assert "pip install -e '.[test]' && python -m pytest -q" in (ROOT / "README.md").read_text()
     assert 'export CI="${CI:-true}"' in run.split("pip install -e")[0]
+
+
+def test_test_modules_never_import_each_other():
+    """Shared test code lives in _helpers.py / _reference.py / _suite.py, never in another test module
+    (importing one runs its module-level fixtures and collection twice, under two names)."""
+    import ast
+
+    offenders = []
+    for path in sorted((ROOT / "tests").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            offenders += [f"{path.relative_to(ROOT)} imports {n}" for n in names
+                          if n.split(".")[-1].startswith(("test_", "conftest")) or n.startswith("tests.")]
+    assert not offenders, offenders

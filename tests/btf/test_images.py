@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
 import re
 import struct
@@ -13,6 +12,7 @@ import zlib
 import imageio.v3 as iio
 import numpy as np
 import pytest
+from _helpers import tree_hash
 from _reference import tol
 
 from btfdist.btf import images
@@ -120,11 +120,6 @@ def expected_btf(truth, convert):
         for li, light in enumerate(lights):
             out[v, li] = np.moveaxis(convert(truth[view, light]), 2, 0)
     return out, views, lights
-
-
-def digest(path):
-    paths = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    return {str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
 
 
 @pytest.fixture
@@ -248,13 +243,13 @@ def test_grey_and_alpha(rng, tmp_path):
 def test_overwrite(rng, tmp_path, dst):
     src = to_folder(make_files(rng)[0], tmp_path / "src")
     import_images(src, dst)
-    before = digest(dst)
+    before = tree_hash(dst)
     with pytest.raises(FileExistsError, match="overwrite=True"):
         import_images(src, dst)
-    assert digest(dst) == before
+    assert tree_hash(dst) == before
     other = to_folder(make_files(rng)[0], tmp_path / "other")
     import_images(other, dst, overwrite=True)
-    assert digest(dst) != before
+    assert tree_hash(dst) != before
 
 
 def test_shipped_sampling_is_recognised():
@@ -319,12 +314,12 @@ CASES = list(bad_cases(np.random.default_rng(1)))
 def test_bad_input(rng, tmp_path, dst, case, container):
     files, kwargs, message = bad_cases(rng)[case]
     src = to_folder(files, tmp_path / "src") if container == "folder" else to_zip(files, tmp_path / "src.zip")
-    before = digest(src)
+    before = tree_hash(src)
     with pytest.raises(ImageImportError, match=message):
         import_images(src, dst, **kwargs)
     assert not dst.exists()
     assert not dst.parent.exists() or list(dst.parent.iterdir()) == []  # no staging leftovers
-    assert digest(src) == before  # the source is only read
+    assert tree_hash(src) == before  # the source is only read
 
 
 def test_empty_folder_missing_path_and_non_zip(tmp_path, dst):
