@@ -275,8 +275,15 @@ def _case_evaluate_mismatch(tmp, rng):
 CASES = {name[len("_case_"):]: fn for name, fn in sorted(globals().items()) if name.startswith("_case_")}
 
 
-def test_there_are_at_least_twenty_cases():
-    assert len(CASES) >= 20
+def test_every_command_that_reads_a_file_has_bad_input_cases(tmp_path, rng):
+    """Each command that reads a user's file (store, DFMF file, image folder) is exercised with bad input
+    here; synth, show and demo are covered by tests/test_cli_btf.py."""
+    commands = set()
+    for name, case in CASES.items():
+        folder = tmp_path / name
+        folder.mkdir()
+        commands.add(case(folder, rng)[0][0])
+    assert commands == {"compress", "evaluate", "decode", "export-dfmf", "import-dfmf", "import-images"}
 
 
 @pytest.mark.parametrize("case", sorted(CASES))

@@ -14,9 +14,8 @@ from click.testing import CliRunner
 
 from btfdist.btf.layout import write_btf
 from btfdist.cli import main
-from _helpers import low_rank_btf, tree_hash
+from _helpers import LOW_RANK_SHAPE, low_rank_btf, run_cli, tree_hash
 
-BIN = Path(sys.executable).with_name("btfdist")
 DASK = Path(sys.executable).with_name("dask")
 
 
@@ -24,10 +23,6 @@ DASK = Path(sys.executable).with_name("dask")
 def raw(tmp_path, rng):
     _, ds = low_rank_btf(rng)
     return write_btf(ds, tmp_path / "raw.zarr", tile=(4, 20))
-
-
-def run_cli(*args, timeout=180):
-    return subprocess.run([str(BIN), *map(str, args)], capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture
@@ -62,7 +57,9 @@ def test_compress_on_a_running_scheduler_and_evaluate(raw, tmp_path, scheduler):
     r = run_cli("compress", raw, out, "-k", 5, "--scheduler-file", scheduler, "--json")
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
-    assert summary["parameters"]["k"] == 5 and summary["bytes_read"] > 0
+    nv, nl, nc, ny, nx = LOW_RANK_SHAPE
+    # two passes over the float32 store
+    assert summary["parameters"]["k"] == 5 and summary["bytes_read"] == 2 * nv * nl * nc * ny * nx * 4
     ds = xr.open_zarr(out, consolidated=False)
     assert ds["S"].shape == (5,) and ds["V"].shape == (24, 20, 5)
     r = run_cli("evaluate", raw, out, "--scheduler-file", scheduler, "--json")

@@ -47,8 +47,12 @@ def test_contact_sheet_from_store(tmp_path, tree_digest):
 
 def test_contact_sheet_custom_pairs_and_bad_pair(small_set, tmp_path):
     ds = synthesize("gravel", 8, small_set)
-    contact_sheet(ds, tmp_path / "two.png", pairs=[(0, 0), (0, 5, "side")])
-    assert (tmp_path / "two.png").stat().st_size > 0
+    two = iio.imread(contact_sheet(ds, tmp_path / "two.png", pairs=[(0, 0), (0, 5, "side")]))
+    swapped = iio.imread(contact_sheet(ds, tmp_path / "swapped.png", pairs=[(0, 5, "side"), (0, 0)]))
+    default = iio.imread(contact_sheet(ds, tmp_path / "default.png"))
+    # The sheet shows the pairs asked for, in that order: other pairs or another order draw another image.
+    assert two.dtype == np.uint8 and two.shape == swapped.shape
+    assert not np.array_equal(two, swapped) and two.shape != default.shape
     with pytest.raises(ValueError, match=r"pair \(0, 13\) is outside 13 views x 13 lights"):
         contact_sheet(ds, tmp_path / "bad.png", pairs=[(0, 13)])
     assert not (tmp_path / "bad.png").exists()
