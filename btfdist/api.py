@@ -241,16 +241,16 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         res = worker_resources(cl)
         if backend is None:
             backend = "cupy" if res.gpu_memory else "numpy"
-        max_cols = opts["block-cols"] or auto_block_columns(
+        block_cols = opts["block-cols"] or auto_block_columns(
             m, k, compute_dtype.itemsize, res.memory_limit, res.threads, res.gpu_memory, n_columns=n,
             total_threads=res.total_threads, host_available=res.available)
-        blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
+        blocks = plan_blocks(cube.chunks[1], cube.chunks[2], block_cols)
         largest = max(b.n_columns for b in blocks)
         res.check_fits(HOST_COPIES * m * largest * compute_dtype.itemsize,
                        f"a block of {largest} texels x {m} rows ({compute_dtype.name}, {HOST_COPIES} copies)")
         block_bytes = n * m * cube.dtype.itemsize / len(blocks)
         params = dict(k=k, iters=opts["iters"], keep=keep, split_every=opts["split-every"], seed=opts["seed"],
-                      block_cols=max_cols, n_blocks=len(blocks), largest_block_cols=largest,
+                      block_cols=block_cols, n_blocks=len(blocks), largest_block_cols=largest,
                       dtype=compute_dtype.name, backend=backend, reader="chunks" if store is not None else "zarr",
                       tf32=bool(opts["tf32"]))
         run = dict(n_blocks=len(blocks), block_bytes=block_bytes, show=progress,
@@ -367,10 +367,10 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         from .cluster import worker_resources
 
         res = worker_resources(cl)
-        max_cols = block_cols or auto_block_columns(
+        block_cols = block_cols or auto_block_columns(
             m, U.shape[1], 1, res.memory_limit, res.threads, n_columns=ny * nx, total_threads=res.total_threads,
             host_available=res.available, copies=EVALUATE_BYTES_PER_VALUE)
-        blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
+        blocks = plan_blocks(cube.chunks[1], cube.chunks[2], block_cols)
         largest = max(b.n_columns for b in blocks)
         res.check_fits(EVALUATE_BYTES_PER_VALUE * m * largest,
                        f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")

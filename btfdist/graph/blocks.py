@@ -40,8 +40,8 @@ def _edges(sizes):
     return [0, *accumulate(sizes)]
 
 
-def plan_blocks(y_chunks, x_chunks, max_columns: int) -> list[Block]:
-    """Group whole chunks into blocks of at most ``max_columns`` texels (at least one chunk each).
+def plan_blocks(y_chunks, x_chunks, block_cols: int) -> list[Block]:
+    """Group whole chunks into blocks of at most ``block_cols`` texels (at least one chunk each).
 
     Whole bands of tile rows are grouped while they fit, so blocks are contiguous ranges of matrix
     columns whenever possible; when one band is too wide, each band is cut into the same groups of tile
@@ -51,7 +51,7 @@ def plan_blocks(y_chunks, x_chunks, max_columns: int) -> list[Block]:
     ----------
     y_chunks, x_chunks : sequence of int
         Chunk sizes along y and x (as in ``dask.array.Array.chunks``).
-    max_columns : int
+    block_cols : int
         Largest block, in texels.
 
     Returns
@@ -66,16 +66,16 @@ def plan_blocks(y_chunks, x_chunks, max_columns: int) -> list[Block]:
     >>> [b.label() for b in plan_blocks([8, 8], [8, 8], 128)]
     ['block 0 (y 0:8, x 0:16)', 'block 1 (y 8:16, x 0:16)']
     """
-    if max_columns < 1:
-        raise ValueError(f"max_columns must be positive, got {max_columns}")
+    if block_cols < 1:
+        raise ValueError(f"block_cols must be positive, got {block_cols}")
     ye, xe = _edges(y_chunks), _edges(x_chunks)
     width = xe[-1]
     blocks: list[Block] = []
-    if max(y_chunks) * width <= max_columns:
+    if max(y_chunks) * width <= block_cols:
         start = 0
         while start < len(y_chunks):
             stop = start + 1
-            while stop < len(y_chunks) and (ye[stop + 1] - ye[start]) * width <= max_columns:
+            while stop < len(y_chunks) and (ye[stop + 1] - ye[start]) * width <= block_cols:
                 stop += 1
             blocks.append(Block(len(blocks), slice(ye[start], ye[stop]), slice(0, width)))
             start = stop
@@ -86,7 +86,7 @@ def plan_blocks(y_chunks, x_chunks, max_columns: int) -> list[Block]:
     start = 0
     while start < len(x_chunks):
         stop = start + 1
-        while stop < len(x_chunks) and (xe[stop + 1] - xe[start]) * tallest <= max_columns:
+        while stop < len(x_chunks) and (xe[stop + 1] - xe[start]) * tallest <= block_cols:
             stop += 1
         groups.append(slice(xe[start], xe[stop]))
         start = stop
