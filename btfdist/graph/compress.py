@@ -100,12 +100,38 @@ def _to_host(space: Eigenspace) -> Eigenspace:
                       float(to_numpy(space.energy)))
 
 
-def _named_tree(items, func, prefix: str, split_every: int, *args):
-    """tree_reduce over delayed values with readable, unique task keys ``prefix-<level>-<j>``."""
+_NUMBER_WORDS = ("zero one two three four five six seven eight nine ten eleven twelve thirteen fourteen fifteen "
+                 "sixteen seventeen eighteen nineteen").split()
+_TENS_WORDS = "twenty thirty forty fifty sixty seventy eighty ninety".split()
+
+
+def level_word(level: int) -> str:
+    """A tree level spelled in words, so that it survives in a task's prefix (dask's ``key_split`` drops a
+    key's words from the first one with a digit: ``merge-2-...`` would show as ``merge``).
+
+    >>> level_word(1), level_word(21)
+    ('one', 'twenty-one')
+    """
+    if level < 20:
+        return _NUMBER_WORDS[level]
+    tens, units = divmod(level, 10)
+    if level >= 100:
+        raise ValueError(f"a merge tree of {level} levels: split-every or the blocks are wrong")
+    return _TENS_WORDS[tens - 2] + (f"-{_NUMBER_WORDS[units]}" if units else "")
+
+
+def _named_tree(items, func, prefix: str, token: str, split_every: int, *args):
+    """tree_reduce over delayed values with readable, unique task keys ``<prefix>-<level>-<token>-<j>``: the
+    level (in words, 1 above the leaves) is part of the prefix the dashboard shows (``merge-two``)."""
     counter = itertools.count()
+    levels = {}
 
     def combine(group):
-        return dask.delayed(func, pure=True)(list(group), *args, dask_key_name=f"{prefix}-{next(counter)}")
+        level = 1 + max(levels.get(getattr(item, "key", None), 0) for item in group)
+        node = dask.delayed(func, pure=True)(list(group), *args,
+                                             dask_key_name=f"{prefix}-{level_word(level)}-{token}-{next(counter)}")
+        levels[node.key] = level
+        return node
 
     return tree_reduce(items, combine, split_every)
 
@@ -113,7 +139,8 @@ def _named_tree(items, func, prefix: str, split_every: int, *args):
 def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, keep: int | None = None,
               split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32,
               store: ChunkStore | None = None, tf32: bool = False):
-    """Pass 1: one ``empca-block`` task per block and a ``merge`` tree over them.
+    """Pass 1: one ``empca-block`` task per block and a tree of merges over them (task prefixes
+    ``merge-one``, ``merge-two``, ... by level).
 
     With ``store`` (the cube's own chunk files), each block task reads its chunks itself instead of receiving
     them through dask; ``cube`` then only gives shapes. ``tf32`` lets the float32 products of CuPy blocks
@@ -132,7 +159,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
             dask_key_name=f"empca-block-{token}-{b.index}")
         for b in blocks
     ]
-    root = _named_tree(spaces, _merge_task, f"merge-{token}", split_every, keep)
+    root = _named_tree(spaces, _merge_task, "merge", token, split_every, keep)
     return dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
 
 
@@ -187,7 +214,7 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
               for b in row] for row in block_grid(blocks)]
     W = da.block(tiles)
     rs = [dask.delayed(itemgetter(1))(outputs[b.index], dask_key_name=f"r-{token}-{b.index}") for b in blocks]
-    R = _named_tree(rs, stack_r, f"r-merge-{token}", split_every)
+    R = _named_tree(rs, stack_r, "r-merge", token, split_every)
     terms = [dask.delayed(itemgetter(2))(outputs[b.index], dask_key_name=f"terms-{token}-{b.index}") for b in blocks]
     total = dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"error-terms-{token}")
     return W, R, total
@@ -196,7 +223,9 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
 def rotate_store(W, rotation):
     """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data)."""
     rotation = np.asarray(rotation)
-    return W.map_blocks(rotate, rotation, dtype=W.dtype, name="rotate-v")
+    # A name of its own per W and rotation: map_blocks takes ``name`` as the whole key, and two runs on one
+    # client must not share keys.
+    return W.map_blocks(rotate, rotation, dtype=W.dtype, name=f"rotate-v-{tokenize(W, rotation)}")
 
 
 def _evaluate_task(data, V, mean, US, block):

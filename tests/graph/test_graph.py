@@ -55,7 +55,7 @@ def test_building_computes_nothing_and_names_tasks(rng):
         W, R, terms = build_projection(cube, blocks, np.zeros(30), np.eye(30)[:, :4], dtype=np.float64)
         V = rotate_store(W, np.eye(4))
     prefixes = {key_split(k) for k in dict(fit.__dask_graph__())}
-    assert {"empca-block", "merge", "eigenspace"} <= prefixes
+    assert {"empca-block", "merge-one", "eigenspace"} <= prefixes
     graph = dict(dask.base.collections_to_expr([W, R, terms]).__dask_graph__())
     names = {key_split(k) for k in graph}
     assert {"project", "global-mean", "merged-basis"} <= names
@@ -63,6 +63,34 @@ def test_building_computes_nothing_and_names_tasks(rng):
     assert sum(key_split(k) == "merged-basis" for k in graph) == 1
     assert sum(key_split(k) == "project" for k in graph) == len(blocks)
     assert V.shape == (12, 10, 4)
+    assert {key_split(k) for k in dict(V.__dask_graph__())} >= {"rotate-v"}
+
+
+def test_merge_tasks_are_named_by_their_level(rng):
+    # 5 blocks, two children per merge: level one merges (0,1) and (2,3) while 4 passes up; level two merges
+    # the two results (4 passes up again); level three merges that with block 4.
+    M, cube = make_cube(rng, ny=10, nx=10, chunks=(2, 10))
+    blocks = plan_blocks(cube.chunks[1], cube.chunks[2], 20)
+    assert len(blocks) == 5
+    fit = build_fit(cube, blocks, (2, 5, 3), k=2, dtype=np.float64)
+    counts = {}
+    for key in dict(fit.__dask_graph__()):
+        counts[key_split(key)] = counts.get(key_split(key), 0) + 1
+    assert {p: n for p, n in counts.items() if p.startswith("merge")} == {"merge-one": 2, "merge-two": 1,
+                                                                          "merge-three": 1}
+    assert counts["empca-block"] == 5
+    W, R, _ = build_projection(cube, blocks, np.zeros(30), np.eye(30)[:, :2], dtype=np.float64)
+    other = rotate_store(W, 2 * np.eye(2))
+    assert set(dict(rotate_store(W, np.eye(2)).__dask_graph__())).isdisjoint(
+        k for k in dict(other.__dask_graph__()) if key_split(k) == "rotate-v"), "two rotations share keys"
+
+
+def test_level_words():
+    from btfdist.graph.compress import level_word
+
+    assert [level_word(n) for n in (1, 2, 13, 20, 21, 47)] == ["one", "two", "thirteen", "twenty", "twenty-one",
+                                                              "forty-seven"]
+    assert key_split(f"merge-{level_word(47)}-0123456789abcdef0123456789abcdef-3") == "merge-forty-seven"
 
 
 def test_graph_passes_equal_in_memory_block_pca(rng):
