@@ -8,6 +8,7 @@ import os
 import time
 from pathlib import Path
 
+import dask
 import dask.array as da
 import numpy as np
 import xarray as xr
@@ -354,7 +355,10 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 check_written_v(path, np.asarray(final.S), compute_dtype)
                 _finish_attrs(path, t2, t0)
 
-            write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source], before_commit=before_commit)
+            # Unfused, V's tasks keep their rotate-v prefix on the dashboard (da.store fuses its sources).
+            with dask.config.set({"optimization.fuse.active": False}):
+                write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source],
+                                 before_commit=before_commit)
         except OSError as exc:
             if exc.errno is None or exc.filename is not None:
                 raise

@@ -1,5 +1,10 @@
-"""Text progress for the passes: blocks done / total and GB/s on stderr, from the scheduler's task counts;
-and the watch that fails a pass whose workers all stay paused on memory."""
+"""Progress of the passes, and the watch that fails a pass whose workers all stay paused on memory.
+
+Progress comes from distributed's public API: the per-block tasks and merge nodes of a pass are computed
+as futures of their own beside the pass's results, and :func:`distributed.as_completed` reports each as it
+finishes. On a terminal, a tqdm bar shows blocks done, GB/s and the time left; without one (a batch job's
+log), one line per finished block and per finished merge level.
+"""
 
 from __future__ import annotations
 
@@ -9,40 +14,133 @@ import time
 from concurrent.futures import CancelledError
 
 from dask.utils import format_time, key_split
-from distributed.diagnostics.progressbar import MultiProgressBar
-from distributed.utils import LoopRunner
+
+# Prefixes of the tree nodes whose levels are reported (btfdist.graph.compress names them by level).
+TREE_PREFIXES = ("merge-", "r-merge-")
 
 
-class PassProgressBar(MultiProgressBar):
-    """One line per pass: ``pass 1 [####    ] 12/64 empca-block | 3.1 GB/s | 12.0s``."""
+def _is_tree_node(prefix: str) -> bool:
+    return prefix.startswith(TREE_PREFIXES)
 
-    def __init__(self, futures, *, label: str, prefix: str, block_bytes: float, stream=None, **kwargs):
-        super().__init__(futures, group_by=key_split, complete=True, **kwargs)
-        self.label, self.prefix, self.block_bytes = label, prefix, block_bytes
-        self.stream = stream or sys.stderr
-        self.width = 30
-        # On a terminal the bar redraws in place; in a log it prints a line each time a block finishes.
-        self.live = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._last_done = None
 
-    def _draw_bar(self, remaining, all, status, **kwargs):
-        total = all.get(self.prefix, 0)
-        done = total - remaining.get(self.prefix, 0)
-        if not self.live and done == self._last_done:
-            return
-        self._last_done = done
-        frac = done / total if total else 1.0
-        rate = done * self.block_bytes / max(self.elapsed, 1e-9) / 1e9
-        bar = "#" * int(self.width * frac)
-        line = (f"{self.label} [{bar:<{self.width}}] {done}/{total} {self.prefix} | {rate:.2f} GB/s | "
-                f"{format_time(self.elapsed)}")
-        self.stream.write(f"\r{line}" if self.live else f"{line}\n")
-        self.stream.flush()
+class PassProgress:
+    """What one pass has done: blocks finished (with GB/s and an estimate of the time left) and merge levels
+    finished.
 
-    def _draw_stop(self, **kwargs):
+    Parameters
+    ----------
+    label : str
+        The pass, as the lines name it (``"pass 1"``).
+    prefix : str
+        Task prefix of the per-block tasks (``"empca-block"``, ``"project"``).
+    n_blocks : int
+    block_bytes : float
+        Bytes one block reads (the rate is blocks done x this / seconds).
+    levels : dict, optional
+        Nodes per tree level, by prefix (``{"merge-one": 4, "merge-two": 2}``).
+    stream : file, optional
+        Where to write (standard error by default).
+    live : bool, optional
+        Draw a bar that redraws in place (tqdm); default: whether ``stream`` is a terminal. Otherwise each
+        finished block and each finished level is one line ``pass 1 [3/8 empca-block] ...``.
+    clock : callable, optional
+        Seconds, monotonic (``time.perf_counter``); tests pass their own.
+    """
+
+    def __init__(self, label: str, prefix: str, n_blocks: int, block_bytes: float, levels=None, *, stream=None,
+                 live: bool | None = None, clock=time.perf_counter):
+        self.label, self.prefix, self.n_blocks, self.block_bytes = label, prefix, int(n_blocks), float(block_bytes)
+        self.levels = dict(levels or {})
+        self.stream = stream if stream is not None else sys.stderr
+        self.live = bool(getattr(self.stream, "isatty", lambda: False)()) if live is None else live
+        self.clock = clock
+        self.start = clock()
+        self.done = 0
+        self.nodes_done = dict.fromkeys(self.levels, 0)
+        self._bar = None
         if self.live:
-            self.stream.write("\n")
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=self.n_blocks, desc=label, unit="block", file=self.stream, leave=True,
+                             bar_format="{desc} [{bar:30}] {n_fmt}/{total_fmt} " + prefix
+                                        + " | {postfix[0]} | {elapsed}, {remaining} left", postfix=["0.00 GB/s"])
+
+    @property
+    def elapsed(self) -> float:
+        """Seconds since the pass started."""
+        return self.clock() - self.start
+
+    def rate(self) -> float:
+        """GB/s of data read by the finished blocks, over the whole time so far."""
+        return self.done * self.block_bytes / max(self.elapsed, 1e-9) / 1e9
+
+    def eta(self) -> float | None:
+        """Seconds left at the rate so far (None before the first block)."""
+        if not self.done:
+            return None
+        return self.elapsed / self.done * (self.n_blocks - self.done)
+
+    def block_done(self) -> None:
+        """One per-block task finished."""
+        self.done += 1
+        if self._bar is not None:
+            self._bar.postfix[0] = f"{self.rate():.2f} GB/s"
+            self._bar.update(1)
+            return
+        eta = self.eta()
+        self._line(f"{self.done}/{self.n_blocks} {self.prefix}",
+                   f"{self.rate():.2f} GB/s | {format_time(self.elapsed)} | "
+                   f"{'?' if eta is None else format_time(eta)} left")
+
+    def node_done(self, prefix: str) -> None:
+        """One node of the tree level ``prefix`` finished; the level's line comes once all its nodes did."""
+        self.nodes_done[prefix] = self.nodes_done.get(prefix, 0) + 1
+        total = self.levels.get(prefix, self.nodes_done[prefix])
+        if self.nodes_done[prefix] == total:
+            self._line(f"{prefix} {total}/{total}", f"level done | {format_time(self.elapsed)}")
+
+    def _line(self, what: str, rest: str) -> None:
+        text = f"{self.label} [{what}] {rest}"
+        if self._bar is not None:
+            self._bar.write(text, file=self.stream)
+        else:
+            self.stream.write(text + "\n")
             self.stream.flush()
+
+    def close(self) -> None:
+        """End the bar (a terminal's line stays)."""
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def watch(self, futures, results=()) -> None:
+        """Count ``futures`` (of per-block tasks and tree nodes) as they finish; returns once all are done,
+        erred or cancelled (erred ones are not counted: the pass's own results raise their error).
+
+        Each is released once counted, so that a block's result lives no longer than its merge needs it,
+        except the keys in ``results`` (the pass's own results, e.g. the root of pass 2's R tree).
+        """
+        from distributed import as_completed
+
+        results = set(results)
+        for future in as_completed(futures):
+            name = key_split(future.key)
+            if future.status == "finished":
+                if name == self.prefix:
+                    self.block_done()
+                elif _is_tree_node(name):
+                    self.node_done(name)
+            if future.key not in results:
+                future.release()   # the merges hold what they need; this process needs none of it
+
+
+def tracked_keys(collections, prefix: str) -> tuple[list, dict]:
+    """Keys of the per-block tasks (prefix ``prefix``) and of the tree nodes in the graphs of ``collections``,
+    and that graph."""
+    import dask
+
+    graph = dask.base.collections_to_expr(list(collections)).__dask_graph__()
+    return [k for k in graph if key_split(k) == prefix or _is_tree_node(key_split(k))], graph
 
 
 class PauseWatch:
@@ -92,7 +190,7 @@ class PauseWatch:
 
 def compute(client, collections, *, label: str, prefix: str, n_blocks: int, block_bytes: float,
             show: bool = True, pause_timeout: float | None = None):
-    """Compute ``collections`` on ``client`` and return their values, drawing a :class:`PassProgressBar`.
+    """Compute ``collections`` on ``client`` and return their values, reporting a :class:`PassProgress`.
 
     Parameters
     ----------
@@ -104,7 +202,7 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
     block_bytes : float
         Bytes of data one block reads (for the rate).
     show : bool
-        Draw the bar.
+        Report progress (a bar on a terminal, else a line per finished block and merge level).
     pause_timeout : float, optional
         Fail once every worker has been paused on memory this long (:class:`PauseWatch`).
 
@@ -130,19 +228,31 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
     from .btf.output import stop_futures
     from .cluster import ClusterError, WorkerMemoryError
 
+    from dask.delayed import Delayed
+
     start = time.perf_counter()
+    tracked = []
+    if show:
+        keys, graph = tracked_keys(collections, prefix)
+        tracked = [Delayed(key, graph) for key in keys]
     # No graph optimization: these graphs are built by hand, and fusing renames shared tasks (pass 2 would
     # then run every projection twice, once for the stored W and once for R and the error terms).
-    futures = client.compute(list(collections), optimize_graph=False)
-    watch = PauseWatch(client, futures, pause_timeout) if pause_timeout else None
+    everything = client.compute([*collections, *tracked], optimize_graph=False)
+    futures, watched = everything[:len(collections)], everything[len(collections):]
+    watch = PauseWatch(client, everything, pause_timeout) if pause_timeout else None
+    bar = None
     try:
         if show:
-            bar = PassProgressBar(futures, label=label, prefix=prefix, block_bytes=block_bytes,
-                                  scheduler=client.scheduler.address)
-            LoopRunner(loop=client.loop).run_sync(bar.listen)
+            levels = {}
+            for future in watched:
+                name = key_split(future.key)
+                if _is_tree_node(name):
+                    levels[name] = levels.get(name, 0) + 1
+            bar = PassProgress(label, prefix, n_blocks, block_bytes, levels)
+            bar.watch(watched, results=[f.key for f in futures])
         values = client.gather(futures)
     except BaseException as exc:
-        stop_futures(client, futures)
+        stop_futures(client, everything)
         if isinstance(exc, CancelledError) and watch is not None and watch.reason:
             raise WorkerMemoryError(f"{label}: {watch.reason}") from None
         if isinstance(exc, CancelledError) and getattr(exc, "reason", None) == "scheduler-connection-lost":
@@ -153,8 +263,10 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
                                f"({' '.join(str(exc).split())})") from None
         raise
     finally:
+        if bar is not None:
+            bar.close()
         if watch is not None:
             watch.stop()
-        for f in futures:
+        for f in everything:
             f.release()
     return values, time.perf_counter() - start

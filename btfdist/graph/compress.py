@@ -221,11 +221,24 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
 
 
 def rotate_store(W, rotation):
-    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data)."""
+    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data), one
+    ``rotate-v`` task per block of W.
+
+    The layer is a plain (materialized) one, not a blockwise ``map_blocks``: dask fuses blockwise layers into
+    the writer's tasks (and ``da.store`` optimizes its sources itself), which would rename them, so the
+    dashboard would never show V being made.
+    """
+    from dask.highlevelgraph import HighLevelGraph
+
     rotation = np.asarray(rotation)
-    # A name of its own per W and rotation: map_blocks takes ``name`` as the whole key, and two runs on one
-    # client must not share keys.
-    return W.map_blocks(rotate, rotation, dtype=W.dtype, name=f"rotate-v-{tokenize(W, rotation)}")
+    if W.numblocks[-1] != 1:
+        W = W.rechunk({W.ndim - 1: -1})
+    # A name of its own per W and rotation: two runs on one client must not share keys.
+    name = f"rotate-v-{tokenize(W, rotation)}"
+    layer = {(name, *index): (rotate, (W.name, *index), rotation) for index in np.ndindex(*W.numblocks)}
+    graph = HighLevelGraph.from_collections(name, layer, dependencies=[W])
+    chunks = (*W.chunks[:-1], (rotation.shape[1],))
+    return da.Array(graph, name, chunks, meta=W._meta)
 
 
 def _evaluate_task(data, V, mean, US, block):
