@@ -305,9 +305,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                         store=store, tf32=bool(opts["tf32"]))
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
         u = leading_basis(root, k, opts["seed"])
-        # U and the mean go to every worker once, instead of riding inside the graph.
-        mean_f, u_f = cl.scatter([root.mean, u], broadcast=True)
-        W, R, terms = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
+        # U and the mean are one graph key each (not scattered data): a worker that dies holding the only copy
+        # is then recomputed from the graph instead of failing the pass ("already forgotten").
+        W, R, terms = build_projection(cube, blocks, root.mean, u, split_every=opts["split-every"],
                                        backend=backend, dtype=compute_dtype, n_components=k, store=store,
                                        tf32=bool(opts["tf32"]))
         scratch = None if out is None else Scratch(out, "W.zarr")  # marked: a killed run's is cleaned up later
@@ -546,8 +546,7 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         largest = max(b.n_columns for b in blocks)
         res.check_fits(EVALUATE_BYTES_PER_VALUE * m * largest,
                        f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
-        mean_f, us_f = cl.scatter([mean, U * S], broadcast=True)
-        terms = build_evaluate(cube, blocks, mean_f, us_f, V, store=store)
+        terms = build_evaluate(cube, blocks, mean, U * S, V, store=store)   # graph keys, as in compress
         (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix="evaluate-block",
                                               n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                               show=progress, pause_timeout=cluster_opts["pause-timeout"])

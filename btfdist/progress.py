@@ -58,6 +58,8 @@ class PassProgress:
         self.done = 0
         self.nodes_done = dict.fromkeys(self.levels, 0)
         self._bar = None
+        if not self.live:
+            self._line(f"0/{self.n_blocks} {prefix}", "started")
         if self.live:
             from tqdm import tqdm
 
@@ -255,9 +257,10 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
         stop_futures(client, everything)
         if isinstance(exc, CancelledError) and watch is not None and watch.reason:
             raise WorkerMemoryError(f"{label}: {watch.reason}") from None
-        if isinstance(exc, CancelledError) and getattr(exc, "reason", None) == "scheduler-connection-lost":
+        lost = getattr(exc, "reason", None) == "scheduler-connection-lost" or client.status in ("closing", "closed")
+        if isinstance(exc, CancelledError) and lost:
             raise ClusterError(f"{label}: lost the connection to the scheduler at {client.scheduler.address} "
-                               "(its futures were cancelled)") from None
+                               "(it stopped answering: the scheduler was lost, and the run's work with it)") from None
         if isinstance(exc, CommClosedError):
             raise ClusterError(f"{label}: lost the connection to the scheduler at {client.scheduler.address} "
                                f"({' '.join(str(exc).split())})") from None

@@ -329,19 +329,24 @@ def test_a_lost_scheduler_is_one_line(cluster, dirs):
     err = client / "stderr.txt"
     with open(err, "w") as stderr:
         p = subprocess.Popen([str(BIN), "compress", str(raw), str(client / "out.zarr"), "-k", "8", "--iters", "600",
-                              "--scheduler-file", str(cluster.file)], stdout=subprocess.DEVNULL, stderr=stderr,
-                             env=env_with(logs), text=True)
+                              "--scheduler-file", str(cluster.file), "--timeout", "3"], stdout=subprocess.DEVNULL,
+                             stderr=stderr, env=env_with(logs), text=True)
         try:
             deadline = time.time() + 120
             while "pass 1 [" not in err.read_text() and time.time() < deadline and p.poll() is None:
                 time.sleep(0.2)
             assert p.poll() is None, err.read_text()
             cluster.kill_scheduler()
+            killed = time.monotonic()
             assert p.wait(timeout=120) == 1
+            # The client tries to reconnect for --timeout (3 s), then ends: seconds, not the minutes a pass lasts.
+            print(f"ended {time.monotonic() - killed:.1f} s after the scheduler was killed")
+            assert time.monotonic() - killed < 3 + 20
         finally:
             if p.poll() is None:
                 p.kill()
-    line = assert_one_error_line(err.read_text(), r"lost the connection to the scheduler at tcp://127.0.0.1:\d+")
+    line = assert_one_error_line(err.read_text(), r"pass 1: lost the connection to the scheduler at "
+                                                  r"tcp://127.0.0.1:\d+ \(it stopped answering: the scheduler was lost")
     if "(log: " in line:  # the client's reconnection attempts, when it logged them before giving up
         assert "distributed" in logged_file(line).read_text()
     assert not (client / "out.zarr").exists()

@@ -41,6 +41,7 @@ def test_lines_without_a_terminal_give_rate_and_time_left():
     p.node_done("merge-one")
     p.node_done("merge-two")
     assert out.getvalue().splitlines() == [
+        "pass 1 [0/4 empca-block] started",
         "pass 1 [1/4 empca-block] 1.00 GB/s | 2.00 s | 6.00 s left",
         "pass 1 [2/4 empca-block] 1.00 GB/s | 4.00 s | 4.00 s left",
         "pass 1 [merge-one 2/2] level done | 4.00 s",
@@ -83,7 +84,7 @@ def test_compute_counts_blocks_and_levels_and_releases_them(capsys):
     lines = capsys.readouterr().err.splitlines()
     # Blocks are numbered in the order they finish; merge-one may finish before block 2 (two threads).
     assert sorted(re.sub(r"\] .*", "]", line) for line in lines) == [
-        "pass 1 [1/3 empca-block]", "pass 1 [2/3 empca-block]", "pass 1 [3/3 empca-block]",
+        "pass 1 [0/3 empca-block]", "pass 1 [1/3 empca-block]", "pass 1 [2/3 empca-block]", "pass 1 [3/3 empca-block]",
         "pass 1 [merge-one 1/1]", "pass 1 [merge-two 1/1]"]
     assert lines[-1].startswith("pass 1 [merge-two 1/1] level done")
 
