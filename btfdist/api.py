@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import time
@@ -156,28 +155,12 @@ def _cube(ds: xr.Dataset):
     return data.reshape(n_view * n_light * n_channel, ny, nx), (n_view, n_light, n_channel)
 
 
-@contextlib.contextmanager
 def _client_for(client, cluster_options: dict):
     """The given client, else the current one, else a new cluster from the resolved ``cluster`` options
-    (closed on exit)."""
-    if client is not None:
-        yield client
-        return
-    from distributed import get_client
+    (closed on exit): :func:`btfdist.cluster.use_client`."""
+    from .cluster import use_client
 
-    with contextlib.suppress(ValueError):
-        yield get_client()
-        return
-    from .cluster import client_from_options
-
-    made = client_from_options(cluster_options)
-    try:
-        yield made
-    finally:
-        cluster = made.cluster
-        made.close()
-        if cluster is not None:
-            cluster.close()
+    return use_client(client, cluster_options)
 
 
 def _versions(backend: str) -> dict:

@@ -25,3 +25,10 @@ btfdist:
     host: 127.0.0.1     # interface a LocalCluster's scheduler and workers listen on; 0.0.0.0 = every interface
     dashboard-address: null   # host:port of a LocalCluster's dashboard; null = a free port on `host`
     pause-timeout: 300  # seconds every worker may stay paused (out of memory) before the run fails
+    jobqueue: null      # batch-system workers: a mapping (system: slurm or pbs, jobs, gpus-per-job, ...; deploy/README.md)
+    tls-ca-file: null   # TLS: CA certificate (PEM) that signed the scheduler's and workers' certificates
+    tls-cert: null      # TLS: this client's certificate (PEM)
+    tls-key: null       # TLS: this client's private key (PEM)
+  job:
+    input: null         # raw BTF store a job compresses (`btfdist compress --config FILE` without RAW)
+    output: null        # compressed store it writes

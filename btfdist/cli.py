@@ -224,22 +224,33 @@ def _signals_ignored():
             signal.signal(sig, signal.SIG_DFL if handler is None else handler)
 
 
+def job_paths(raw, out, config_file):
+    """RAW and OUT as given, else from the config's ``job`` section; a usage error names what is missing."""
+    from .config import resolve
+
+    job = resolve("job", {"input": raw, "output": out}, config_file=config_file)
+    missing = [name for name, value in (("RAW", job["input"]), ("OUT", job["output"])) if not value]
+    if missing:
+        raise click.UsageError(f"missing {' and '.join(missing)}: give {' and '.join(missing)} on the command line "
+                               "or job.input / job.output in the --config file")
+    return job["input"], job["output"]
+
+
 def _close(client):
     """Close the client and a cluster it started; then stop routing logs (the file stays after a failure)."""
+    from .cluster import close_client
+
     failure = sys.exc_info()
     try:
-        cluster = client.cluster
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        close_client(client)
     finally:
         if _RUN_LOG is not None:
             _RUN_LOG.__exit__(*failure)
 
 
 @main.command()
-@click.argument("raw", type=click.Path())
-@click.argument("out", type=click.Path(file_okay=False))
+@click.argument("raw", type=click.Path(), required=False)
+@click.argument("out", type=click.Path(file_okay=False), required=False)
 @click.option("-k", "--components", "k", type=click.IntRange(min=1), default=None,
               help="Number of components (default from the config: 120).")
 @click.option("--iters", type=click.IntRange(min=1), default=None,
@@ -261,7 +272,11 @@ def _close(client):
 @cluster_options
 def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, overwrite, as_json,
              config_file, **cluster):
-    """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
+    """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW).
+
+    With --config FILE, RAW and OUT may come from the file's job section (job.input, job.output), as
+    jobs/compress.py runs it.
+    """
     import json
 
     from .api import compress as run
@@ -270,6 +285,8 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     from .btf.output import check_output
     from .config import resolve
     from .linalg._validation import check_rank
+
+    raw, out = job_paths(raw, out, config_file)
 
     # Validate the input and k before starting a cluster.
     ds = open_btf(raw)

@@ -60,9 +60,38 @@ def _scheduler_address(scheduler: str | None, scheduler_file: str | None) -> str
         return None  # Client reports an unreadable file itself
 
 
-def _check_security(address: str | None) -> None:
+def security_from(tls_ca_file: str | None = None, tls_cert: str | None = None, tls_key: str | None = None):
+    """distributed's :class:`~distributed.security.Security` from the config's TLS files, or None when none is
+    given (then distributed's own ``distributed.comm.tls.*`` settings apply).
+
+    The one certificate and key serve every role this process plays: the client, and the scheduler and
+    workers of a cluster it starts.
+
+    Raises
+    ------
+    ClusterError
+        Only some of the three files are given, or one does not exist.
+    """
+    files = {"tls-ca-file": tls_ca_file, "tls-cert": tls_cert, "tls-key": tls_key}
+    if not any(files.values()):
+        return None
+    missing = [key for key, value in files.items() if not value]
+    if missing:
+        raise ClusterError(f"TLS needs cluster.tls-ca-file, cluster.tls-cert and cluster.tls-key; "
+                           f"{', '.join('cluster.' + m for m in missing)} not given")
+    for key, value in files.items():
+        if not Path(value).expanduser().is_file():
+            raise ClusterError(f"cluster.{key}: {value} does not exist")
+    from distributed.security import Security
+
+    ca, cert, key = (str(Path(v).expanduser()) for v in files.values())
+    return Security(tls_ca_file=ca, tls_client_cert=cert, tls_client_key=key, tls_scheduler_cert=cert,
+                    tls_scheduler_key=key, tls_worker_cert=cert, tls_worker_key=key, require_encryption=True)
+
+
+def _check_security(address: str | None, security=None) -> None:
     """A ``tls://`` address needs TLS settings in the Dask config, or distributed fails with a TypeError."""
-    if not address or not address.startswith("tls://"):
+    if not address or not address.startswith("tls://") or security is not None:
         return
     from distributed.security import Security
 
@@ -77,8 +106,9 @@ def _check_security(address: str | None) -> None:
 def make_client(*, workers: int | None = None, threads_per_worker: int | None = None,
                 memory_limit="auto", scheduler: str | None = None, scheduler_file: str | None = None,
                 gpu: bool = False, timeout: float = 10, dashboard: bool = True, host: str = "127.0.0.1",
-                dashboard_address: str | None = None) -> Client:
-    """Start or connect to a cluster and return a client.
+                dashboard_address: str | None = None, jobqueue: dict | None = None,
+                tls_ca_file: str | None = None, tls_cert: str | None = None, tls_key: str | None = None) -> Client:
+    """Start or connect to a cluster and return a client: the one place where btfdist makes a client.
 
     Every argument is checked against :data:`btfdist.config.OPTIONS` (as the ``cluster`` section) first.
 
@@ -103,6 +133,12 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
         Interface a local cluster's scheduler and workers listen on (``"0.0.0.0"``: every interface).
     dashboard_address : str, optional
         ``host:port`` of a local cluster's dashboard; default a free port on ``host``.
+    jobqueue : dict, optional
+        Workers from a batch system through dask-jobqueue (:func:`jobqueue_cluster`); the scheduler runs in
+        this process, on ``host``.
+    tls_ca_file, tls_cert, tls_key : str, optional
+        TLS files (:func:`security_from`): a ``tls://`` scheduler, or a local or jobqueue cluster that speaks
+        TLS.
 
     Raises
     ------
@@ -115,24 +151,41 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
 
     validate({"cluster": {"workers": workers, "threads-per-worker": threads_per_worker,
                           "memory-limit": memory_limit, "scheduler": scheduler, "scheduler-file": scheduler_file,
-                          "gpu": gpu, "timeout": timeout, "host": host, "dashboard-address": dashboard_address}},
+                          "gpu": gpu, "timeout": timeout, "host": host, "dashboard-address": dashboard_address,
+                          "jobqueue": jobqueue, "tls-ca-file": tls_ca_file, "tls-cert": tls_cert,
+                          "tls-key": tls_key}},
              "make_client")
     if scheduler and scheduler_file:
         raise ValueError("give --scheduler or --scheduler-file, not both")
+    if jobqueue and (scheduler or scheduler_file):
+        raise ValueError("cluster.jobqueue starts a scheduler of its own: give no --scheduler or --scheduler-file")
+    security = security_from(tls_ca_file, tls_cert, tls_key)
     if scheduler or scheduler_file:
         if scheduler_file:
             scheduler_file = str(Path(scheduler_file).expanduser())
         if scheduler_file and not Path(scheduler_file).is_file():
             raise ClusterError(f"scheduler file {scheduler_file} does not exist")
-        _check_security(_scheduler_address(scheduler, scheduler_file))
+        _check_security(_scheduler_address(scheduler, scheduler_file), security)
         target = scheduler or None
         try:
-            return Client(target, scheduler_file=scheduler_file, timeout=f"{timeout}s")
+            return Client(target, scheduler_file=scheduler_file, timeout=f"{timeout}s", security=security)
         except (OSError, TimeoutError) as exc:
             where = scheduler or f"the address in {scheduler_file}"
             raise ClusterError(f"no Dask scheduler answered at {where} within {timeout:g} s ({type(exc).__name__})") from None
     _check_not_bootstrapping()
     address = (dashboard_address or f"{host}:0") if dashboard else None
+    protocol = {"protocol": "tls://", "security": security} if security is not None else {}
+    if jobqueue:
+        cluster = jobqueue_cluster(jobqueue, host=host, dashboard_address=address, security=security)
+        client = Client(cluster, security=security)
+        wait = float(jobqueue.get("wait", 600))
+        try:
+            client.wait_for_workers(1, timeout=wait)
+        except TimeoutError:
+            close_client(client)
+            raise ClusterError(f"no worker of the {jobqueue['system']} jobs joined within {wait:g} s "
+                               "(cluster.jobqueue.wait): see the jobs' logs (cluster.jobqueue.log-directory)") from None
+        return client
     if gpu:
         try:
             from dask_cuda import LocalCUDACluster
@@ -141,7 +194,7 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
         # Two threads per GPU worker: one block's chunks are read while another's products run (measured on
         # an H200, 28.4 GB store: 4.5 s against 5.4 s with one thread; benchmarks/results/gpu-e2e.md).
         cluster = LocalCUDACluster(memory_limit=memory_limit, dashboard_address=address, host=host,
-                                   threads_per_worker=threads_per_worker or GPU_THREADS_PER_WORKER)
+                                   threads_per_worker=threads_per_worker or GPU_THREADS_PER_WORKER, **protocol)
     else:
         kwargs = {}
         if workers is not None:
@@ -151,16 +204,156 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
         elif workers is not None:
             kwargs["threads_per_worker"] = max(1, (os.cpu_count() or 1) // workers)
         cluster = LocalCluster(memory_limit=memory_limit, dashboard_address=address, host=host, processes=True,
-                               **kwargs)
-    return Client(cluster)
+                               **kwargs, **protocol)
+    return Client(cluster, security=security)
+
+
+# Keys of the ``cluster`` section that make_client takes (the others: progress, pause-timeout).
+CLIENT_KEYS = ("workers", "threads-per-worker", "memory-limit", "scheduler", "scheduler-file", "gpu", "timeout",
+               "host", "dashboard-address", "jobqueue", "tls-ca-file", "tls-cert", "tls-key")
 
 
 def client_from_options(options: dict) -> Client:
     """:func:`make_client` from a resolved ``cluster`` config section (keys as in btfdist.yaml)."""
-    return make_client(workers=options["workers"], threads_per_worker=options["threads-per-worker"],
-                       memory_limit=options["memory-limit"], scheduler=options["scheduler"],
-                       scheduler_file=options["scheduler-file"], gpu=options["gpu"], timeout=options["timeout"],
-                       host=options["host"], dashboard_address=options["dashboard-address"])
+    return make_client(**{key.replace("-", "_"): options[key] for key in CLIENT_KEYS if key in options})
+
+
+def close_client(client: Client) -> None:
+    """Close ``client`` and the cluster it started, if it started one."""
+    cluster = getattr(client, "cluster", None)
+    try:
+        client.close()
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+@contextlib.contextmanager
+def use_client(client: Client | None, options: dict):
+    """``client`` if given, else the current client, else a new one from the resolved ``cluster`` options
+    (closed, with the cluster it started, on exit)."""
+    if client is not None:
+        yield client
+        return
+    from distributed import get_client
+
+    with contextlib.suppress(ValueError):
+        yield get_client()
+        return
+    made = client_from_options(options)
+    try:
+        yield made
+    finally:
+        close_client(made)
+
+
+# ---- batch-system workers (dask-jobqueue) ---------------------------------------------------------------
+
+# What cluster.jobqueue accepts, and its defaults (deploy/README.md explains each).
+JOBQUEUE_DEFAULTS = {
+    "system": None,             # slurm or pbs
+    "jobs": 1,                  # batch jobs (one node each)
+    "gpus-per-job": 0,          # one `dask cuda worker` per GPU; 0: CPU workers
+    "workers-per-job": 1,       # CPU workers (processes) per job, when gpus-per-job is 0
+    "cores-per-job": 1,
+    "threads-per-worker": None,  # default: 2 per GPU worker, cores / workers for CPU workers
+    "memory-per-worker": "4GiB",  # host memory limit of each worker
+    "device-memory-limit": None,  # GPU workers: where dask-cuda starts spilling device memory (e.g. 70GiB)
+    "walltime": None,
+    "queue": None,
+    "account": None,
+    "environment": [],          # shell lines that prepare the job's environment (module load, activate ...)
+    "python": None,             # the workers' python; default: this process's
+    "log-directory": None,
+    "local-directory": None,    # the workers' scratch (spilled data); default: the job's working directory
+    "interface": None,          # network interface the workers (and the scheduler) use, e.g. ib0
+    "extra-directives": [],     # more #SBATCH / #PBS lines, without the prefix
+    "wait": 600,                # seconds to wait for the first worker before failing
+}
+JOBQUEUE_SYSTEMS = ("slurm", "pbs")
+# The module GPU jobs run as `python -m MODULE`: `dask cuda worker` (one worker per visible GPU).
+CUDA_WORKER_MODULE = "btfdist.cuda_worker"
+
+
+def jobqueue_options(spec: dict) -> dict:
+    """``cluster.jobqueue`` checked (unknown keys, the system) and completed with :data:`JOBQUEUE_DEFAULTS`.
+
+    Raises
+    ------
+    ConfigError
+        An unknown key, a missing or unknown ``system``, or a count below its minimum.
+    """
+    from .config import ConfigError
+
+    given = {str(k).replace("_", "-"): v for k, v in spec.items()}
+    unknown = sorted(set(given) - set(JOBQUEUE_DEFAULTS))
+    if unknown:
+        raise ConfigError(f"unknown key cluster.jobqueue.{unknown[0]}; known: {', '.join(JOBQUEUE_DEFAULTS)}")
+    options = {**JOBQUEUE_DEFAULTS, **given}
+    if options["system"] not in JOBQUEUE_SYSTEMS:
+        raise ConfigError(f"cluster.jobqueue.system must be one of {', '.join(JOBQUEUE_SYSTEMS)}, "
+                          f"got {options['system']!r}")
+    for key, least in (("jobs", 1), ("gpus-per-job", 0), ("workers-per-job", 1), ("cores-per-job", 1)):
+        if not isinstance(options[key], int) or isinstance(options[key], bool) or options[key] < least:
+            raise ConfigError(f"cluster.jobqueue.{key} must be an integer of at least {least}, got {options[key]!r}")
+    for key in ("environment", "extra-directives"):
+        if isinstance(options[key], str):
+            options[key] = [options[key]]
+    return options
+
+
+def jobqueue_cluster(spec: dict, *, host: str = "127.0.0.1", dashboard_address: str | None = None,
+                     security=None, scale: bool = True):
+    """A dask-jobqueue ``SLURMCluster`` or ``PBSCluster`` from ``cluster.jobqueue`` (:func:`jobqueue_options`).
+
+    GPU jobs (``gpus-per-job`` > 0) ask the batch system for that many GPUs and run one ``dask cuda worker``
+    (:data:`CUDA_WORKER_MODULE`), which starts one worker per GPU of the job, each with
+    ``threads-per-worker`` threads (default 2), ``memory-per-worker`` of host memory and
+    ``device-memory-limit``. ``environment`` lines run first in each job (install or activate btfdist with
+    its GPU extra there). ``scale``: submit the ``jobs`` at once (False: only build the cluster, e.g. to read
+    its ``job_script()``).
+    """
+    from dask.utils import format_bytes, parse_bytes
+
+    o = jobqueue_options(spec)
+    gpus = o["gpus-per-job"]
+    memory = parse_bytes(o["memory-per-worker"])
+    workers = gpus or o["workers-per-job"]
+    threads = o["threads-per-worker"] or (GPU_THREADS_PER_WORKER if gpus else max(1, o["cores-per-job"] // workers))
+    per_worker = format_bytes(memory).replace(" ", "")
+    kwargs = dict(cores=o["cores-per-job"], memory=f"{memory * workers}B", processes=1 if gpus else workers,
+                  walltime=o["walltime"], queue=o["queue"], account=o["account"], log_directory=o["log-directory"],
+                  local_directory=o["local-directory"], python=o["python"] or sys.executable,
+                  job_script_prologue=list(o["environment"]), interface=o["interface"], security=security,
+                  protocol="tls://" if security is not None else None,
+                  scheduler_options={"host": host if o["interface"] is None else None,
+                                     "dashboard_address": dashboard_address, "interface": o["interface"]})
+    if gpus:
+        # dask-jobqueue passes --nthreads and --memory-limit for the whole job; the later values here are the
+        # ones click keeps: per GPU worker.
+        extra = ["--nthreads", threads, "--memory-limit", per_worker]
+        if o["device-memory-limit"]:
+            extra += ["--device-memory-limit", format_bytes(parse_bytes(o["device-memory-limit"])).replace(" ", "")]
+        kwargs.update(worker_command=CUDA_WORKER_MODULE, worker_extra_args=[str(x) for x in extra])
+    directives = list(o["extra-directives"])
+    if o["system"] == "slurm":
+        from dask_jobqueue import SLURMCluster as cls
+
+        if gpus:
+            directives.append(f"--gres=gpu:{gpus}")
+        kwargs["job_extra_directives"] = directives
+    else:
+        from dask_jobqueue import PBSCluster as cls
+
+        gib = math.ceil(memory * workers / 2**30)
+        kwargs["resource_spec"] = f"select=1:ncpus={o['cores-per-job']}:mem={gib}gb" + (f":ngpus={gpus}" if gpus else "")
+        kwargs["job_extra_directives"] = directives
+    kwargs = {k: v for k, v in kwargs.items() if v is not None}
+    kwargs["scheduler_options"] = {k: v for k, v in kwargs["scheduler_options"].items() if v is not None}
+    cluster = cls(**kwargs)
+    if scale:
+        cluster.scale(jobs=o["jobs"])
+    return cluster
 
 
 def _gpu_memory():

@@ -83,6 +83,8 @@ class Option:
         """The accepted values in words, for messages (``"int or null"``)."""
         if self.kind == "size":
             names = ["a size like 4GiB", "auto"]
+        elif self.kind is dict:
+            names = ["a mapping"]
         else:
             names = [self.kind.__name__]
         return " or ".join(names + (["null"] if self.nullable else []))
@@ -114,6 +116,17 @@ OPTIONS: dict[str, dict[str, Option]] = {
         "host": Option(str),
         "dashboard-address": Option(str, nullable=True),
         "pause-timeout": Option(float, minimum=0, exclusive=True),
+        # Batch-system workers (dask-jobqueue); keys checked by btfdist.cluster.jobqueue_cluster.
+        "jobqueue": Option(dict, nullable=True),
+        # TLS (tls:// addresses): distributed's security settings, as files.
+        "tls-ca-file": Option(str, nullable=True),
+        "tls-cert": Option(str, nullable=True),
+        "tls-key": Option(str, nullable=True),
+    },
+    # What a job (jobs/compress.py, `btfdist compress --config FILE`) compresses.
+    "job": {
+        "input": Option(str, nullable=True),
+        "output": Option(str, nullable=True),
     },
 }
 
@@ -135,6 +148,8 @@ def _check_value(option: Option, value, where: str):
         value = float(value) if ok else value
         if ok and not math.isfinite(value):
             raise ConfigError(f"{where} must be a finite number, got {value!r}")
+    elif kind is dict:
+        ok = isinstance(value, dict)
     elif kind == "size":
         ok = (isinstance(value, str) or isinstance(value, numbers.Integral)) and not isinstance(value, bool)
         value = int(value) if ok and not isinstance(value, str) else value
@@ -182,7 +197,7 @@ def validate(options: dict, source: str) -> dict:
     btfdist.config.ConfigError: example: cluster.workers must be at least 1, got 0
     """
     if not isinstance(options, dict):
-        raise ConfigError(f"{source}: expected a mapping of sections (compress, cluster), got {type(options).__name__}")
+        raise ConfigError(f"{source}: expected a mapping of sections (compress, cluster, job), got {type(options).__name__}")
     out: dict = {}
     for section, values in options.items():
         if section not in OPTIONS:

@@ -58,6 +58,7 @@ class PassProgress:
         self.done = 0
         self.nodes_done = dict.fromkeys(self.levels, 0)
         self._bar = None
+        self.released: set = set()
         if not self.live:
             self._line(f"0/{self.n_blocks} {prefix}", "started")
         if self.live:
@@ -125,6 +126,7 @@ class PassProgress:
         from distributed import as_completed
 
         results = set(results)
+        self.released = set()
         for future in as_completed(futures):
             name = key_split(future.key)
             if future.status == "finished":
@@ -134,6 +136,7 @@ class PassProgress:
                     self.node_done(name)
             if future.key not in results:
                 future.release()   # the merges hold what they need; this process needs none of it
+                self.released.add(future.key)
 
 
 def tracked_keys(collections, prefix: str) -> tuple[list, dict]:
@@ -254,7 +257,9 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
             bar.watch(watched, results=[f.key for f in futures])
         values = client.gather(futures)
     except BaseException as exc:
-        stop_futures(client, everything)
+        # Not the released ones: the scheduler fails an assertion on a cancel of keys no client wants.
+        released = getattr(bar, "released", set())
+        stop_futures(client, [f for f in everything if f.key not in released])
         if isinstance(exc, CancelledError) and watch is not None and watch.reason:
             raise WorkerMemoryError(f"{label}: {watch.reason}") from None
         lost = getattr(exc, "reason", None) == "scheduler-connection-lost" or client.status in ("closing", "closed")

@@ -1,6 +1,9 @@
-# A lab cluster: connect to a running scheduler (see deploy/). The output store must be on a file system
-# that every worker can write (pass 2 writes V from the workers).
+# A lab cluster: connect to a running scheduler through its scheduler file (deploy/start-cluster.sbatch
+# writes one). The output store must be on a file system that every worker can write (the workers write V).
 btfdist:
+  job:
+    input: ~/btf/raw.zarr
+    output: ~/btf/compressed.zarr
   compress:
     k: 120
     split-every: 4

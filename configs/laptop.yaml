@@ -1,5 +1,9 @@
 # A laptop: NumPy workers on a LocalCluster; smaller k for quick looks.
+#   python jobs/compress.py configs/laptop.yaml      (or: btfdist compress --config configs/laptop.yaml)
 btfdist:
+  job:
+    input: raw.zarr           # relative paths are taken from the working directory
+    output: compressed.zarr
   compress:
     k: 64
   cluster:

@@ -95,6 +95,10 @@ class Cluster:
         self.procs.append(p)
         return p
 
+    def address(self) -> str:
+        """The scheduler's address, from its scheduler file."""
+        return json.loads(self.file.read_text())["address"]
+
     def kill_scheduler(self):
         os.killpg(self.scheduler.pid, signal.SIGKILL)
         self.scheduler.wait(timeout=30)

@@ -1,0 +1,109 @@
+"""Every file in configs/ is exercised: each one loads and validates, and a compression runs with it through
+jobs/compress.py (the same code as `btfdist compress --config`) on the kind of cluster it names: a LocalCluster,
+a running scheduler by address or by scheduler file (real `dask scheduler` / `dask worker` processes), a GPU
+machine (marked gpu), batch-system jobs (tests/test_deploy.py runs those through stand-in sbatch/qsub)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import xarray as xr
+
+from btfdist.cluster import jobqueue_options
+from btfdist.config import ConfigError, load_file
+from test_cli_cluster import Cluster, env_with, synth
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
+JOB = ROOT / "jobs" / "compress.py"
+# Which test runs each file (a new file without one fails test_every_config_file_is_exercised).
+EXERCISED_BY = {
+    "laptop.yaml": "test_laptop_config_runs_from_its_own_job_section",
+    "scheduler-address.yaml": "test_running_scheduler_configs",
+    "cluster.yaml": "test_running_scheduler_configs",
+    "gpu.yaml": "test_gpu_config",
+    "slurm-gpu.yaml": "test_deploy.py::test_jobqueue_config_runs_through_stand_in_batch_commands",
+    "pbs-gpu.yaml": "test_deploy.py::test_jobqueue_config_runs_through_stand_in_batch_commands",
+    "tls.yaml": "test_tls.py::test_compress_over_tls_with_real_processes",
+}
+
+
+def run_job(config, *args, cwd, env, timeout=300):
+    return subprocess.run([sys.executable, str(JOB), str(config), *map(str, args)], capture_output=True, text=True,
+                          cwd=cwd, env={**env, "PYTHONPATH": str(ROOT)}, timeout=timeout)
+
+
+def test_every_config_file_is_exercised():
+    assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(EXERCISED_BY)
+
+
+@pytest.mark.parametrize("name", sorted(EXERCISED_BY))
+def test_every_config_file_is_valid(name):
+    options = load_file(CONFIGS / name)
+    assert set(options) <= {"compress", "cluster", "job"}
+    assert options["job"]["input"] and options["job"]["output"], "a job config names its input and output"
+    if options["cluster"].get("jobqueue"):
+        jobqueue_options(options["cluster"]["jobqueue"])
+
+
+def test_jobqueue_section_is_checked(tmp_path):
+    with pytest.raises(ConfigError, match=r"unknown key cluster.jobqueue.gpus; known: system, jobs"):
+        jobqueue_options({"system": "slurm", "gpus": 4})
+    with pytest.raises(ConfigError, match=r"cluster.jobqueue.system must be one of slurm, pbs, got 'lsf'"):
+        jobqueue_options({"system": "lsf"})
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("cluster:\n  jobqueue: slurm\n")
+    with pytest.raises(ConfigError, match=r"cluster.jobqueue must be a mapping or null, got 'slurm'"):
+        load_file(bad)
+
+
+def test_laptop_config_runs_from_its_own_job_section(tmp_path):
+    logs = tmp_path / "tmp"
+    logs.mkdir()
+    synth(tmp_path / "raw.zarr")
+    r = run_job(CONFIGS / "laptop.yaml", "-k", 4, cwd=tmp_path, env=env_with(logs))
+    assert r.returncode == 0, r.stderr
+    assert "wrote compressed.zarr: k=4" in r.stdout       # job.output of the file; -k overrides its k
+    assert xr.open_zarr(tmp_path / "compressed.zarr", consolidated=False)["S"].size == 4
+
+
+def test_a_config_without_paths_is_a_usage_error(tmp_path):
+    config = tmp_path / "c.yaml"
+    config.write_text("compress:\n  k: 4\n")
+    r = run_job(config, cwd=tmp_path, env=env_with(tmp_path))
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        "error: missing RAW and OUT: give RAW and OUT on the command line or job.input / job.output in the "
+        "--config file (see 'jobs/compress.py compress --help')"]
+
+
+def test_running_scheduler_configs(tmp_path):
+    client, workers, logs = tmp_path / "client", tmp_path / "workers", tmp_path / "tmp"
+    for d in (client, logs):
+        d.mkdir()
+    cluster = Cluster(tmp_path, workers)
+    try:
+        raw = synth(client / "raw.zarr")
+        address = cluster.address()
+        # The files name a lab's scheduler; the environment points them at this one (it overrides the file).
+        for name, variable, value in (("scheduler-address.yaml", "BTFDIST_CLUSTER__SCHEDULER", address),
+                                      ("cluster.yaml", "BTFDIST_CLUSTER__SCHEDULER_FILE", str(cluster.file))):
+            out = client / f"{name}.zarr"
+            r = run_job(CONFIGS / name, raw, out, "-k", 3, "--json", cwd=client,
+                        env=env_with(logs, **{variable: value}))
+            assert r.returncode == 0, (name, r.stderr)
+            assert xr.open_zarr(out, consolidated=False)["S"].size == 3
+    finally:
+        cluster.close()
+
+
+@pytest.mark.gpu
+def test_gpu_config(tmp_path):
+    logs = tmp_path / "tmp"
+    logs.mkdir()
+    synth(tmp_path / "raw.zarr", size=16)
+    r = run_job(CONFIGS / "gpu.yaml", "-k", 8, "--json", cwd=tmp_path, env=env_with(logs))
+    assert r.returncode == 0, r.stderr
+    assert '"backend": "cupy"' in r.stdout
