@@ -321,9 +321,11 @@ def jobqueue_cluster(spec: dict, *, host: str = "127.0.0.1", dashboard_address: 
     workers = gpus or o["workers-per-job"]
     threads = o["threads-per-worker"] or (GPU_THREADS_PER_WORKER if gpus else max(1, o["cores-per-job"] // workers))
     per_worker = format_bytes(memory).replace(" ", "")
+    # Batch systems do not expand ~ in their directives.
+    folder = {key: str(Path(o[key]).expanduser()) if o[key] else None for key in ("log-directory", "local-directory")}
     kwargs = dict(cores=o["cores-per-job"], memory=f"{memory * workers}B", processes=1 if gpus else workers,
-                  walltime=o["walltime"], queue=o["queue"], account=o["account"], log_directory=o["log-directory"],
-                  local_directory=o["local-directory"], python=o["python"] or sys.executable,
+                  walltime=o["walltime"], queue=o["queue"], account=o["account"], log_directory=folder["log-directory"],
+                  local_directory=folder["local-directory"], python=o["python"] or sys.executable,
                   job_script_prologue=list(o["environment"]), interface=o["interface"], security=security,
                   protocol="tls://" if security is not None else None,
                   scheduler_options={"host": host if o["interface"] is None else None,
@@ -575,8 +577,10 @@ class RunLog:
 
     def attach(self, client: Client) -> None:
         """Send the standard error of the client's local worker processes to the file (no effect on a
-        cluster this process did not start: its workers log where they were started)."""
-        if self.path is not None and getattr(client, "cluster", None) is not None:
+        cluster this process did not start, or on batch jobs: their workers log where they were started)."""
+        # Only a LocalCluster's (a LocalCUDACluster is one): batch jobs' workers run on other nodes and keep
+        # their output in the jobs' logs.
+        if self.path is not None and isinstance(getattr(client, "cluster", None), LocalCluster):
             client.register_plugin(_StderrToFile(str(self.path), os.getpid()))
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -605,3 +609,25 @@ class RunLog:
     def hint(self) -> str:
         """`` (log: PATH)`` when the file holds the failure's records, else ``""``."""
         return f" (log: {self.path})" if self.has_records() else ""
+
+
+def jobqueue_script(config_file) -> str:
+    """The job script that the ``cluster.jobqueue`` section of ``config_file`` submits (nothing is submitted).
+
+    Raises
+    ------
+    ConfigError
+        The file has no ``cluster.jobqueue`` section, or it is invalid.
+    """
+    from .config import ConfigError, resolve
+
+    options = resolve("cluster", config_file=config_file)
+    if not options["jobqueue"]:
+        raise ConfigError(f"{config_file} has no cluster.jobqueue section")
+    security = security_from(options["tls-ca-file"], options["tls-cert"], options["tls-key"])
+    cluster = jobqueue_cluster(options["jobqueue"], host=options["host"], dashboard_address=None,
+                               security=security, scale=False)
+    try:
+        return cluster.job_script()
+    finally:
+        cluster.close()

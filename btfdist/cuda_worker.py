@@ -9,13 +9,41 @@ from __future__ import annotations
 import sys
 
 
+def known_arguments(argv: list[str], known: set[str]) -> tuple[list[str], list[str]]:
+    """``argv`` without the options not in ``known`` (and their values), and the dropped option names.
+
+    dask-jobqueue writes options for ``dask worker`` (``--death-timeout``, ...) that ``dask cuda worker``
+    may not have; it would take them for preload arguments and stop.
+
+    >>> known_arguments(["tcp://s:1", "--nthreads", "2", "--death-timeout", "60", "--x=1"], {"--nthreads"})
+    (['tcp://s:1', '--nthreads', '2'], ['--death-timeout', '--x'])
+    """
+    kept, dropped, i = [], [], 0
+    while i < len(argv):
+        arg = argv[i]
+        name = arg.split("=", 1)[0]
+        if arg.startswith("--") and name not in known:
+            dropped.append(name)
+            takes_value = "=" not in arg and i + 1 < len(argv) and not argv[i + 1].startswith("--")
+            i += 2 if takes_value else 1
+            continue
+        kept.append(arg)
+        i += 1
+    return kept, dropped
+
+
 def main(argv=None) -> None:
     """Run ``dask cuda worker`` with ``argv`` (default: this process's arguments)."""
     try:
         from dask_cuda.cli import cuda
     except ImportError:
         sys.exit("error: GPU workers need dask-cuda and CuPy: pip install 'btfdist[gpu]'")
-    cuda.main(["worker", *(sys.argv[1:] if argv is None else argv)], prog_name="dask cuda")
+    command = cuda.commands["worker"]
+    known = {opt for param in command.params for opt in (*param.opts, *param.secondary_opts)}
+    args, dropped = known_arguments(list(sys.argv[1:] if argv is None else argv), known)
+    if dropped:
+        print(f"btfdist.cuda_worker: dask cuda worker has no {', '.join(dropped)}; ignored", file=sys.stderr)
+    cuda.main(["worker", *args], prog_name="dask cuda")
 
 
 if __name__ == "__main__":
