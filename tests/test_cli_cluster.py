@@ -69,7 +69,7 @@ class Cluster:
     """A `dask scheduler` and a `dask worker` (2 processes x 1 thread), each its own process group, started in
     ``workdir``."""
 
-    def __init__(self, tmp_path, workdir, env=None, scheduler_args=(), worker=True):
+    def __init__(self, tmp_path, workdir, env=None, scheduler_args=(), worker=True, worker_args=(), security=None):
         self.file = tmp_path / "scheduler.json"
         self.env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False", **(env or {})}
         self.procs = []
@@ -84,10 +84,10 @@ class Cluster:
         assert self.file.exists(), (tmp_path / "cluster.log").read_text()
         if worker:
             self._start([str(DASK), "worker", "--scheduler-file", str(self.file), "--nworkers", "2", "--nthreads",
-                         "1", "--no-dashboard", "--host", "127.0.0.1"], workdir)
+                         "1", "--no-dashboard", "--host", "127.0.0.1", *worker_args], workdir)
             from distributed import Client
 
-            with Client(scheduler_file=str(self.file), timeout="30s") as c:
+            with Client(scheduler_file=str(self.file), timeout="30s", security=security) as c:
                 c.wait_for_workers(2, timeout=60)
 
     def _start(self, argv, cwd):
