@@ -7,12 +7,12 @@ in :mod:`btfdist.btf.compressed`, outputs in :mod:`btfdist.btf.output`), block p
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import dask
 import dask.array as da
 import numpy as np
 import xarray as xr
@@ -37,28 +37,12 @@ __all__ = ["compress", "evaluate", "open_btf", "check_compress_inputs", "check_e
 _MOVED = (auto_block_columns, check_written_v, v_norm_tolerance, WrittenDataError, write_compressed)  # noqa: F841
 
 
-@contextlib.contextmanager
 def _client_for(client, cluster_options: dict):
     """The given client, else the current one, else a new cluster from the resolved ``cluster`` options
-    (closed on exit)."""
-    if client is not None:
-        yield client
-        return
-    from distributed import get_client
+    (closed on exit): :func:`btfdist.cluster.use_client`."""
+    from .cluster import use_client
 
-    with contextlib.suppress(ValueError):
-        yield get_client()
-        return
-    from .cluster import client_from_options
-
-    made = client_from_options(cluster_options)
-    try:
-        yield made
-    finally:
-        cluster = made.cluster
-        made.close()
-        if cluster is not None:
-            cluster.close()
+    return use_client(client, cluster_options)
 
 
 def _versions(backend: str) -> dict:
@@ -262,9 +246,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                         store=store, tf32=bool(opts["tf32"]))
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
         basis = leading_basis(root, k, opts["seed"])
-        # U and the mean go to every worker once, instead of riding inside the graph.
-        mean_f, u_f = cl.scatter([root.mean, basis], broadcast=True)
-        W, R, terms = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
+        # U and the mean are one graph key each (not scattered data): a worker that dies holding the only copy
+        # is then recomputed from the graph instead of failing the pass ("already forgotten").
+        W, R, terms = build_projection(cube, blocks, root.mean, basis, split_every=opts["split-every"],
                                        backend=backend, dtype=compute_dtype, n_components=k, store=store,
                                        tf32=bool(opts["tf32"]))
         scratch = None if out is None else Scratch(out, "W.zarr")  # marked: a killed run's is cleaned up later
@@ -311,7 +295,10 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 check_written_v(path, np.asarray(final.S), compute_dtype)
                 _finish_attrs(path, t2, t0)
 
-            write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source], before_commit=before_commit)
+            # Unfused, V's tasks keep their rotate-v prefix on the dashboard (da.store fuses its sources).
+            with dask.config.set({"optimization.fuse.active": False}):
+                write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source],
+                                 before_commit=before_commit)
         except OSError as exc:
             if exc.errno is None or exc.filename is not None:
                 raise
@@ -374,8 +361,8 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         largest = max(b.n_columns for b in blocks)
         res.check_fits(EVALUATE_BYTES_PER_VALUE * m * largest,
                        f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
-        mean_f, u_f, s_f = cl.scatter([mean, U, S], broadcast=True)
-        terms = build_evaluate(cube, blocks, mean_f, u_f, s_f, V, store=store)
+        # graph keys, as in compress: recomputed if the workers holding them die
+        terms = build_evaluate(cube, blocks, mean, U, S, V, store=store)
         (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix="evaluate-block",
                                               n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                               show=progress, pause_timeout=cluster_opts["pause-timeout"])
