@@ -88,7 +88,6 @@ NOT_YET = {
     "btfdist.profiling.enabled": {"RT01"},
     "btfdist.profiling.snapshot": {"PR01", "RT01"},
     "btfdist.profiling.stage": {"PR01", "YD01"},
-    "btfdist.progress.PassProgressBar": {"PR01"},
     "btfdist.progress.PauseWatch": {"PR01"},
 }
 
