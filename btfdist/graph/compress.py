@@ -116,12 +116,38 @@ def _to_host(space: Eigenspace) -> Eigenspace:
                       float(to_numpy(space.energy)))
 
 
-def _named_tree(items, func, prefix: str, split_every: int, *args):
-    """tree_reduce over delayed values with readable, unique task keys ``prefix-<level>-<j>``."""
+_NUMBER_WORDS = ("zero one two three four five six seven eight nine ten eleven twelve thirteen fourteen fifteen "
+                 "sixteen seventeen eighteen nineteen").split()
+_TENS_WORDS = "twenty thirty forty fifty sixty seventy eighty ninety".split()
+
+
+def level_word(level: int) -> str:
+    """A tree level spelled in words, so that it survives in a task's prefix (dask's ``key_split`` drops a
+    key's words from the first one with a digit: ``merge-2-...`` would show as ``merge``).
+
+    >>> level_word(1), level_word(21)
+    ('one', 'twenty-one')
+    """
+    if level < 20:
+        return _NUMBER_WORDS[level]
+    tens, units = divmod(level, 10)
+    if level >= 100:
+        raise ValueError(f"a merge tree of {level} levels: split-every or the blocks are wrong")
+    return _TENS_WORDS[tens - 2] + (f"-{_NUMBER_WORDS[units]}" if units else "")
+
+
+def _named_tree(items, func, prefix: str, token: str, split_every: int, *args):
+    """tree_reduce over delayed values with readable, unique task keys ``<prefix>-<level>-<token>-<j>``: the
+    level (in words, 1 above the leaves) is part of the prefix the dashboard shows (``merge-two``)."""
     counter = itertools.count()
+    levels = {}
 
     def combine(group):
-        return dask.delayed(func, pure=True)(list(group), *args, dask_key_name=f"{prefix}-{next(counter)}")
+        level = 1 + max(levels.get(getattr(item, "key", None), 0) for item in group)
+        node = dask.delayed(func, pure=True)(list(group), *args,
+                                             dask_key_name=f"{prefix}-{level_word(level)}-{token}-{next(counter)}")
+        levels[node.key] = level
+        return node
 
     return tree_reduce(items, combine, split_every)
 
@@ -129,7 +155,8 @@ def _named_tree(items, func, prefix: str, split_every: int, *args):
 def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, keep: int | None = None,
               split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32,
               store: ChunkStore | None = None, tf32: bool = False):
-    """Pass 1: one ``empca-block`` task per block and a ``merge`` tree over them.
+    """Pass 1: one ``empca-block`` task per block and a tree of merges over them (task prefixes
+    ``merge-one``, ``merge-two``, ... by level).
 
     Building it computes nothing.
 
@@ -176,7 +203,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
             dask_key_name=f"empca-block-{token}-{b.index}")
         for b in blocks
     ]
-    root = _named_tree(spaces, _merge_task, f"merge-{token}", split_every, keep)
+    root = _named_tree(spaces, _merge_task, "merge", token, split_every, keep)
     return dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
 
 
@@ -259,14 +286,19 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
               for b in row] for row in block_grid(blocks)]
     W = da.block(tiles)
     rs = [dask.delayed(itemgetter(1))(outputs[b.index], dask_key_name=f"r-{token}-{b.index}") for b in blocks]
-    R = _named_tree(rs, stack_r, f"r-merge-{token}", split_every)
+    R = _named_tree(rs, stack_r, "r-merge", token, split_every)
     terms = [dask.delayed(itemgetter(2))(outputs[b.index], dask_key_name=f"terms-{token}-{b.index}") for b in blocks]
     total = dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"error-terms-{token}")
     return W, R, total
 
 
 def rotate_store(W, rotation):
-    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data).
+    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data), one
+    ``rotate-v`` task per block of W.
+
+    The layer is a plain (materialized) one, not a blockwise ``map_blocks``: dask fuses blockwise layers into
+    the writer's tasks (and ``da.store`` optimizes its sources itself), which would rename them, so the
+    dashboard would never show V being made.
 
     Parameters
     ----------
@@ -279,8 +311,17 @@ def rotate_store(W, rotation):
     -------
     dask.array.Array of shape (ny, nx, k)
     """
+    from dask.highlevelgraph import HighLevelGraph
+
     rotation = np.asarray(rotation)
-    return W.map_blocks(rotate, rotation, dtype=W.dtype, name="rotate-v")
+    if W.numblocks[-1] != 1:
+        W = W.rechunk({W.ndim - 1: -1})
+    # A name of its own per W and rotation: two runs on one client must not share keys.
+    name = f"rotate-v-{tokenize(W, rotation)}"
+    layer = {(name, *index): (rotate, (W.name, *index), rotation) for index in np.ndindex(*W.numblocks)}
+    graph = HighLevelGraph.from_collections(name, layer, dependencies=[W])
+    chunks = (*W.chunks[:-1], (rotation.shape[1],))
+    return da.Array(graph, name, chunks, meta=W._meta)
 
 
 def _evaluate_task(data, V, mean, U, S, block):
