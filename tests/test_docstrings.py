@@ -89,6 +89,22 @@ NOT_YET = {
     "btfdist.profiling.snapshot": {"PR01", "RT01"},
     "btfdist.profiling.stage": {"PR01", "YD01"},
     "btfdist.progress.PauseWatch": {"PR01"},
+    # added by i12's merge (issue 12); theirs to document:
+    "btfdist.cli.job_paths": {"PR01", "RT01"},
+    "btfdist.cluster.close_client": {"PR01"},
+    "btfdist.cluster.jobqueue_cluster": {"PR01", "RT01"},
+    "btfdist.cluster.jobqueue_options": {"PR01", "RT01"},
+    "btfdist.cluster.jobqueue_script": {"PR01", "RT01"},
+    "btfdist.cluster.security_from": {"PR01", "RT01"},
+    "btfdist.cluster.use_client": {"PR01", "YD01"},
+    "btfdist.cuda_worker.known_arguments": {"PR01", "RT01"},
+    "btfdist.cuda_worker.main": {"PR01"},
+    "btfdist.graph.compress.level_word": {"PR01", "RT01"},
+    "btfdist.progress.PassProgress.eta": {"RT01"},
+    "btfdist.progress.PassProgress.node_done": {"PR01"},
+    "btfdist.progress.PassProgress.rate": {"RT01"},
+    "btfdist.progress.PassProgress.watch": {"PR01"},
+    "btfdist.progress.tracked_keys": {"PR01", "RT01"},
 }
 
 
