@@ -495,7 +495,7 @@ def write_compressed(ds: xr.Dataset, out, *, overwrite: bool = False, before_com
 
 
 def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block_cols: int | None = None,
-             reader: str | None = None, progress: bool = False) -> dict:
+             reader: str | None = None, progress: bool = False, plots=None) -> dict:
     """Error report of a compressed BTF against its raw data, computed out-of-core block by block.
 
     Parameters
@@ -513,6 +513,10 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         As in :func:`compress`.
     progress : bool
         Draw a progress bar on stderr.
+    plots : path, optional
+        A folder for the figures of :func:`btfdist.btf.plots.write_evaluation_plots` (spectrum, error against
+        rank, per-texel and per-direction error). The blocks then also measure every prefix's error (one
+        more m x k product each) and the report gains ``abrdf_rmse_prefix`` and ``plots``.
 
     Returns
     -------
@@ -522,6 +526,10 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         centred energy), the sizes, ``n_blocks`` and ``seconds``. Every value is JSON (``allow_nan=False``).
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
+    if plots is not None:
+        from .btf.plots import check_plot_dir
+
+        plots = check_plot_dir(_absolute(plots), [raw, compressed])
     store = _chunk_store(raw, reader or resolve("compress")["reader"])
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
@@ -543,10 +551,20 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         res.check_fits(EVALUATE_BYTES_PER_VALUE * m * largest,
                        f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
         mean_f, us_f = cl.scatter([mean, U * S], broadcast=True)
-        terms = build_evaluate(cube, blocks, mean_f, us_f, V, store=store)
-        (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix="evaluate-block",
+        if plots is None:
+            terms, prefix = build_evaluate(cube, blocks, mean_f, us_f, V, store=store), "evaluate-block"
+        else:
+            from .graph.diagnostics import build_diagnostics
+
+            terms, prefix = build_diagnostics(cube, blocks, mean_f, us_f, V, store=store), "diagnose-block"
+        (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix=prefix,
                                               n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                               show=progress, pause_timeout=cluster_opts["pause-timeout"])
+    if plots is not None:
+        from .scene import diagnostics_report
+
+        return diagnostics_report(total, ds, comp, S, plots, seconds=seconds, n_blocks=len(blocks),
+                                  inputs=[raw, compressed])
     report = total.report()
     report["seconds"] = seconds
     report["n_components"] = int(S.shape[0])

@@ -303,17 +303,24 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
 @click.argument("raw", type=click.Path())
 @click.argument("compressed", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--plots", "plots", type=click.Path(file_okay=False), default=None, metavar="DIR",
+              help="Write spectrum, error-against-rank, per-texel and per-direction error PNGs into DIR "
+                   "(and report the ABRDF RMSE of every prefix of the components).")
 @cluster_options
-def evaluate(raw, compressed, as_json, config_file, **cluster):
+def evaluate(raw, compressed, as_json, plots, config_file, **cluster):
     """Error report of COMPRESSED against RAW: ABRDF RMSE, relative Frobenius error, PSNR, captured energy."""
     import json
 
     from .api import check_evaluate_inputs, evaluate as run
 
     check_evaluate_inputs(raw, compressed)
+    if plots is not None:
+        from .btf.plots import check_plot_dir
+
+        check_plot_dir(plots, [raw, compressed])
     client, progress = _client(config_file, **cluster)
     try:
-        report = run(raw, compressed, client=client, progress=progress)
+        report = run(raw, compressed, client=client, progress=progress, plots=plots)
     finally:
         _close(client)
     if as_json:
@@ -323,6 +330,8 @@ def evaluate(raw, compressed, as_json, config_file, **cluster):
                 "n_rows", "n_columns", "n_blocks", "seconds"):
         value = "infinite (exact)" if key == "psnr_db" and report[key] is None else report[key]
         click.echo(f"{key:<26} {value:.6g}" if isinstance(value, float) else f"{key:<26} {value}")
+    for path in report.get("plots", []):
+        click.echo(f"wrote {path}")
 
 
 @main.command()
