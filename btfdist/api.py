@@ -197,7 +197,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
              split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
              reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
-             progress: bool = False, config_file=None) -> xr.Dataset:
+             progress: bool = False, config_file=None, target_rmse: float | None = None,
+             energy: float | None = None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -230,13 +231,21 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         Draw progress bars on stderr.
     config_file : path, optional
         YAML file of options (sections ``compress`` and ``cluster``).
+    target_rmse, energy : float, optional
+        Deliver the smallest rank (at most ``k``) whose ABRDF RMSE is at most ``target_rmse``, or whose
+        captured energy fraction is at least ``energy`` (one of them). Estimated from pass 1's spectrum,
+        projected with a few components more and verified exactly in pass 2; attrs ``rank_selection``
+        records the estimate, the rank delivered and whether the target was met, and a
+        :class:`btfdist.scene.TargetWarning` says when it was not or when the estimate was too small.
 
     Returns
     -------
     xarray.Dataset
         ``U[view, light, channel, component]``, ``S[component]``, ``V[y, x, component]``,
         ``mean[view, light, channel]``, the raw coordinates and attrs with every parameter, the versions,
-        timings per pass, bytes read and the error report. Lazily opened from ``out`` when given.
+        timings per pass, bytes read and the error report, which holds the ABRDF RMSE, relative Frobenius
+        error and captured energy of every prefix k' = 0..k (``abrdf_rmse_prefix``, ...). Lazily opened from
+        ``out`` when given.
 
     Raises
     ------
@@ -263,6 +272,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                                     tf32=tf32),
                    config_file=config_file)
     cluster_opts = resolve("cluster", cluster, config_file=config_file)
+    from . import scene
+
+    target = scene.check_target(target_rmse, energy)
     ds, source_name = _as_btf(source)
     store = _chunk_store(source, opts["reader"])
     cube, row_shape = _cube(ds)
@@ -291,7 +303,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         res.check_fits(HOST_COPIES * m * largest * compute_dtype.itemsize,
                        f"a block of {largest} texels x {m} rows ({compute_dtype.name}, {HOST_COPIES} copies)")
         block_bytes = n * m * cube.dtype.itemsize / len(blocks)
-        params = dict(k=k, iters=opts["iters"], keep=keep, split_every=opts["split-every"], seed=opts["seed"],
+        params = dict(k=k, target_rmse=target_rmse, energy=energy, iters=opts["iters"], keep=keep, split_every=opts["split-every"], seed=opts["seed"],
                       block_cols=max_cols, n_blocks=len(blocks), largest_block_cols=largest,
                       dtype=compute_dtype.name, backend=backend, reader="chunks" if store is not None else "zarr",
                       tf32=bool(opts["tf32"]))
@@ -303,27 +315,30 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                         split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype,
                         store=store, tf32=bool(opts["tf32"]))
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
-        u = leading_basis(root, k, opts["seed"])
+        k_project, k_estimate = (k, None) if target is None else scene.projection_rank(root, k, m, n, target)
+        u = leading_basis(root, k_project, opts["seed"])
         # U and the mean go to every worker once, instead of riding inside the graph.
         mean_f, u_f = cl.scatter([root.mean, u], broadcast=True)
-        W, R, terms = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
-                                       backend=backend, dtype=compute_dtype, n_components=k, store=store,
-                                       tf32=bool(opts["tf32"]))
+        W, R, terms, resid = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
+                                              backend=backend, dtype=compute_dtype, n_components=k_project,
+                                              store=store, tf32=bool(opts["tf32"]), residuals=True)
         scratch = None if out is None else Scratch(out, "W.zarr")  # marked: a killed run's is cleaned up later
         try:
             if scratch is None:
                 W = cl.persist(W, optimize_graph=False)   # keeps the project keys R and terms share
-                (R_val, terms_val), t_proj = _progress.compute(cl, [R, terms], label="pass 2", prefix="project",
-                                                               **run)
+                (R_val, terms_val, resid_val), t_proj = _progress.compute(
+                    cl, [R, terms, resid], label="pass 2", prefix="project", **run)
             else:
                 w_write = W.to_zarr(str(scratch.path), compute=False, zarr_format=3)
-                (_, R_val, terms_val), t_proj = _progress.compute(
-                    cl, [w_write, R, terms], label="pass 2", prefix="project", **run)
+                (_, R_val, terms_val, resid_val), t_proj = _progress.compute(
+                    cl, [w_write, R, terms, resid], label="pass 2", prefix="project", **run)
                 W = da.from_zarr(str(scratch.path))
             data_norm = math.sqrt(terms_val.data_sq)
             final = finish_projection(R_val, u, data_norm, compute_dtype)
+            choice = scene.rank_from_pass2(cl, W, resid_val, final, terms_val, target, k_estimate, k)
+            final = scene.truncate(final, choice.k)
             V = rotate_store(W, final.rotation)
-            report = terms_val.report()
+            report = choice.report
             report["computed_in"] = "pass 2 (residual of the projection on U, per block)"
             if out is not None:
                 report["computed_in"] += "; V as written checked against it (column norms read back)"
@@ -337,6 +352,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 "bytes_read": int(2 * cube.nbytes),
                 "source": source_name,
                 "error_report": report,
+                **({} if choice.record is None else {"rank_selection": choice.record}),
                 "raw_attrs": {k_: v for k_, v in ds.attrs.items() if isinstance(v, (str, int, float, bool))},
                 "row_order": "view,light,channel", "column_order": "y,x",
                 "model": "btf = mean + sum_c U[..., c] * S[c] * V[y, x, c]",

@@ -48,8 +48,9 @@ def _interrupted(err: KeyboardInterrupt):
 
 def _show_warning(message, category, filename, lineno, file=None, line=None, *, default):
     from .btf.output import LeftoverWarning
+    from .scene import TargetWarning
 
-    if issubclass(category, LeftoverWarning):  # a note for the user, not for a developer: one line
+    if issubclass(category, (LeftoverWarning, TargetWarning)):  # a note for the user, not a developer: one line
         click.echo(f"warning: {message}", err=True)
     else:
         default(message, category, filename, lineno, file, line)
@@ -256,11 +257,17 @@ def _close(client):
 @click.option("--reader", type=click.Choice(["auto", "zarr"]), default=None,
               help="auto: read chunk files directly (threads; pinned memory and nvCOMP on GPUs) where the "
                    "store's layout allows; zarr: through zarr-python [auto].")
+@click.option("--target-rmse", type=click.FloatRange(min=0, min_open=True), default=None, metavar="X",
+              help="Deliver the smallest rank <= k whose ABRDF RMSE is <= X (estimated in pass 1, verified in "
+                   "pass 2; a warning line if it is not met).")
+@click.option("--energy", type=click.FloatRange(min=0, max=1, min_open=True), default=None, metavar="F",
+              help="Deliver the smallest rank <= k that captures the fraction F (e.g. 0.999) of the centred "
+                   "energy.")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
-def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, overwrite, as_json,
-             config_file, **cluster):
+def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, target_rmse, energy,
+             overwrite, as_json, config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
     import json
 
@@ -272,6 +279,8 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     from .linalg._validation import check_rank
 
     # Validate the input and k before starting a cluster.
+    if target_rmse is not None and energy is not None:
+        raise click.UsageError("give --target-rmse or --energy, not both")
     ds = open_btf(raw)
     n_view, n_light, n_channel, ny, nx = ds["btf"].shape
     check_rank(resolve("compress", {"k": k}, config_file=config_file)["k"], n_view * n_light * n_channel, ny * nx)
@@ -281,19 +290,25 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     try:
         ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
                  seed=seed, dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, client=client,
-                 progress=progress,
+                 progress=progress, target_rmse=target_rmse, energy=energy,
                  config_file=config_file)
     finally:
         _close(client)
     summary = {"out": str(out), "parameters": ds.attrs["parameters"], "timings_s": ds.attrs["timings_s"],
                "bytes_read": ds.attrs["bytes_read"], "error_report": ds.attrs["error_report"]}
+    if "rank_selection" in ds.attrs:
+        summary["rank_selection"] = ds.attrs["rank_selection"]
+        if "warning" in summary["rank_selection"]:   # the run's own warnings went to its log file
+            click.echo(f"warning: {summary['rank_selection']['warning']}", err=True)
     if as_json:
         click.echo(json.dumps(summary, indent=2, allow_nan=False))
         return
     p, e, t = summary["parameters"], summary["error_report"], summary["timings_s"]
     blocks = (f"1 block of {p['largest_block_cols']} texels" if p["n_blocks"] == 1
               else f"{p['n_blocks']} blocks of <= {p['largest_block_cols']} texels")
-    click.echo(f"wrote {out}: k={p['k']}, {blocks}, "
+    delivered = ds.sizes["component"]
+    chosen = f"k={delivered} (chosen by target; at most {p['k']})" if "rank_selection" in summary else f"k={p['k']}"
+    click.echo(f"wrote {out}: {chosen}, {blocks}, "
                f"{p['backend']}; pass 1 {t['pass1_fit']:.1f} s, pass 2 {t['pass2_project']:.1f} s, "
                f"total {t['total']:.1f} s; ABRDF RMSE {e['abrdf_rmse']:.4g}, "
                f"relative Frobenius error {e['relative_frobenius_error']:.4g}")

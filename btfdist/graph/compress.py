@@ -136,18 +136,20 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
     return dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
 
 
-def _project_task(data, block, mean, U, backend, dtype, tf32=False):
+def _project_task(data, block, mean, U, backend, dtype, tf32=False, residuals=False):
     if backend == "cupy":
         set_tf32(tf32)
     with stage("read block"):
         m, _ = _load(data, block, backend, dtype)
     xp = namespace(m)
     with stage("projection", device=backend == "cupy"):
-        W, terms = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index)
+        W, terms, resid = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index,
+                                              return_residuals=True)
         R = r_factor(W)
     shape = (block.y.stop - block.y.start, block.x.stop - block.x.start, W.shape[1])
     with stage("W to host"):
-        return to_numpy(W).reshape(shape), to_numpy(R), terms
+        out = to_numpy(W).reshape(shape), to_numpy(R), terms
+        return (*out, to_numpy(resid).reshape(shape[:2])) if residuals else out
 
 
 def _shared(value, name):
@@ -160,7 +162,7 @@ def _shared(value, name):
 
 def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2, backend: str = "numpy",
                      dtype=np.float32, n_components: int | None = None, store: ChunkStore | None = None,
-                     tf32: bool = False):
+                     tf32: bool = False, residuals: bool = False):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
 
     ``mean`` and ``U`` are arrays (delayed once into the graph) or futures of them scattered to the
@@ -169,15 +171,20 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
     Returns ``(W, R, terms)``: W, a dask array (ny, nx, k) of the projections (V S before the final
     rotation); R, the delayed R factor of all of W (a tree of small QRs); terms, the delayed summed
     :class:`~btfdist.linalg.ErrorTerms`. Compute them together so each block is read once.
+
+    With ``residuals`` a fourth value follows: a float64 dask array (ny, nx) of each texel's squared
+    residual, from which the error of every prefix of the final factors is exact
+    (:func:`btfdist.graph.diagnostics.build_prefix_rmse`).
     """
     k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
     _check_backend(backend, tf32)
-    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str, tf32)
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str, tf32,
+                     residuals)
     mean_d = _shared(mean, f"global-mean-{token}")
     u_d = _shared(U, f"merged-basis-{token}")
     outputs = {
-        b.index: dask.delayed(_project_task, pure=True, nout=3)(
-            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32,
+        b.index: dask.delayed(_project_task, pure=True, nout=4 if residuals else 3)(
+            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32, residuals,
             dask_key_name=f"project-{token}-{b.index}")
         for b in blocks
     }
@@ -190,13 +197,21 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
     R = _named_tree(rs, stack_r, f"r-merge-{token}", split_every)
     terms = [dask.delayed(itemgetter(2))(outputs[b.index], dask_key_name=f"terms-{token}-{b.index}") for b in blocks]
     total = dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"error-terms-{token}")
-    return W, R, total
+    if not residuals:
+        return W, R, total
+    res_tiles = [[da.from_delayed(dask.delayed(itemgetter(3))(outputs[b.index], dask_key_name=f"res-{token}-{b.index}"),
+                                  shape=(b.y.stop - b.y.start, b.x.stop - b.x.start), dtype=np.float64)
+                  for b in row] for row in block_grid(blocks)]
+    return W, R, total, da.block(res_tiles)
 
 
 def rotate_store(W, rotation):
     """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data)."""
     rotation = np.asarray(rotation)
-    return W.map_blocks(rotate, rotation, dtype=W.dtype, name="rotate-v")
+    W = W.rechunk({2: -1})
+    # The rotation may keep fewer columns than W has (a rank chosen by target keeps a prefix).
+    return W.map_blocks(rotate, rotation, dtype=W.dtype, name="rotate-v",
+                        chunks=(W.chunks[0], W.chunks[1], (rotation.shape[1],)))
 
 
 def _evaluate_task(data, V, mean, US, block):

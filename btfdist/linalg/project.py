@@ -37,9 +37,12 @@ def _centred(block, mean):
     return block - mean.astype(block.dtype)[:, None]
 
 
-def project_and_measure(block, mean, U, *, block_index: int = 0):
+def project_and_measure(block, mean, U, *, block_index: int = 0, return_residuals: bool = False):
     """:func:`project`, plus the block's :class:`~btfdist.linalg.metrics.ErrorTerms` for the approximation
     ``mean + U U^T (block - mean)``, which is what the final factors reconstruct.
+
+    With ``return_residuals`` a third value is returned: each column's squared residual (s,), float64, from
+    which the error of every prefix of the final factors follows (:mod:`btfdist.linalg.rank`).
 
     The residual ``a - U W^T`` costs one more m x s x k product, a few percent of pass 1's work, and no
     extra pass over the data; its column norms are summed in float64. (Pythagoras,
@@ -65,6 +68,8 @@ def project_and_measure(block, mean, U, *, block_index: int = 0):
         centred_sq=float(xp.sum(col_sq)),
         peak=float(xp.max(xp.abs(block))),
     )
+    if return_residuals:
+        return W, terms, resid
     return W, terms
 
 
