@@ -198,7 +198,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
              reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
              progress: bool = False, config_file=None, target_rmse: float | None = None,
-             energy: float | None = None) -> xr.Dataset:
+             energy: float | None = None, texels=None, views=None, lights=None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -237,6 +237,12 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         projected with a few components more and verified exactly in pass 2; attrs ``rank_selection``
         records the estimate, the rank delivered and whether the target was met, and a
         :class:`btfdist.scene.TargetWarning` says when it was not or when the estimate was too small.
+    texels, views, lights : optional
+        Compress only part of the BTF (:mod:`btfdist.btf.crop`): ``texels`` ``"Y0:Y1,X0:X1"`` or a pair of
+        slices, ``views`` and ``lights`` ``"0:10,20"``, a slice or increasing indices. Only the chunks that
+        overlap the crop are read (``bytes_read`` counts their files); a view or light subset reads whole
+        chunks (they hold every direction) and keeps only its rows. attrs ``crop`` records the selection in
+        the raw BTF's indices; :func:`evaluate` applies it to the raw BTF.
 
     Returns
     -------
@@ -277,6 +283,11 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     target = scene.check_target(target_rmse, energy)
     ds, source_name = _as_btf(source)
     store = _chunk_store(source, opts["reader"])
+    from .btf.crop import Crop, apply_crop
+
+    crop = Crop.from_options(ds["btf"].shape, texels, views, lights)
+    full_cube_bytes = _cube(ds)[0].nbytes
+    ds, store, crop = apply_crop(ds, store, crop)
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
     n = ny * nx
@@ -349,7 +360,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 "versions": _versions(backend),
                 "timings_s": {"pass1_fit": t_fit, "pass2_project": t_proj},
                 "passes_over_data": 2,
-                "bytes_read": int(2 * cube.nbytes),
+                "bytes_read": int(2 * cube.nbytes) if crop is None else 2 * crop.bytes_read(store, blocks, ds),
+                **({} if crop is None else {"crop": {**crop.record(), "raw_bytes": int(full_cube_bytes)}}),
                 "source": source_name,
                 "error_report": report,
                 **({} if choice.record is None else {"rank_selection": choice.record}),
@@ -542,11 +554,15 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         centred energy), the sizes, ``n_blocks`` and ``seconds``. Every value is JSON (``allow_nan=False``).
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
+    store = _chunk_store(raw, reader or resolve("compress")["reader"])
+    if "crop" in comp.attrs and store is not None:
+        from .btf.crop import Crop, CroppedStore
+
+        store = CroppedStore(store, Crop.from_attrs(comp.attrs["crop"], store.shape))
     if plots is not None:
         from .btf.plots import check_plot_dir
 
         plots = check_plot_dir(_absolute(plots), [raw, compressed])
-    store = _chunk_store(raw, reader or resolve("compress")["reader"])
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
     with _in_this_process():
@@ -592,6 +608,10 @@ def check_evaluate_inputs(raw, compressed) -> tuple[xr.Dataset, xr.Dataset]:
     """Open and check a raw / compressed pair (shapes must agree) before any cluster work."""
     ds, _ = _as_btf(raw)
     comp = compressed if isinstance(compressed, xr.Dataset) else _open_compressed(compressed)
+    if "crop" in comp.attrs:   # compressed from part of the raw BTF: compare that part
+        from .btf.crop import Crop
+
+        ds = Crop.from_attrs(comp.attrs["crop"], ds["btf"].shape).apply(ds)
     row_shape = tuple(ds["btf"].shape[:3])
     ny, nx = ds["btf"].shape[3:]
     for name, shape in {"U": (*row_shape, None), "V": (ny, nx, None), "mean": row_shape}.items():

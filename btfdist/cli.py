@@ -263,11 +263,16 @@ def _close(client):
 @click.option("--energy", type=click.FloatRange(min=0, max=1, min_open=True), default=None, metavar="F",
               help="Deliver the smallest rank <= k that captures the fraction F (e.g. 0.999) of the centred "
                    "energy.")
+@click.option("--texels", default=None, metavar="Y0:Y1,X0:X1",
+              help="Compress only this texel rectangle (reads only the chunks that overlap it).")
+@click.option("--views", default=None, metavar="LIST",
+              help="Only these views, e.g. 0:10,20 (every chunk holds all directions: saves compute, not reads).")
+@click.option("--lights", default=None, metavar="LIST", help="Only these lights, e.g. 0:40.")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
 def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, target_rmse, energy,
-             overwrite, as_json, config_file, **cluster):
+             texels, views, lights, overwrite, as_json, config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
     import json
 
@@ -282,6 +287,11 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     if target_rmse is not None and energy is not None:
         raise click.UsageError("give --target-rmse or --energy, not both")
     ds = open_btf(raw)
+    from .btf.crop import Crop
+
+    crop = Crop.from_options(ds["btf"].shape, texels, views, lights)   # bad ranges: one line, before a cluster
+    if crop is not None:
+        ds = crop.apply(ds)
     n_view, n_light, n_channel, ny, nx = ds["btf"].shape
     check_rank(resolve("compress", {"k": k}, config_file=config_file)["k"], n_view * n_light * n_channel, ny * nx)
     replace = resolve("compress", {"overwrite": overwrite}, config_file=config_file)["overwrite"]
@@ -290,7 +300,8 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     try:
         ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
                  seed=seed, dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, client=client,
-                 progress=progress, target_rmse=target_rmse, energy=energy,
+                 progress=progress, target_rmse=target_rmse, energy=energy, texels=texels, views=views,
+                 lights=lights,
                  config_file=config_file)
     finally:
         _close(client)

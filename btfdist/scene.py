@@ -43,9 +43,18 @@ def diagnostics_report(total, ds, comp, S, plots, *, seconds: float, n_blocks: i
         plots, S=S, prefix_rmse=prefix, texel_rmse=texel_rmse, direction_rmse=direction_rmse,
         view_theta=ds["view_theta"].values if "view_theta" in ds.coords else None,
         light_theta=ds["light_theta"].values if "light_theta" in ds.coords else None,
-        energy=total.terms.centred_sq or None, title=title, inputs=inputs)
+        energy=total.terms.centred_sq or None, title=title, inputs=inputs, texel_origin=_origin(ds))
     report["plots"] = [str(p) for p in files]
     return report
+
+
+def _origin(ds) -> tuple[int, int]:
+    """Raw (y, x) of the first texel: the y and x coordinates where they are integer positions, else 0."""
+    out = []
+    for dim in ("y", "x"):
+        values = ds[dim].values if dim in ds.coords else None
+        out.append(int(values[0]) if values is not None and values.dtype.kind in "iu" else 0)
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -38,7 +38,8 @@ def _save(fig, path: Path, inputs) -> Path:
 
 
 def write_evaluation_plots(out_dir, *, S, prefix_rmse, texel_rmse, direction_rmse, view_theta=None,
-                           light_theta=None, energy: float | None = None, title: str = "", inputs=()) -> list[Path]:
+                           light_theta=None, energy: float | None = None, title: str = "", inputs=(),
+                           texel_origin=(0, 0)) -> list[Path]:
     """Write the four evaluation figures into ``out_dir`` (created if missing).
 
     Parameters
@@ -59,6 +60,8 @@ def write_evaluation_plots(out_dir, *, S, prefix_rmse, texel_rmse, direction_rms
         ``||M - mean||_F^2``: the spectrum figure then also shows the captured energy fraction.
     title : str
         Put above every figure (e.g. the store's name and k).
+    texel_origin : (int, int)
+        Raw texel (y, x) of the map's first texel (a cropped BTF's map is drawn at its raw positions).
     inputs : iterable
         Paths the PNGs may not overlap (the raw and compressed stores).
 
@@ -105,7 +108,9 @@ def write_evaluation_plots(out_dir, *, S, prefix_rmse, texel_rmse, direction_rms
     fig = Figure(figsize=(5.6, 4.6), dpi=100)
     ax = fig.add_subplot()
     texel_rmse = np.asarray(texel_rmse, dtype=np.float64)
-    image = ax.imshow(texel_rmse, origin="lower", interpolation="nearest", cmap="magma")
+    y0, x0 = texel_origin
+    extent = (x0 - 0.5, x0 + texel_rmse.shape[1] - 0.5, y0 - 0.5, y0 + texel_rmse.shape[0] - 0.5)
+    image = ax.imshow(texel_rmse, origin="lower", interpolation="nearest", cmap="magma", extent=extent)
     ax.set_xlabel("texel x")
     ax.set_ylabel("texel y")
     fig.colorbar(image, ax=ax, label="RMSE over all directions and channels")

@@ -38,7 +38,7 @@ def _block_data(cube, store, block: Block):
 def _load(data, block: Block, backend: str, dtype):
     """A block as an (m, s) matrix of ``dtype`` on the backend's device, and whether the task owns it (a
     fresh buffer it may overwrite, not a view of the caller's array)."""
-    if isinstance(data, ChunkStore):
+    if hasattr(data, "read_block"):   # a ChunkStore, or a CroppedStore over one
         matrix = data.read_block(block.y, block.x, device=backend == "cupy")
         return matrix.astype(dtype, copy=False), True
     source = data.reshape(data.shape[0], -1)
