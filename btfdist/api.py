@@ -372,7 +372,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             result = _compressed_dataset(ds, final, root.mean, V, row_shape, compute_dtype, attrs)
             t2 = time.perf_counter()
             if out is None:
-                result = result.compute()
+                result = result.compute(scheduler=cl)   # this run's cluster, not the newest client
                 result.attrs["timings_s"]["finish"] = time.perf_counter() - t2
                 result.attrs["timings_s"]["total"] = time.perf_counter() - t0
                 return result
