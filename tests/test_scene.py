@@ -282,3 +282,39 @@ def test_bad_crops_fail_before_any_work(tiled_raw, tmp_path, kwargs, error, matc
     with pytest.raises(error, match=match):
         btfdist.compress(path, tmp_path / "c.zarr", k=1, client=object(), **kwargs)
     assert not (tmp_path / "c.zarr").exists()
+
+
+# --------------------------------------------------------------------------------------------------------
+# the real CLI
+
+
+def test_cli_target_crop_and_plots(tiled_raw, tmp_path):
+    from _helpers import error_lines, run_cli
+
+    _, path = tiled_raw
+    out = tmp_path / "c.zarr"
+    r = run_cli("compress", path, out, "-k", 10, "--target-rmse", 1e-3, "--texels", "0:8,4:12", "--views", "1:4",
+                "--workers", 1, "--threads-per-worker", 2, "--json")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    sel = summary["rank_selection"]
+    assert sel["met"] and summary["error_report"]["abrdf_rmse"] <= 1e-3
+    assert len(summary["error_report"]["abrdf_rmse_prefix"]) == sel["k"] + 1
+    r = run_cli("evaluate", path, out, "--plots", tmp_path / "plots", "--workers", 1, "--json")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report["abrdf_rmse_prefix"][-1] == pytest.approx(summary["error_report"]["abrdf_rmse"], rel=1e-5)
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == sorted(
+        ["spectrum.png", "error_vs_rank.png", "texel_error.png", "direction_error.png"])
+    # A target the cap cannot meet: exit 0 with one warning line that says by how much.
+    r = run_cli("compress", path, tmp_path / "d.zarr", "-k", 2, "--target-rmse", 1e-9, "--workers", 1)
+    assert r.returncode == 0, r.stderr
+    warnings = [line for line in r.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and "not met" in warnings[0] and "short" in warnings[0]
+    # Bad crops and targets: one error line, exit non-zero, nothing written.
+    for args in (["--texels", "0:99,0:4"], ["--views", "2,1"], ["--target-rmse", 0.1, "--energy", 0.9],
+                 ["--energy", 1.5]):
+        r = run_cli("compress", path, tmp_path / "e.zarr", "-k", 2, *args)
+        assert r.returncode != 0 and len(error_lines(r.stderr)) == 1, (args, r.stderr)
+        assert "Traceback" not in r.stderr
+    assert not (tmp_path / "e.zarr").exists()
