@@ -198,7 +198,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
              reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
              progress: bool = False, config_file=None, target_rmse: float | None = None,
-             energy: float | None = None, texels=None, views=None, lights=None) -> xr.Dataset:
+             energy: float | None = None, texels=None, views=None, lights=None, color: str | None = None,
+             chroma_k: int | None = None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -243,6 +244,12 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         overlap the crop are read (``bytes_read`` counts their files); a view or light subset reads whole
         chunks (they hold every direction) and keeps only its rows. attrs ``crop`` records the selection in
         the raw BTF's indices; :func:`evaluate` applies it to the raw BTF.
+    color : {"ycocg", "ycbcr"}, optional
+        Decorrelate the colour first and give each channel its own rank: ``k`` for luma, ``chroma_k``
+        (default ``ceil(k / 4)``) for each chroma channel (:func:`btfdist.scene.compress_per_channel`;
+        the output is the per-channel variant of :mod:`btfdist.btf.percolor`).
+    chroma_k : int, optional
+        Components per chroma channel (with ``color``).
 
     Returns
     -------
@@ -273,6 +280,16 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     >>> if __name__ == "__main__":                                    # doctest: +SKIP
     ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
+    if color is not None:
+        from .scene import compress_per_channel
+
+        return compress_per_channel(
+            source, out, color=color, k=k, chroma_k=chroma_k, overwrite=overwrite, texels=texels, views=views,
+            lights=lights, client=client, cluster=cluster, progress=progress, config_file=config_file,
+            iters=iters, keep=keep, split_every=split_every, seed=seed, block_cols=block_cols, dtype=dtype,
+            backend=backend, reader=reader, tf32=tf32, target_rmse=target_rmse, energy=energy)
+    if chroma_k is not None:
+        raise ValueError("chroma_k needs a colour decorrelation (color='ycocg' or 'ycbcr'; CLI: --color)")
     opts = resolve("compress", dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed,
                                     block_cols=block_cols, dtype=dtype, overwrite=overwrite, reader=reader,
                                     tf32=tf32),
@@ -608,6 +625,10 @@ def check_evaluate_inputs(raw, compressed) -> tuple[xr.Dataset, xr.Dataset]:
     """Open and check a raw / compressed pair (shapes must agree) before any cluster work."""
     ds, _ = _as_btf(raw)
     comp = compressed if isinstance(compressed, xr.Dataset) else _open_compressed(compressed)
+    from .btf.percolor import as_joint, is_per_channel
+
+    if is_per_channel(comp):   # per-channel factors: their exactly equal joint RGB form
+        comp = as_joint(comp)
     if "crop" in comp.attrs:   # compressed from part of the raw BTF: compare that part
         from .btf.crop import Crop
 

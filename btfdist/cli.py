@@ -268,11 +268,15 @@ def _close(client):
 @click.option("--views", default=None, metavar="LIST",
               help="Only these views, e.g. 0:10,20 (every chunk holds all directions: saves compute, not reads).")
 @click.option("--lights", default=None, metavar="LIST", help="Only these lights, e.g. 0:40.")
+@click.option("--color", type=click.Choice(["ycocg", "ycbcr"]), default=None,
+              help="Decorrelate the colour first; luma gets k components, each chroma channel --chroma-k.")
+@click.option("--chroma-k", type=click.IntRange(min=1), default=None,
+              help="With --color: components per chroma channel [ceil(k/4)].")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
 def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, target_rmse, energy,
-             texels, views, lights, overwrite, as_json, config_file, **cluster):
+             texels, views, lights, color, chroma_k, overwrite, as_json, config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
     import json
 
@@ -286,6 +290,10 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     # Validate the input and k before starting a cluster.
     if target_rmse is not None and energy is not None:
         raise click.UsageError("give --target-rmse or --energy, not both")
+    if color is not None and (target_rmse is not None or energy is not None):
+        raise click.UsageError("--color takes k and --chroma-k, not --target-rmse / --energy")
+    if chroma_k is not None and color is None:
+        raise click.UsageError("--chroma-k needs --color")
     ds = open_btf(raw)
     from .btf.crop import Crop
 
@@ -301,12 +309,21 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
         ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
                  seed=seed, dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, client=client,
                  progress=progress, target_rmse=target_rmse, energy=energy, texels=texels, views=views,
-                 lights=lights,
+                 lights=lights, color=color, chroma_k=chroma_k,
                  config_file=config_file)
     finally:
         _close(client)
     summary = {"out": str(out), "parameters": ds.attrs["parameters"], "timings_s": ds.attrs["timings_s"],
                "bytes_read": ds.attrs["bytes_read"], "error_report": ds.attrs["error_report"]}
+    if color is not None:
+        summary["channel_ranks"] = ds.attrs["channel_ranks"]
+        if as_json:
+            click.echo(json.dumps(summary, indent=2, allow_nan=False))
+        else:
+            ranks = ", ".join(f"{c} {r}" for c, r in summary["channel_ranks"].items())
+            click.echo(f"wrote {out}: {color} with per-channel ranks {ranks}; {ds.attrs['passes_over_data']} passes; "
+                       f"`btfdist evaluate` gives the RGB error")
+        return
     if "rank_selection" in ds.attrs:
         summary["rank_selection"] = ds.attrs["rank_selection"]
         if "warning" in summary["rank_selection"]:   # the run's own warnings went to its log file

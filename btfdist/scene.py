@@ -248,3 +248,88 @@ def rank_from_pass2(client, W, residual_sq, final, terms, target, k_estimate, k_
     if choice.warning:
         warnings.warn(choice.warning, TargetWarning, stacklevel=3)
     return choice
+
+
+# --------------------------------------------------------------------------------------------------------
+# compress --color ycocg --chroma-k C
+
+
+def default_chroma_k(k: int) -> int:
+    """Components per chroma channel when only ``k`` (luma) is given: a quarter, at least 1.
+
+    >>> default_chroma_k(120), default_chroma_k(3)
+    (30, 1)
+    """
+    return max(1, math.ceil(k / 4))
+
+
+def compress_per_channel(source, out=None, *, color: str, k: int | None = None, chroma_k: int | None = None,
+                         overwrite: bool | None = None, texels=None, views=None, lights=None, client=None,
+                         cluster: dict | None = None, progress: bool = False, config_file=None, **options):
+    """:func:`btfdist.compress` with a colour decorrelation and per-channel ranks (:mod:`btfdist.btf.percolor`).
+
+    The luma channel gets ``k`` components, each chroma channel ``chroma_k``; every channel is compressed
+    on its own by the block method, so the data is read twice per channel (six passes in all).
+    ``options`` are the other options of :func:`btfdist.compress` (iters, keep, dtype, ...).
+
+    Returns
+    -------
+    xarray.Dataset
+        The per-channel compressed BTF (opened from ``out`` when given). attrs ``error_report`` holds each
+        channel's report in its own (decorrelated) units; :func:`btfdist.evaluate` measures the RGB error.
+    """
+    import xarray as xr
+
+    from .api import _absolute, _as_btf, _client_for, compress, write_compressed
+    from .btf.crop import Crop
+    from .btf.output import check_output
+    from .btf.percolor import check_color, per_channel_dataset, to_color
+    from .config import resolve
+
+    names, _ = check_color(color)
+    if options.get("target_rmse") is not None or options.get("energy") is not None:
+        raise ValueError("--target-rmse / --energy choose one rank; with --color give k and --chroma-k instead")
+    options = {key: v for key, v in options.items() if key not in ("target_rmse", "energy")}
+    opts = resolve("compress", {"k": k, "overwrite": overwrite}, config_file=config_file)
+    k = int(opts["k"])
+    chroma_k = default_chroma_k(k) if chroma_k is None else chroma_k
+    if isinstance(chroma_k, bool) or not isinstance(chroma_k, numbers.Integral) or chroma_k < 1:
+        raise ValueError(f"chroma_k must be a positive integer, got {chroma_k!r}")
+    ds, source_name = _as_btf(source)
+    crop = Crop.from_options(ds["btf"].shape, texels, views, lights)
+    if crop is not None:
+        crop = crop.with_layout(ds)
+        ds = crop.apply(ds)
+    mapped = to_color(ds, color)   # checks the channels are R, G, B
+    out = None if out is None else _absolute(out)
+    if out is not None:
+        check_output(out, [source], overwrite=bool(opts["overwrite"]))
+    ranks = {name: (k if i == 0 else int(chroma_k)) for i, name in enumerate(names)}
+    cluster_opts = resolve("cluster", cluster, config_file=config_file)
+    parts = {}
+    with _client_for(client, cluster_opts) as cl:
+        for i, name in enumerate(names):
+            parts[name] = compress(mapped.isel(channel=[i]), None, k=ranks[name], client=cl, progress=progress,
+                                   config_file=config_file, **options)
+    attrs = {
+        "title": "btfdist compressed BTF (per-channel ranks)",
+        "btfdist_version": parts[names[0]].attrs["btfdist_version"],
+        "parameters": {"color": color, "k": k, "chroma_k": int(chroma_k),
+                       **{name: parts[name].attrs["parameters"] for name in names}},
+        "versions": parts[names[0]].attrs["versions"],
+        "timings_s": {name: parts[name].attrs["timings_s"] for name in names},
+        "passes_over_data": 2 * len(names),
+        "bytes_read": int(sum(parts[name].attrs["bytes_read"] for name in names)),
+        "source": str(source_name),
+        "error_report": {"per_channel": {name: parts[name].attrs["error_report"] for name in names},
+                         "note": f"errors of each {color} channel in its own units; `btfdist evaluate` "
+                                 "gives the RGB error"},
+        "raw_attrs": parts[names[0]].attrs["raw_attrs"],
+        "row_order": "view,light", "column_order": "y,x",
+        **({} if crop is None else {"crop": crop.record()}),
+    }
+    result = per_channel_dataset(parts, color, attrs)
+    if out is None:
+        return result
+    write_compressed(result, out, overwrite=bool(opts["overwrite"]), inputs=[source])
+    return xr.open_zarr(out, consolidated=False)

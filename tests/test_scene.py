@@ -318,3 +318,87 @@ def test_cli_target_crop_and_plots(tiled_raw, tmp_path):
         assert r.returncode != 0 and len(error_lines(r.stderr)) == 1, (args, r.stderr)
         assert "Traceback" not in r.stderr
     assert not (tmp_path / "e.zarr").exists()
+
+
+# --------------------------------------------------------------------------------------------------------
+# per-channel ranks after a colour decorrelation
+
+
+def per_channel_lowrank_btf(rng, shape, ranks, color="ycocg"):
+    """An RGB BTF whose decorrelated channels have exactly the given ranks (about their means)."""
+    from btfdist.btf.percolor import COLOR_MODELS
+
+    nv, nl, _, ny, nx = shape
+    names, forward = COLOR_MODELS[color]
+    channels = []
+    for r in ranks:
+        M, *_ = matrix_with_spectrum(rng, nv * nl, ny * nx, np.logspace(0, -1, r), mean=rng.uniform(0.5, 1, nv * nl))
+        channels.append(M.reshape(nv, nl, ny, nx))
+    decorrelated = np.stack(channels, axis=2)
+    rgb = np.einsum("rc,vlcyx->vlryx", np.linalg.inv(forward), decorrelated)
+    ds = make_dataset(rgb, np.linspace(0, 60, nv), np.zeros(nv), np.linspace(0, 70, nl), np.linspace(-90, 90, nl))
+    return rgb, ds
+
+
+def test_as_joint_equals_the_per_channel_model(rng):
+    from btfdist.btf.decode import decode
+    from btfdist.btf.percolor import COLOR_MODELS, as_joint
+
+    names, forward = COLOR_MODELS["ycbcr"]
+    nv, nl, ny, nx, ks = 3, 4, 5, 6, (4, 2, 1)
+    comp = xr.Dataset(attrs={"model_variant": "per-channel", "color_model": "ycbcr", "color_channels": list(names),
+                             "to_rgb": np.linalg.inv(forward).tolist()})
+    channels = []
+    for name, kc in zip(names, ks):
+        U, S, V, mean = (rng.standard_normal((nv, nl, kc)), rng.uniform(1, 2, kc), rng.standard_normal((ny, nx, kc)),
+                         rng.standard_normal((nv, nl)))
+        comp[f"U_{name}"] = (("view", "light", f"component_{name}"), U)
+        comp[f"S_{name}"] = ((f"component_{name}",), S)
+        comp[f"V_{name}"] = (("y", "x", f"component_{name}"), V)
+        comp[f"mean_{name}"] = (("view", "light"), mean)
+        channels.append(mean[..., None, None] + np.einsum("vlk,k,yxk->vlyx", U, S, V))
+    expected = np.einsum("rc,cvlyx->vlryx", np.linalg.inv(forward), np.stack(channels))
+    joint = as_joint(comp)
+    got = joint["mean"].values[..., None, None] + np.einsum("vlck,k,yxk->vlcyx", joint.U.values, joint.S.values,
+                                                           joint.V.values)
+    assert np.max(np.abs(got - expected)) <= tol(np.float64, 64) * np.max(np.abs(expected))
+    assert np.max(np.abs(decode(comp).values - expected)) <= tol(np.float32, 8) * np.max(np.abs(expected))
+
+
+def test_per_channel_ranks_beat_rgb_at_equal_storage(client, tmp_path):
+    from _reference import dense_pca
+    from btfdist.btf.percolor import storage_values
+
+    rng = np.random.default_rng(13)
+    shape, ranks = (4, 5, 3, 12, 12), (5, 2, 2)
+    rgb, ds = per_channel_lowrank_btf(rng, shape, ranks)
+    path = write_btf(ds, tmp_path / "raw.zarr", tile=(12, 12))
+    out = btfdist.compress(path, tmp_path / "pc.zarr", k=5, color="ycocg", chroma_k=2, client=client,
+                           dtype="float64")
+    assert out.attrs["channel_ranks"] == {"Y": 5, "Co": 2, "Cg": 2}
+    report = btfdist.evaluate(path, tmp_path / "pc.zarr", client=client)
+    scale = float(np.max(np.abs(rgb)))
+    # Each channel has exactly its rank: the per-channel model reproduces the data to float64 rounding.
+    assert report["abrdf_rmse"] <= tol(np.float64, rounding_factor(60, 144) * 10) * scale
+    # The same storage spent on one joint RGB factorization: the exact truncated SVD at that rank is the best
+    # any joint model can do, and it is far from exact (the joint rank is 9, the storage buys fewer).
+    m, n = 60, 144
+    k_rgb = (storage_values(out) - m) // (m + n + 1)
+    assert k_rgb < sum(ranks)
+    M = rgb.reshape(m, n)
+    mean, U, S, V = dense_pca(M)
+    best_rgb = direct_prefix_rmse(M, mean, U[:, :k_rgb], S[:k_rgb], V[:, :k_rgb])[-1]
+    assert best_rgb > 1e3 * report["abrdf_rmse"]
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(chroma_k=2), "needs a colour decorrelation"),
+    (dict(color="lab"), "color must be one of"),
+    (dict(color="ycocg", chroma_k=0), "positive integer"),
+    (dict(color="ycocg", target_rmse=0.1), "choose one rank"),
+])
+def test_bad_colour_options(raw, tmp_path, kwargs, match):
+    _, path = raw
+    with pytest.raises(ValueError, match=match):
+        btfdist.compress(path, tmp_path / "c.zarr", k=2, client=object(), **kwargs)
+    assert not (tmp_path / "c.zarr").exists()

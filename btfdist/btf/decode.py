@@ -66,6 +66,10 @@ def decode(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=Non
     IndexError
         A selector out of range, naming the axis and its size.
     """
+    from .percolor import as_joint, is_per_channel
+
+    if is_per_channel(compressed):   # per-channel factors (colour decorrelated): the equal joint RGB form
+        compressed = as_joint(compressed)
     for name in ("U", "S", "V", "mean"):
         if name not in compressed:
             raise ValueError(f"not a compressed BTF: no variable {name!r}")

@@ -1,0 +1,138 @@
+"""Per-channel factors after a colour decorrelation (as Bonn's DFMF files store them): fewer components
+for chroma than for luma.
+
+The raw RGB BTF is mapped to a luma / chroma space by a 3 x 3 matrix ``T`` (``YCoCg``: Y = R/4 + G/2 + B/4,
+Co = R/2 - B/2, Cg = -R/4 + G/2 - B/4), and each decorrelated channel c gets its own factorization
+``mean_c + U_c diag(S_c) V_c^T`` with ``k_c`` components. The stored model (a "per-channel" compressed
+BTF) holds, per channel name c:
+
+    U_<c>[view, light, component_<c>], S_<c>[component_<c>], V_<c>[y, x, component_<c>], mean_<c>[view, light]
+
+and attrs ``model_variant = "per-channel"``, ``color_model``, ``color_channels`` (the names), ``to_rgb``
+(``T^-1``, 3 x 3, row-major) and ``channel_ranks``. :func:`as_joint` rewrites it exactly as the joint
+RGB form ``mean + (U S) V^T`` (U no longer orthonormal, S = 1), which :func:`btfdist.evaluate` and
+:func:`btfdist.btf.decode.decode` use.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import xarray as xr
+
+__all__ = ["COLOR_MODELS", "as_joint", "is_per_channel", "storage_values", "to_color", "per_channel_dataset"]
+
+# Forward matrices (RGB -> decorrelated), rows = output channels.
+COLOR_MODELS = {
+    "ycocg": (("Y", "Co", "Cg"), np.array([[0.25, 0.5, 0.25], [0.5, 0.0, -0.5], [-0.25, 0.5, -0.25]])),
+    # ITU-R BT.601 YCbCr without offsets (linear data; chroma centred on 0).
+    "ycbcr": (("Y", "Cb", "Cr"), np.array([[0.299, 0.587, 0.114], [-0.168736, -0.331264, 0.5],
+                                           [0.5, -0.418688, -0.081312]])),
+}
+
+
+def check_color(color: str) -> tuple[tuple[str, ...], np.ndarray]:
+    """(channel names, forward matrix) of a colour model; a ValueError naming the choices otherwise."""
+    if color not in COLOR_MODELS:
+        raise ValueError(f"color must be one of {sorted(COLOR_MODELS)}, got {color!r}")
+    return COLOR_MODELS[color]
+
+
+def to_color(ds: xr.Dataset, color: str) -> xr.Dataset:
+    """The raw BTF with its R, G, B channels mapped to ``color``'s channels (lazy for dask data).
+
+    Raises
+    ------
+    ValueError
+        If the BTF's channels are not exactly R, G, B.
+    """
+    names, forward = check_color(color)
+    channels = [str(c) for c in ds["channel"].values.tolist()]
+    if channels != ["R", "G", "B"]:
+        raise ValueError(f"a colour decorrelation needs channels R, G, B; this BTF has {channels}")
+    btf = ds["btf"]
+    dtype = np.promote_types(btf.dtype, np.float32)
+    matrix = xr.DataArray(forward.astype(dtype), dims=("out", "channel"), coords={"out": list(names)})
+    mapped = xr.dot(matrix, btf.astype(dtype), dim="channel").rename(out="channel").transpose(*btf.dims)
+    out = ds.copy()
+    out = out.drop_vars("btf").drop_vars("channel").assign_coords(channel=list(names))
+    out["btf"] = mapped.assign_coords(channel=list(names))
+    out.attrs = {**ds.attrs, "color_space": f"{color} of {ds.attrs.get('color_space', 'RGB')}"}
+    return out
+
+
+def is_per_channel(comp) -> bool:
+    """Whether a compressed BTF is the per-channel variant."""
+    return getattr(comp, "attrs", {}).get("model_variant") == "per-channel"
+
+
+def per_channel_dataset(parts: dict, color: str, attrs: dict) -> xr.Dataset:
+    """Assemble one per-channel compressed BTF from a joint compressed Dataset per decorrelated channel
+    (each compressed from that channel alone), in the order of ``color``'s channels."""
+    names, forward = check_color(color)
+    data_vars, coords = {}, {}
+    for name in names:
+        part = parts[name]
+        comp_dim = f"component_{name}"
+        data_vars[f"U_{name}"] = (("view", "light", comp_dim), part["U"].values[:, :, 0, :])
+        data_vars[f"S_{name}"] = ((comp_dim,), part["S"].values)
+        data_vars[f"V_{name}"] = (("y", "x", comp_dim), part["V"].values)
+        data_vars[f"mean_{name}"] = (("view", "light"), part["mean"].values[:, :, 0])
+        coords[comp_dim] = np.arange(part.sizes["component"])
+    first = parts[names[0]]
+    for name in ("view_theta", "view_phi", "light_theta", "light_phi", "y", "x"):
+        if name in first.coords:
+            coords[name] = first[name]
+    ranks = {name: int(parts[name].sizes["component"]) for name in names}
+    return xr.Dataset(data_vars, coords=coords, attrs={
+        **attrs, "model_variant": "per-channel", "color_model": color, "color_channels": list(names),
+        "to_rgb": np.linalg.inv(forward).tolist(), "channel_ranks": ranks,
+        "model": "rgb = to_rgb @ [mean_c + sum_j U_c[..., j] S_c[j] V_c[y, x, j] for c in color_channels]",
+    })
+
+
+def as_joint(comp: xr.Dataset) -> xr.Dataset:
+    """The per-channel model as an exactly equal joint RGB model ``U[view, light, channel, component]``
+    (with S folded in: S = 1), ``V[y, x, component]`` (components of all channels side by side) and
+    ``mean[view, light, channel]``. Lazy in V; U and the mean are small.
+
+    RGB channel r is ``sum_c to_rgb[r, c] (mean_c + U_c S_c V_c^T)``, so component j of channel c enters
+    channel r's rows of U with the weight ``to_rgb[r, c] S_c[j]``.
+    """
+    names = list(comp.attrs["color_channels"])
+    to_rgb = np.asarray(comp.attrs["to_rgb"], dtype=np.float64)
+    us, vs, means = [], [], []
+    for name in names:
+        U = np.asarray(comp[f"U_{name}"].values, dtype=np.float64)            # (view, light, k_c)
+        S = np.asarray(comp[f"S_{name}"].values, dtype=np.float64)
+        us.append(U * S)
+        vs.append(comp[f"V_{name}"].rename({f"component_{name}": "component"}))
+        means.append(np.asarray(comp[f"mean_{name}"].values, dtype=np.float64))
+    n_view, n_light = means[0].shape
+    total = sum(u.shape[2] for u in us)
+    U = np.zeros((n_view, n_light, 3, total))
+    start = 0
+    for c, u in enumerate(us):
+        for r in range(3):
+            U[:, :, r, start:start + u.shape[2]] = to_rgb[r, c] * u
+        start += u.shape[2]
+    mean = np.einsum("rc,cvl->vlr", to_rgb, np.stack(means))
+    V = xr.concat(vs, dim="component")
+    coords = {name: comp[name] for name in ("view_theta", "view_phi", "light_theta", "light_phi", "y", "x")
+              if name in comp.coords}
+    joint = xr.Dataset({"U": (("view", "light", "channel", "component"), U),
+                        "S": (("component",), np.ones(total)),
+                        "V": V.drop_vars([d for d in V.coords if d == "component"]).transpose("y", "x", "component"),
+                        "mean": (("view", "light", "channel"), mean)},
+                       coords={**coords, "channel": ["R", "G", "B"], "component": np.arange(total)},
+                       attrs=dict(comp.attrs))
+    joint.encoding.update(comp.encoding)
+    return joint
+
+
+def storage_values(comp: xr.Dataset) -> int:
+    """Numbers a compressed BTF stores (U, S, V and the mean), joint or per-channel: the storage measure
+    against which per-channel ranks are compared."""
+    names = ["U", "S", "V", "mean"]
+    if is_per_channel(comp):
+        names = [f"{v}_{c}" for c in comp.attrs["color_channels"] for v in ("U", "S", "V", "mean")]
+    return int(sum(comp[n].size for n in names))
