@@ -24,7 +24,7 @@ RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchm
 # 64^2 texels x the first 21 views and lights (m = 1323 < n = 4096), as a renderer's subset would be.
 SCENES = [("brick", 32, None, None), ("grass", 32, None, None), ("brick", 64, "0:21", "0:21"),
           ("gravel", 64, "0:21", "0:21")]
-RANKS = [(16, 2), (16, 4), (32, 4), (32, 8)]
+RANKS = [(16, 4), (32, 8)]
 
 
 def main():
@@ -72,7 +72,7 @@ def main():
                 below = max(1, (pc["storage"] - m) // (m + n + 1))
                 for k_rgb in sorted({below, below + 1}):
                     run(f"rgb joint k {k_rgb}", k=k_rgb)
-    meta = {"machine": platform.node(), "cpu": platform.processor() or platform.machine(),
+    meta = {"commit": os.environ.get("BENCH_COMMIT", ""), "machine": platform.node(), "cpu": platform.processor() or platform.machine(),
             "cores": os.cpu_count(), "cluster": f"LocalCluster {a.workers} x {a.threads} threads, NumPy",
             "noise": a.noise, "sampling": "ubo2003", "iters": 15, "dtype": "float32"}
     with open(a.out + ".json", "w") as f:
