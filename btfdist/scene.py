@@ -280,9 +280,12 @@ def compress_per_channel(source, out=None, *, color: str, k: int | None = None, 
     """
     import xarray as xr
 
-    from .api import _absolute, _as_btf, _client_for, compress, write_compressed
+    from .api import _client_for, compress
+    from .btf.compressed import write_compressed
     from .btf.crop import Crop
+    from .btf.layout import absolute
     from .btf.output import check_output
+    from .btf.reader import open_source
     from .btf.percolor import check_color, per_channel_dataset, to_color
     from .config import resolve
 
@@ -295,13 +298,13 @@ def compress_per_channel(source, out=None, *, color: str, k: int | None = None, 
     chroma_k = default_chroma_k(k) if chroma_k is None else chroma_k
     if isinstance(chroma_k, bool) or not isinstance(chroma_k, numbers.Integral) or chroma_k < 1:
         raise ValueError(f"chroma_k must be a positive integer, got {chroma_k!r}")
-    ds, source_name = _as_btf(source)
+    ds, source_name = open_source(source)
     crop = Crop.from_options(ds["btf"].shape, texels, views, lights)
     if crop is not None:
         crop = crop.with_layout(ds)
         ds = crop.apply(ds)
     mapped = to_color(ds, color)   # checks the channels are R, G, B
-    out = None if out is None else _absolute(out)
+    out = None if out is None else absolute(out)
     if out is not None:
         check_output(out, [source], overwrite=bool(opts["overwrite"]))
     ranks = {name: (k if i == 0 else int(chroma_k)) for i, name in enumerate(names)}

@@ -346,7 +346,7 @@ def test_as_joint_equals_the_per_channel_model(rng):
 
     names, forward = COLOR_MODELS["ycbcr"]
     nv, nl, ny, nx, ks = 3, 4, 5, 6, (4, 2, 1)
-    comp = xr.Dataset(attrs={"model_variant": "per-channel", "color_model": "ycbcr", "color_channels": list(names),
+    comp = xr.Dataset(attrs={"compressed_kind": "per-channel", "color_model": "ycbcr", "color_channels": list(names),
                              "to_rgb": np.linalg.inv(forward).tolist()})
     channels = []
     for name, kc in zip(names, ks):

@@ -172,7 +172,7 @@ class Crop:
         return {"texels": [self.y.start, self.y.stop, self.x.start, self.x.stop],
                 "views": None if self.views is None else self.views.tolist(),
                 "lights": None if self.lights is None else self.lights.tolist(),
-                "raw_shape": list(self.shape)}
+                "raw_shape": list(self.shape), "raw_bytes": int(np.prod(self.shape)) * self.itemsize}
 
     def apply(self, ds):
         """The cropped Dataset (lazy; the raw coordinates keep the original positions and directions)."""

@@ -8,7 +8,7 @@ BTF) holds, per channel name c:
 
     U_<c>[view, light, component_<c>], S_<c>[component_<c>], V_<c>[y, x, component_<c>], mean_<c>[view, light]
 
-and attrs ``model_variant = "per-channel"``, ``color_model``, ``color_channels`` (the names), ``to_rgb``
+and attrs ``compressed_kind = "per-channel"`` (:data:`KIND_PER_CHANNEL`), ``color_model``, ``color_channels`` (the names), ``to_rgb``
 (``T^-1``, 3 x 3, row-major) and ``channel_ranks``. :func:`as_joint` rewrites it exactly as the joint
 RGB form ``mean + (U S) V^T`` (U no longer orthonormal, S = 1), which :func:`btfdist.evaluate` and
 :func:`btfdist.btf.decode.decode` use.
@@ -19,7 +19,14 @@ from __future__ import annotations
 import numpy as np
 import xarray as xr
 
-__all__ = ["COLOR_MODELS", "as_joint", "is_per_channel", "storage_values", "to_color", "per_channel_dataset"]
+from .compressed import KIND_ATTR, CompressedKind, kind_of, register_kind
+from .layout import BTFFormatError
+
+__all__ = ["COLOR_MODELS", "KIND_PER_CHANNEL", "as_joint", "is_per_channel", "storage_values", "to_color",
+           "per_channel_dataset"]
+
+#: The kind (:data:`btfdist.btf.compressed.KIND_ATTR`) of a per-channel compressed BTF.
+KIND_PER_CHANNEL = "per-channel"
 
 # Forward matrices (RGB -> decorrelated), rows = output channels.
 COLOR_MODELS = {
@@ -61,8 +68,35 @@ def to_color(ds: xr.Dataset, color: str) -> xr.Dataset:
 
 
 def is_per_channel(comp) -> bool:
-    """Whether a compressed BTF is the per-channel variant."""
-    return getattr(comp, "attrs", {}).get("model_variant") == "per-channel"
+    """Whether a compressed BTF is the per-channel kind."""
+    return kind_of(comp) == KIND_PER_CHANNEL
+
+
+def _check_per_channel(ds) -> None:
+    """The per-channel kind's variables, named by attrs ``color_channels``, with consistent sizes."""
+    names = ds.attrs.get("color_channels")
+    to_rgb = ds.attrs.get("to_rgb")
+    if not isinstance(names, (list, tuple)) or len(names) != 3 or np.shape(to_rgb) != (3, 3):
+        raise BTFFormatError("per-channel compressed BTF needs attrs color_channels (3 names) and to_rgb (3 x 3)")
+    sizes = {}
+    for name in names:
+        comp = f"component_{name}"
+        for var, dims in ((f"U_{name}", ("view", "light", comp)), (f"S_{name}", (comp,)),
+                          (f"V_{name}", ("y", "x", comp)), (f"mean_{name}", ("view", "light"))):
+            if var not in ds.variables:
+                raise BTFFormatError(f"per-channel compressed BTF has no {var}")
+            if tuple(ds[var].dims) != dims:
+                raise BTFFormatError(f"per-channel compressed {var} has dims {ds[var].dims}, expected {dims}")
+            for dim in dims:
+                if sizes.setdefault(dim, ds[var].sizes[dim]) != ds[var].sizes[dim]:
+                    raise BTFFormatError(f"per-channel compressed {var} has {dim} of size {ds[var].sizes[dim]}, "
+                                         f"others {sizes[dim]}")
+
+
+register_kind(CompressedKind(
+    KIND_PER_CHANNEL, variables={}, check=_check_per_channel,
+    description="per-channel ranks after a colour decorrelation: rgb = to_rgb @ [mean_c + U_c S_c V_c^T]",
+))
 
 
 def per_channel_dataset(parts: dict, color: str, attrs: dict) -> xr.Dataset:
@@ -84,7 +118,7 @@ def per_channel_dataset(parts: dict, color: str, attrs: dict) -> xr.Dataset:
             coords[name] = first[name]
     ranks = {name: int(parts[name].sizes["component"]) for name in names}
     return xr.Dataset(data_vars, coords=coords, attrs={
-        **attrs, "model_variant": "per-channel", "color_model": color, "color_channels": list(names),
+        **attrs, KIND_ATTR: KIND_PER_CHANNEL, "color_model": color, "color_channels": list(names),
         "to_rgb": np.linalg.inv(forward).tolist(), "channel_ranks": ranks,
         "model": "rgb = to_rgb @ [mean_c + sum_j U_c[..., j] S_c[j] V_c[y, x, j] for c in color_channels]",
     })
@@ -124,7 +158,7 @@ def as_joint(comp: xr.Dataset) -> xr.Dataset:
                         "V": V.drop_vars([d for d in V.coords if d == "component"]).transpose("y", "x", "component"),
                         "mean": (("view", "light", "channel"), mean)},
                        coords={**coords, "channel": ["R", "G", "B"], "component": np.arange(total)},
-                       attrs=dict(comp.attrs))
+                       attrs={key: v for key, v in comp.attrs.items() if key != KIND_ATTR})
     joint.encoding.update(comp.encoding)
     return joint
 

@@ -11,10 +11,11 @@ import dask.array as da
 import numpy as np
 from dask.base import tokenize
 
-from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, rotate, stack_r,
-                      tree_reduce)
+from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, reconstruct, rotate,
+                      stack_r, tree_reduce)
 from ..btf.chunks import ChunkStore
 from ..linalg._backend import is_cupy, namespace, to_numpy
+from ..linalg._validation import first_non_finite
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
 from .blocks import Block, block_grid
@@ -52,18 +53,13 @@ def _load(data, block: Block, backend: str, dtype):
 
 def check_block_finite(data, block: Block, row_shape) -> None:
     """Raise ValueError naming the first NaN/Inf of a block (an (m, by, bx) or (m, by*bx) array, NumPy or
-    CuPy) by view, light, channel and texel."""
-    xp = namespace(data)
-    finite = xp.isfinite(data)
-    if bool(finite.all()):
+    CuPy) by view, light, channel and texel (the scan is :func:`btfdist.linalg._validation.first_non_finite`)."""
+    found = first_non_finite(data.reshape(data.shape[0], -1))
+    if found is None:
         return
-    count = int(finite.size - int(xp.count_nonzero(finite)))
-    width = block.x.stop - block.x.start
-    row, col = np.unravel_index(int(xp.argmin(finite.ravel())), (data.shape[0], finite.size // data.shape[0]))
-    yy, xx = divmod(int(col), width)
+    count, row, col, kind = found
+    yy, xx = divmod(col, block.x.stop - block.x.start)
     view, light, channel = np.unravel_index(row, row_shape)
-    value = float(data.reshape(data.shape[0], -1)[row, col])
-    kind = "NaN" if np.isnan(value) else ("+Inf" if value > 0 else "-Inf")
     raise ValueError(
         f"{block.label()} contains {count} non-finite value(s); the first is {kind} at view {view}, "
         f"light {light}, channel {channel}, texel y={block.y.start + yy}, x={block.x.start + xx}"
@@ -172,8 +168,8 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
     rotation); R, the delayed R factor of all of W (a tree of small QRs); terms, the delayed summed
     :class:`~btfdist.linalg.ErrorTerms`. Compute them together so each block is read once.
 
-    With ``residuals`` a fourth value follows: a float64 dask array (ny, nx) of each texel's squared
-    residual, from which the error of every prefix of the final factors is exact
+    With ``residuals`` a fourth value follows: a delayed float64 NumPy array (ny, nx) of each texel's
+    squared residual, from which the error of every prefix of the final factors is exact
     (:func:`btfdist.graph.diagnostics.build_prefix_rmse`).
     """
     k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
@@ -199,10 +195,19 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
     total = dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"error-terms-{token}")
     if not residuals:
         return W, R, total
-    res_tiles = [[da.from_delayed(dask.delayed(itemgetter(3))(outputs[b.index], dask_key_name=f"res-{token}-{b.index}"),
-                                  shape=(b.y.stop - b.y.start, b.x.stop - b.x.start), dtype=np.float64)
-                  for b in row] for row in block_grid(blocks)]
-    return W, R, total, da.block(res_tiles)
+    # Delayed, not a dask array: array graph optimization would fuse copies of the project tasks into it.
+    res = [dask.delayed(itemgetter(3))(outputs[b.index], dask_key_name=f"res-{token}-{b.index}") for b in blocks]
+    shape = (int(cube.shape[1]), int(cube.shape[2]))
+    residual_map = dask.delayed(_residual_map, pure=True)(res, [(b.y, b.x) for b in blocks], shape,
+                                                          dask_key_name=f"residual-map-{token}")
+    return W, R, total, residual_map
+
+
+def _residual_map(tiles, places, shape):
+    out = np.empty(shape, dtype=np.float64)
+    for tile, (ys, xs) in zip(tiles, places):
+        out[ys, xs] = tile
+    return out
 
 
 def rotate_store(W, rotation):
@@ -214,21 +219,23 @@ def rotate_store(W, rotation):
                         chunks=(W.chunks[0], W.chunks[1], (rotation.shape[1],)))
 
 
-def _evaluate_task(data, V, mean, US, block):
+def _evaluate_task(data, V, mean, U, S, block):
     m, _ = _load(data, block, "numpy", np.promote_types(data.dtype, np.float32))
-    approx = mean[:, None] + US @ V.reshape(-1, V.shape[-1]).T
+    approx = reconstruct(mean, U, S, V.reshape(-1, V.shape[-1]))
     return error_terms(m, approx, mean)
 
 
-def build_evaluate(cube, blocks: list[Block], mean, US, V, *, store: ChunkStore | None = None):
-    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + (U S) V^T`` against the cube, one
-    ``evaluate-block`` task per block. ``mean`` (m,) and ``US`` (m, k) float64 are arrays or scattered
-    futures; V is a dask array (ny, nx, k)."""
-    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, US)
+def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStore | None = None):
+    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + U diag(S) V^T``
+    (:func:`btfdist.linalg.reconstruct`) against the cube, one ``evaluate-block`` task per block. ``mean``
+    (m,), ``U`` (m, k) and ``S`` (k,), float64, are arrays or scattered futures; V is a dask array
+    (ny, nx, k)."""
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, S)
     mean_d = _shared(mean, f"eval-mean-{token}")
-    us_d = _shared(US, f"eval-us-{token}")
+    u_d = _shared(U, f"eval-u-{token}")
+    s_d = _shared(S, f"eval-s-{token}")
     terms = [
-        dask.delayed(_evaluate_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, us_d, b,
+        dask.delayed(_evaluate_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, u_d, s_d, b,
                                                 dask_key_name=f"evaluate-block-{token}-{b.index}")
         for b in blocks
     ]

@@ -57,12 +57,12 @@ class Diagnostics:
         return self.prefix_sum_rmse / self.terms.n_columns
 
 
-def _diagnostics_task(data, V, mean, US, block: Block) -> Diagnostics:
+def _diagnostics_task(data, V, mean, U, S, block: Block) -> Diagnostics:
     m, _ = _load(data, block, "numpy", np.promote_types(data.dtype, np.float32))
+    US = np.asarray(U, dtype=np.float64) * np.asarray(S, dtype=np.float64)[None, :]
     W = V.reshape(-1, V.shape[-1]).astype(np.float64).T    # (k, s): V^T; the model is mean + (U S) W
-    b = m.astype(np.float64)
     approx = mean[:, None] + US @ W
-    resid = b - approx
+    resid = m.astype(np.float64) - approx
     terms = error_terms(m, approx, mean)
     prefix_sq = prefix_column_residuals(resid, US, W)   # exact for any left factor, so (U S) and V^T do
     by, bx = block.y.stop - block.y.start, block.x.stop - block.x.start
@@ -70,18 +70,19 @@ def _diagnostics_task(data, V, mean, US, block: Block) -> Diagnostics:
                        ((block.y, block.x, prefix_sq[-1].reshape(by, bx)),))
 
 
-def build_diagnostics(cube, blocks: list[Block], mean, US, V, *, store=None):
-    """Delayed summed :class:`Diagnostics` of ``mean + (U S) V^T`` against the cube, one
+def build_diagnostics(cube, blocks: list[Block], mean, U, S, V, *, store=None):
+    """Delayed summed :class:`Diagnostics` of ``mean + U diag(S) V^T`` against the cube, one
     ``diagnose-block`` task per block (arguments as :func:`btfdist.graph.compress.build_evaluate`).
 
     The per-prefix errors are exact for any U (they do not assume orthonormal columns); each task costs
     about twice an ``evaluate-block`` task (one more m x k product with the block).
     """
-    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, US, "diagnostics")
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, S, "diagnostics")
     mean_d = _shared(mean, f"diag-mean-{token}")
-    us_d = _shared(US, f"diag-us-{token}")
+    u_d = _shared(U, f"diag-u-{token}")
+    s_d = _shared(S, f"diag-s-{token}")
     parts = [
-        dask.delayed(_diagnostics_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, us_d, b,
+        dask.delayed(_diagnostics_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, u_d, s_d, b,
                                                    dask_key_name=f"diagnose-block-{token}-{b.index}")
         for b in blocks
     ]
