@@ -311,9 +311,17 @@ def test_cli_target_crop_and_plots(tiled_raw, tmp_path):
     assert r.returncode == 0, r.stderr
     warnings = [line for line in r.stderr.splitlines() if line.startswith("warning:")]
     assert len(warnings) == 1 and "not met" in warnings[0] and "short" in warnings[0]
+    # Per-channel ranks: the summary names them, evaluate reads the per-channel store.
+    r = run_cli("compress", path, tmp_path / "pc.zarr", "-k", 3, "--color", "ycocg", "--chroma-k", 1, "--workers", 1,
+                "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["channel_ranks"] == {"Y": 3, "Co": 1, "Cg": 1}
+    r = run_cli("evaluate", path, tmp_path / "pc.zarr", "--workers", 1, "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["n_components"] == 5
     # Bad crops and targets: one error line, exit non-zero, nothing written.
     for args in (["--texels", "0:99,0:4"], ["--views", "2,1"], ["--target-rmse", 0.1, "--energy", 0.9],
-                 ["--energy", 1.5]):
+                 ["--energy", 1.5], ["--chroma-k", 2], ["--color", "ycocg", "--energy", 0.9]):
         r = run_cli("compress", path, tmp_path / "e.zarr", "-k", 2, *args)
         assert r.returncode != 0 and len(error_lines(r.stderr)) == 1, (args, r.stderr)
         assert "Traceback" not in r.stderr
