@@ -7,12 +7,12 @@ in :mod:`btfdist.btf.compressed`, outputs in :mod:`btfdist.btf.output`), block p
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import dask
 import dask.array as da
 import numpy as np
 import xarray as xr
@@ -37,28 +37,12 @@ __all__ = ["compress", "evaluate", "open_btf", "check_compress_inputs", "check_e
 _MOVED = (auto_block_columns, check_written_v, v_norm_tolerance, WrittenDataError, write_compressed)  # noqa: F841
 
 
-@contextlib.contextmanager
 def _client_for(client, cluster_options: dict):
     """The given client, else the current one, else a new cluster from the resolved ``cluster`` options
-    (closed on exit)."""
-    if client is not None:
-        yield client
-        return
-    from distributed import get_client
+    (closed on exit): :func:`btfdist.cluster.use_client`."""
+    from .cluster import use_client
 
-    with contextlib.suppress(ValueError):
-        yield get_client()
-        return
-    from .cluster import client_from_options
-
-    made = client_from_options(cluster_options)
-    try:
-        yield made
-    finally:
-        cluster = made.cluster
-        made.close()
-        if cluster is not None:
-            cluster.close()
+    return use_client(client, cluster_options)
 
 
 def _versions(backend: str) -> dict:
@@ -180,9 +164,17 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         Zarr store to write the compressed BTF to (atomically: a temporary sibling renamed into place), made
         absolute like ``source``. Before the rename, V is read back in this process and checked against pass
         2 (:func:`check_written_v`). Without ``out`` the result is computed into memory.
-    k, iters, keep, split_every, seed, block_cols, dtype, overwrite
-        As in ``btfdist.yaml`` (section ``compress``); None takes the configured default. Checked against
+    k, iters, keep, split_every, seed, block_cols : int, optional
+        As in ``btfdist.yaml`` (section ``compress``): components (120), EM-PCA iterations per block (15),
+        components each merge keeps (2k), children per merge node (2), the seed (0) and texels per block
+        (from the workers' memory). None takes the configured default. Checked against
         :data:`btfdist.config.OPTIONS` (e.g. ``iters >= 1``).
+    dtype : {"float32", "float64"}, optional
+        Dtype of the large products (configured default float32).
+    overwrite : bool, optional
+        Replace an existing ``out`` that btfdist wrote (configured default false).
+    backend : {"numpy", "cupy"}, optional
+        Array library of the workers' blocks (default: CuPy on a ``gpu`` cluster, else NumPy).
     reader : {"auto", "zarr"}, optional
         How blocks are read from a store: "auto" (default) reads the chunk files of the layouts btfdist
         writes itself, with many threads and, on GPU workers, through pinned memory with nvCOMP decoding
@@ -190,14 +182,12 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     tf32 : bool, optional
         GPU only: float32 products on TF32 tensor cores (faster, inputs rounded to 10-bit mantissas; the error
         against float32 is in the README). Default from the config (false).
-    backend : {"numpy", "cupy"}, optional
-        Array library of the workers' blocks (default: CuPy on a ``gpu`` cluster, else NumPy).
     client : distributed.Client, optional
         Cluster to run on; default the current client, else a new one from ``cluster`` options (section
         ``cluster`` of the config: workers, memory_limit, scheduler, gpu, ...).
     cluster : dict, optional
         Options of the ``cluster`` section for a new cluster (and ``pause-timeout`` for any).
-    progress : bool
+    progress : bool, default False
         Draw progress bars on stderr.
     config_file : path, optional
         YAML file of options (sections ``compress`` and ``cluster``).
@@ -303,9 +293,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
         k_project, k_estimate = (k, None) if target is None else scene.projection_rank(root, k, m, n, target)
         basis = leading_basis(root, k_project, opts["seed"])
-        # U and the mean go to every worker once, instead of riding inside the graph.
-        mean_f, u_f = cl.scatter([root.mean, basis], broadcast=True)
-        W, R, terms, resid = build_projection(cube, blocks, mean_f, u_f, split_every=opts["split-every"],
+        # U and the mean are one graph key each (not scattered data): a worker that dies holding the only copy
+        # is then recomputed from the graph instead of failing the pass ("already forgotten").
+        W, R, terms, resid = build_projection(cube, blocks, root.mean, basis, split_every=opts["split-every"],
                                               backend=backend, dtype=compute_dtype, n_components=k_project,
                                               store=store, tf32=bool(opts["tf32"]), residuals=True)
         scratch = None if out is None else Scratch(out, "W.zarr")  # marked: a killed run's is cleaned up later
@@ -359,7 +349,10 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 check_written_v(path, np.asarray(final.S), compute_dtype)
                 _finish_attrs(path, t2, t0)
 
-            write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source], before_commit=before_commit)
+            # Unfused, V's tasks keep their rotate-v prefix on the dashboard (da.store fuses its sources).
+            with dask.config.set({"optimization.fuse.active": False}):
+                write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source],
+                                 before_commit=before_commit)
         except OSError as exc:
             if exc.errno is None or exc.filename is not None:
                 raise
@@ -381,14 +374,16 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         The raw BTF.
     compressed : path or xarray.Dataset
         A ``btfdist compress`` output.
-    client, cluster
+    client : distributed.Client, optional
+        As in :func:`compress`.
+    cluster : dict, optional
         As in :func:`compress`.
     block_cols : int, optional
         Texels per block; default from the workers' memory (:data:`EVALUATE_BYTES_PER_VALUE` per value) and
         at least one block per worker thread where the chunks allow it.
     reader : {"auto", "zarr"}, optional
         As in :func:`compress`.
-    progress : bool
+    progress : bool, default False
         Draw a progress bar on stderr.
     plots : path, optional
         A folder for the figures of :func:`btfdist.btf.plots.write_evaluation_plots` (spectrum, error against
@@ -432,13 +427,13 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         largest = max(b.n_columns for b in blocks)
         res.check_fits(EVALUATE_BYTES_PER_VALUE * m * largest,
                        f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
-        mean_f, u_f, s_f = cl.scatter([mean, U, S], broadcast=True)
+        # graph keys, as in compress: recomputed if the workers holding them die
         if plots is None:
-            terms, prefix = build_evaluate(cube, blocks, mean_f, u_f, s_f, V, store=store), "evaluate-block"
+            terms, prefix = build_evaluate(cube, blocks, mean, U, S, V, store=store), "evaluate-block"
         else:
             from .graph.diagnostics import build_diagnostics
 
-            terms, prefix = build_diagnostics(cube, blocks, mean_f, u_f, s_f, V, store=store), "diagnose-block"
+            terms, prefix = build_diagnostics(cube, blocks, mean, U, S, V, store=store), "diagnose-block"
         (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix=prefix,
                                               n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                               show=progress, pause_timeout=cluster_opts["pause-timeout"])

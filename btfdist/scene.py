@@ -23,7 +23,29 @@ __all__ = ["RankChoice", "Target", "TargetWarning", "check_target", "choose_rank
 def diagnostics_report(total, ds, comp, S, plots, *, seconds: float, n_blocks: int, inputs=()) -> dict:
     """The evaluate report from summed :class:`~btfdist.graph.diagnostics.Diagnostics`, and its figures.
 
-    Adds to the usual report ``abrdf_rmse_prefix`` (k + 1 values, k' = 0..k) and ``plots`` (the files).
+    Parameters
+    ----------
+    total : btfdist.graph.diagnostics.Diagnostics
+        The summed measures of every block.
+    ds : xarray.Dataset
+        The raw BTF (cropped as the compressed one).
+    comp : xarray.Dataset
+        The compressed BTF (joint form).
+    S : numpy.ndarray of shape (k,)
+        Its singular values.
+    plots : pathlib.Path
+        The folder for the figures.
+    seconds : float
+        The evaluate pass's time.
+    n_blocks : int
+        Blocks of that pass.
+    inputs : iterable
+        Paths the figures may not overlap.
+
+    Returns
+    -------
+    dict
+        The usual report plus ``abrdf_rmse_prefix`` (k + 1 values, k' = 0..k) and ``plots`` (the files).
     """
     from .btf.plots import write_evaluation_plots
 
@@ -64,18 +86,46 @@ def _origin(ds) -> tuple[int, int]:
 @dataclass(frozen=True)
 class Target:
     """What a scene requires of the compression: an ABRDF RMSE at most ``value`` (``kind="abrdf_rmse"``) or
-    a captured energy fraction at least ``value`` (``kind="energy"``)."""
+    a captured energy fraction at least ``value`` (``kind="energy"``).
+
+    Parameters
+    ----------
+    kind : {"abrdf_rmse", "energy"}
+        What is measured.
+    value : float
+        The bound.
+    """
 
     kind: str
     value: float
 
     def describe(self) -> str:
+        """The target in words, for messages.
+
+        Returns
+        -------
+        str
+        """
         return f"ABRDF RMSE <= {self.value:.6g}" if self.kind == "abrdf_rmse" else \
             f"captured energy >= {self.value:.6g}"
 
 
 def check_target(target_rmse=None, energy=None) -> Target | None:
     """The target from ``compress``'s arguments (None: a fixed k), checked: a clear error for bad values.
+
+    Parameters
+    ----------
+    target_rmse : float, optional
+        An ABRDF RMSE to reach.
+    energy : float, optional
+        A captured energy fraction to reach, in (0, 1].
+
+    Returns
+    -------
+    Target or None
+
+    Examples
+    --------
 
     >>> check_target(energy=0.999)
     Target(kind='energy', value=0.999)
@@ -118,6 +168,10 @@ def projection_rank(root, k_cap: int, n_rows: int, n_columns: int, target: Targe
         ``energy``.
     k_cap : int
         The most components the run may deliver (``k``).
+    n_rows, n_columns : int
+        m and n.
+    target : Target
+        What the scene requires.
 
     Returns
     -------
@@ -139,7 +193,19 @@ def _replace_terms(terms, residual_sq: float, sum_column_rmse: float):
 
 @dataclass(frozen=True)
 class RankChoice:
-    """The outcome of choosing k: the rank delivered, its error report, the record for attrs, a warning."""
+    """The outcome of choosing k: the rank delivered, its error report, the record for attrs, a warning.
+
+    Parameters
+    ----------
+    k : int
+        The rank delivered.
+    report : dict
+        Its error report, with every prefix's errors.
+    record : dict or None
+        attrs ``rank_selection`` (None for a fixed k).
+    warning : str or None
+        What the user must hear (a missed target, an estimate pass 2 corrected).
+    """
 
     k: int
     report: dict
@@ -221,7 +287,19 @@ def choose_rank(terms, S, prefix_sum, target: Target | None, k_estimate: int | N
 
 
 def truncate(final, k: int):
-    """The first ``k`` components of a :class:`~btfdist.linalg.Projection` (U, S and the V rotation)."""
+    """The first ``k`` components of a :class:`~btfdist.linalg.Projection` (U, S and the V rotation).
+
+    Parameters
+    ----------
+    final : btfdist.linalg.Projection
+        The finished pass 2.
+    k : int
+        Components to keep.
+
+    Returns
+    -------
+    btfdist.linalg.Projection
+    """
     if k == final.S.shape[0]:
         return final
     return dataclasses.replace(final, U=final.U[:, :k], S=final.S[:k], rotation=final.rotation[:, :k])

@@ -45,6 +45,23 @@ def _check_slice(s: slice, size: int, what: str) -> slice:
 def parse_texels(texels, ny: int, nx: int) -> tuple[slice, slice] | None:
     """``"Y0:Y1,X0:X1"`` (or a pair of slices) as two checked slices; None for None.
 
+    Parameters
+    ----------
+    texels : str, (slice, slice) or None
+        The crop: rows, then columns.
+    ny, nx : int
+        The BTF's texel rows and columns.
+
+    Returns
+    -------
+    (slice, slice) or None
+        Non-empty ranges inside the BTF.
+
+    Raises
+    ------
+    ValueError, IndexError
+        Malformed, or out of range / empty.
+
     >>> parse_texels("2:6,0:4", 8, 8)
     (slice(2, 6, None), slice(0, 4, None))
     >>> parse_texels("2:6", 8, 8)
@@ -67,6 +84,25 @@ def parse_indices(selector, size: int, what: str) -> np.ndarray | None:
     """Indices from ``"0:10,20,31"`` (ranges and single indices), a slice or a sequence of ints; None for None.
 
     They must be increasing without repeats (the order of the rows in the model follows the store's).
+
+    Parameters
+    ----------
+    selector : str, slice, sequence of int or None
+        What to keep.
+    size : int
+        Length of the axis.
+    what : str
+        The axis's name, for messages ("views").
+
+    Returns
+    -------
+    numpy.ndarray of int64 or None
+        The indices.
+
+    Raises
+    ------
+    ValueError, IndexError, TypeError
+        Malformed, not increasing, empty or out of range.
 
     >>> parse_indices("0:3,7", 10, "views").tolist()
     [0, 1, 2, 7]
@@ -111,7 +147,7 @@ def parse_indices(selector, size: int, what: str) -> np.ndarray | None:
 class Crop:
     """A texel rectangle and view / light subsets of a raw BTF (None: all of that axis).
 
-    Attributes
+    Parameters
     ----------
     y, x : slice
         Texel rows and columns (always set; the whole axis when not cropped).
@@ -119,6 +155,10 @@ class Crop:
         Increasing indices into the raw BTF's views and lights.
     shape : tuple
         The raw BTF's (view, light, channel, y, x) shape.
+    raw_tile : tuple of int
+        The raw store's chunk tile (ty, tx) (set by :meth:`with_layout`).
+    itemsize : int
+        Bytes per value of the raw store.
     """
 
     y: slice
@@ -145,7 +185,17 @@ class Crop:
         return None if crop.is_everything else crop
 
     def with_layout(self, ds) -> Crop:
-        """The same crop, knowing the raw store's chunk tile and dtype (for :meth:`bytes_read`)."""
+        """The same crop, knowing the raw store's chunk tile and dtype (for :meth:`bytes_read`).
+
+        Parameters
+        ----------
+        ds : xarray.Dataset
+            The raw (uncropped) BTF.
+
+        Returns
+        -------
+        Crop
+        """
         data = ds["btf"].data
         tile = (data.chunks[3][0], data.chunks[4][0]) if hasattr(data, "chunks") and data.chunks else self.shape[3:]
         return dataclasses.replace(self, raw_tile=tuple(int(t) for t in tile), itemsize=int(ds["btf"].dtype.itemsize))
@@ -168,14 +218,30 @@ class Crop:
         return (self.views is None and self.lights is None and self.y == slice(0, ny) and self.x == slice(0, nx))
 
     def record(self) -> dict:
-        """JSON attrs: what was kept, in the raw BTF's indices."""
+        """JSON attrs: what was kept, in the raw BTF's indices.
+
+        Returns
+        -------
+        dict
+            ``texels`` [y0, y1, x0, x1], ``views``, ``lights`` (None: all), ``raw_shape``, ``raw_bytes``.
+        """
         return {"texels": [self.y.start, self.y.stop, self.x.start, self.x.stop],
                 "views": None if self.views is None else self.views.tolist(),
                 "lights": None if self.lights is None else self.lights.tolist(),
                 "raw_shape": list(self.shape), "raw_bytes": int(np.prod(self.shape)) * self.itemsize}
 
     def apply(self, ds):
-        """The cropped Dataset (lazy; the raw coordinates keep the original positions and directions)."""
+        """The cropped Dataset (lazy; the raw coordinates keep the original positions and directions).
+
+        Parameters
+        ----------
+        ds : xarray.Dataset
+            The raw BTF.
+
+        Returns
+        -------
+        xarray.Dataset
+        """
         sel = {"y": self.y, "x": self.x}
         if self.views is not None:
             sel["view"] = self.views
@@ -186,7 +252,21 @@ class Crop:
     def bytes_read(self, store, blocks, ds) -> int:
         """Bytes one pass over ``blocks`` (in crop coordinates) reads: the chunk files it touches (a
         :class:`CroppedStore`), else the decoded size of the raw chunks that overlap the crop (what
-        zarr-python reads: whole chunks)."""
+        zarr-python reads: whole chunks).
+
+        Parameters
+        ----------
+        store : CroppedStore or None
+            The chunk reader the blocks use, if any.
+        blocks : list of btfdist.graph.blocks.Block
+            The blocks of one pass.
+        ds : xarray.Dataset
+            The cropped BTF.
+
+        Returns
+        -------
+        int
+        """
         if isinstance(store, CroppedStore):
             return store.bytes_read(blocks)
         n_view, n_light, n_channel, ny, nx = self.shape
@@ -196,7 +276,13 @@ class Crop:
         return int(touched_y * touched_x * n_view * n_light * n_channel * ty * tx * self.itemsize)
 
     def rows(self) -> np.ndarray | None:
-        """Rows of the raw matrix M (view, light, channel in C order) that the crop keeps; None: all."""
+        """Rows of the raw matrix M (view, light, channel in C order) that the crop keeps.
+
+        Returns
+        -------
+        numpy.ndarray or None
+            None: all rows.
+        """
         if self.views is None and self.lights is None:
             return None
         n_view, n_light, n_channel = self.shape[:3]
@@ -209,7 +295,15 @@ class Crop:
 @dataclass(frozen=True)
 class CroppedStore:
     """A :class:`~btfdist.btf.chunks.ChunkStore` seen through a :class:`Crop`: blocks are given in the
-    crop's texel coordinates, read as whole chunks of the store and cut to the crop's texels and rows."""
+    crop's texel coordinates, read as whole chunks of the store and cut to the crop's texels and rows.
+
+    Parameters
+    ----------
+    base : btfdist.btf.chunks.ChunkStore
+        The raw store's chunk files.
+    crop : Crop
+        What to keep.
+    """
 
     base: object
     crop: Crop
@@ -232,7 +326,21 @@ class CroppedStore:
         return gy, gx, ay, ax
 
     def read_block(self, ys: slice, xs: slice, *, device: bool = False, threads: int | None = None):
-        """The block of cropped texels ``ys`` x ``xs`` as an (m', by * bx) matrix (m' rows of the crop)."""
+        """The block of cropped texels ``ys`` x ``xs`` as an (m', by * bx) matrix (m' rows of the crop).
+
+        Parameters
+        ----------
+        ys, xs : slice
+            Texel rows and columns in the crop's coordinates.
+        device : bool
+            Return a CuPy array (read as :meth:`btfdist.btf.chunks.ChunkStore.read_block` does).
+        threads : int, optional
+            Concurrent chunk reads.
+
+        Returns
+        -------
+        numpy.ndarray or cupy.ndarray
+        """
         gy, gx, ay, ax = self._aligned(ys, xs)
         block = self.base.read_block(ay, ax, device=device, threads=threads)
         block = block.reshape(block.shape[0], ay.stop - ay.start, ax.stop - ax.start)
@@ -245,7 +353,17 @@ class CroppedStore:
 
     def bytes_read(self, blocks) -> int:
         """Bytes of the chunk files that reading ``blocks`` (crop coordinates) once touches, from their sizes
-        on disk (a compressed chunk counts its compressed size)."""
+        on disk (a compressed chunk counts its compressed size).
+
+        Parameters
+        ----------
+        blocks : list of btfdist.graph.blocks.Block
+            Blocks in the crop's coordinates.
+
+        Returns
+        -------
+        int
+        """
         seen = set()
         total = 0
         for b in blocks:
@@ -259,7 +377,21 @@ class CroppedStore:
 
 def apply_crop(ds, store, crop: Crop | None):
     """``(ds, store, crop)`` restricted to ``crop`` (unchanged for None): the store, if any, becomes a
-    :class:`CroppedStore`, the crop learns the raw layout (:meth:`Crop.with_layout`)."""
+    :class:`CroppedStore`, the crop learns the raw layout (:meth:`Crop.with_layout`).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        The raw BTF.
+    store : btfdist.btf.chunks.ChunkStore or None
+        Its chunk reader, if any.
+    crop : Crop or None
+        What to keep.
+
+    Returns
+    -------
+    (xarray.Dataset, CroppedStore or None, Crop or None)
+    """
     if crop is None:
         return ds, store, None
     crop = crop.with_layout(ds)
@@ -273,7 +405,19 @@ def _on_device(rows):
 
 
 def store_bytes(path, name: str = "btf") -> int:
-    """Bytes of all chunk files of the array ``name`` in the store at ``path`` (what an uncropped pass reads)."""
+    """Bytes of all chunk files of the array ``name`` in the store at ``path`` (what an uncropped pass reads).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The store.
+    name : str
+        The array.
+
+    Returns
+    -------
+    int
+    """
     total = 0
     for root, _, files in os.walk(os.path.join(path, name)):
         total += sum(os.stat(os.path.join(root, f)).st_size for f in files if f != "zarr.json")

@@ -47,6 +47,18 @@ def check_color(color: str) -> tuple[tuple[str, ...], np.ndarray]:
 def to_color(ds: xr.Dataset, color: str) -> xr.Dataset:
     """The raw BTF with its R, G, B channels mapped to ``color``'s channels (lazy for dask data).
 
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        The raw BTF, channels R, G, B.
+    color : {"ycocg", "ycbcr"}
+        The colour model (:data:`COLOR_MODELS`).
+
+    Returns
+    -------
+    xarray.Dataset
+        The same BTF with channels named by the colour model.
+
     Raises
     ------
     ValueError
@@ -68,7 +80,17 @@ def to_color(ds: xr.Dataset, color: str) -> xr.Dataset:
 
 
 def is_per_channel(comp) -> bool:
-    """Whether a compressed BTF is the per-channel kind."""
+    """Whether a compressed BTF is the per-channel kind.
+
+    Parameters
+    ----------
+    comp : xarray.Dataset
+        A compressed BTF.
+
+    Returns
+    -------
+    bool
+    """
     return kind_of(comp) == KIND_PER_CHANNEL
 
 
@@ -101,7 +123,22 @@ register_kind(CompressedKind(
 
 def per_channel_dataset(parts: dict, color: str, attrs: dict) -> xr.Dataset:
     """Assemble one per-channel compressed BTF from a joint compressed Dataset per decorrelated channel
-    (each compressed from that channel alone), in the order of ``color``'s channels."""
+    (each compressed from that channel alone), in the order of ``color``'s channels.
+
+    Parameters
+    ----------
+    parts : dict of str to xarray.Dataset
+        Per channel name, its one-channel ``"pca"`` compressed BTF.
+    color : str
+        The colour model.
+    attrs : dict
+        The store's attributes (parameters, reports, ...).
+
+    Returns
+    -------
+    xarray.Dataset
+        The per-channel compressed BTF.
+    """
     names, forward = check_color(color)
     data_vars, coords = {}, {}
     for name in names:
@@ -131,6 +168,16 @@ def as_joint(comp: xr.Dataset) -> xr.Dataset:
 
     RGB channel r is ``sum_c to_rgb[r, c] (mean_c + U_c S_c V_c^T)``, so component j of channel c enters
     channel r's rows of U with the weight ``to_rgb[r, c] S_c[j]``.
+
+    Parameters
+    ----------
+    comp : xarray.Dataset
+        A per-channel compressed BTF.
+
+    Returns
+    -------
+    xarray.Dataset
+        A ``"pca"``-shaped compressed BTF (U, S, V, mean) that reconstructs the same RGB values.
     """
     names = list(comp.attrs["color_channels"])
     to_rgb = np.asarray(comp.attrs["to_rgb"], dtype=np.float64)
@@ -165,7 +212,17 @@ def as_joint(comp: xr.Dataset) -> xr.Dataset:
 
 def storage_values(comp: xr.Dataset) -> int:
     """Numbers a compressed BTF stores (U, S, V and the mean), joint or per-channel: the storage measure
-    against which per-channel ranks are compared."""
+    against which per-channel ranks are compared.
+
+    Parameters
+    ----------
+    comp : xarray.Dataset
+        A compressed BTF.
+
+    Returns
+    -------
+    int
+    """
     names = ["U", "S", "V", "mean"]
     if is_per_channel(comp):
         names = [f"{v}_{c}" for c in comp.attrs["color_channels"] for v in ("U", "S", "V", "mean")]

@@ -21,6 +21,22 @@ def check_plot_dir(out_dir, inputs=()) -> Path:
     """Refuse a plot folder that is a file, or whose PNGs would overlap an input, before any work.
 
     Existing PNGs of these names are replaced (as ``btfdist show`` does); anything else in the folder stays.
+
+    Parameters
+    ----------
+    out_dir : str or path-like
+        The folder.
+    inputs : iterable
+        Paths the PNGs may not overlap.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    NotADirectoryError, OutputError
+        ``out_dir`` is a file, or a PNG would lie inside an input.
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -60,10 +76,10 @@ def write_evaluation_plots(out_dir, *, S, prefix_rmse, texel_rmse, direction_rms
         ``||M - mean||_F^2``: the spectrum figure then also shows the captured energy fraction.
     title : str
         Put above every figure (e.g. the store's name and k).
-    texel_origin : (int, int)
-        Raw texel (y, x) of the map's first texel (a cropped BTF's map is drawn at its raw positions).
     inputs : iterable
         Paths the PNGs may not overlap (the raw and compressed stores).
+    texel_origin : (int, int)
+        Raw texel (y, x) of the map's first texel (a cropped BTF's map is drawn at its raw positions).
 
     Returns
     -------

@@ -52,8 +52,22 @@ def _load(data, block: Block, backend: str, dtype):
 
 
 def check_block_finite(data, block: Block, row_shape) -> None:
-    """Raise ValueError naming the first NaN/Inf of a block (an (m, by, bx) or (m, by*bx) array, NumPy or
-    CuPy) by view, light, channel and texel (the scan is :func:`btfdist.linalg._validation.first_non_finite`)."""
+    """Raise ValueError naming the first NaN/Inf of a block by view, light, channel and texel.
+
+    Parameters
+    ----------
+    data : array of shape (m, by, bx) or (m, by * bx), NumPy or CuPy
+        The block as read (scanned on its device, :func:`btfdist.linalg._validation.first_non_finite`).
+    block : Block
+        Where it lies.
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``.
+
+    Raises
+    ------
+    ValueError
+        With the count of non-finite values and the first one's place.
+    """
     found = first_non_finite(data.reshape(data.shape[0], -1))
     if found is None:
         return
@@ -68,7 +82,13 @@ def check_block_finite(data, block: Block, row_shape) -> None:
 
 def set_tf32(on: bool) -> None:
     """Let CuPy's float32 products use the tensor cores' TF32 mode (10-bit mantissa inputs, float32
-    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice."""
+    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice.
+
+    Parameters
+    ----------
+    on : bool
+        TF32 on or off.
+    """
     from cupy._core import _routines_linalg
 
     # COMPUTE_TYPE_TF32 (7) / COMPUTE_TYPE_DEFAULT (1) of cupy/_core/_routines_linalg.pyx, as CUPY_TF32 sets
@@ -96,12 +116,38 @@ def _to_host(space: Eigenspace) -> Eigenspace:
                       float(to_numpy(space.energy)))
 
 
-def _named_tree(items, func, prefix: str, split_every: int, *args):
-    """tree_reduce over delayed values with readable, unique task keys ``prefix-<level>-<j>``."""
+_NUMBER_WORDS = ("zero one two three four five six seven eight nine ten eleven twelve thirteen fourteen fifteen "
+                 "sixteen seventeen eighteen nineteen").split()
+_TENS_WORDS = "twenty thirty forty fifty sixty seventy eighty ninety".split()
+
+
+def level_word(level: int) -> str:
+    """A tree level spelled in words, so that it survives in a task's prefix (dask's ``key_split`` drops a
+    key's words from the first one with a digit: ``merge-2-...`` would show as ``merge``).
+
+    >>> level_word(1), level_word(21)
+    ('one', 'twenty-one')
+    """
+    if level < 20:
+        return _NUMBER_WORDS[level]
+    tens, units = divmod(level, 10)
+    if level >= 100:
+        raise ValueError(f"a merge tree of {level} levels: split-every or the blocks are wrong")
+    return _TENS_WORDS[tens - 2] + (f"-{_NUMBER_WORDS[units]}" if units else "")
+
+
+def _named_tree(items, func, prefix: str, token: str, split_every: int, *args):
+    """tree_reduce over delayed values with readable, unique task keys ``<prefix>-<level>-<token>-<j>``: the
+    level (in words, 1 above the leaves) is part of the prefix the dashboard shows (``merge-two``)."""
     counter = itertools.count()
+    levels = {}
 
     def combine(group):
-        return dask.delayed(func, pure=True)(list(group), *args, dask_key_name=f"{prefix}-{next(counter)}")
+        level = 1 + max(levels.get(getattr(item, "key", None), 0) for item in group)
+        node = dask.delayed(func, pure=True)(list(group), *args,
+                                             dask_key_name=f"{prefix}-{level_word(level)}-{token}-{next(counter)}")
+        levels[node.key] = level
+        return node
 
     return tree_reduce(items, combine, split_every)
 
@@ -109,14 +155,43 @@ def _named_tree(items, func, prefix: str, split_every: int, *args):
 def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, keep: int | None = None,
               split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32,
               store: ChunkStore | None = None, tf32: bool = False):
-    """Pass 1: one ``empca-block`` task per block and a ``merge`` tree over them.
+    """Pass 1: one ``empca-block`` task per block and a tree of merges over them (task prefixes
+    ``merge-one``, ``merge-two``, ... by level).
 
-    With ``store`` (the cube's own chunk files), each block task reads its chunks itself instead of receiving
-    them through dask; ``cube`` then only gives shapes. ``tf32`` lets the float32 products of CuPy blocks
-    use TF32 tensor cores.
+    Building it computes nothing.
 
-    Returns a delayed host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean. Building it
-    computes nothing.
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        The raw BTF (:func:`btfdist.btf.reader.as_cube`).
+    blocks : list of Block
+        The plan (:func:`~btfdist.graph.blocks.plan_blocks`).
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``, for error messages.
+    k : int
+        Components per block.
+    iters : int, default 15
+        EM-PCA iterations per block.
+    keep : int, optional
+        Components each merge keeps (default 2k).
+    split_every : int, default 2
+        Children per merge node.
+    seed : int, default 0
+        Seeds every block's start together with its index.
+    backend : {"numpy", "cupy"}, default "numpy"
+        Array library of the block tasks.
+    dtype : numpy dtype, default float32
+        Dtype of the big products.
+    store : ChunkStore, optional
+        The cube's own chunk files: each block task reads its chunks itself instead of receiving them
+        through dask (``cube`` then only gives shapes).
+    tf32 : bool, default False
+        Let the float32 products of CuPy blocks use TF32 tensor cores.
+
+    Returns
+    -------
+    dask.delayed.Delayed
+        Of the host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean.
     """
     _check_backend(backend, tf32)
     keep = 2 * k if keep is None else keep
@@ -128,7 +203,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
             dask_key_name=f"empca-block-{token}-{b.index}")
         for b in blocks
     ]
-    root = _named_tree(spaces, _merge_task, f"merge-{token}", split_every, keep)
+    root = _named_tree(spaces, _merge_task, "merge", token, split_every, keep)
     return dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
 
 
@@ -161,16 +236,46 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
                      tf32: bool = False, residuals: bool = False):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
 
-    ``mean`` and ``U`` are arrays (delayed once into the graph) or futures of them scattered to the
-    workers (then pass ``n_components``). ``store`` and ``tf32`` as in :func:`build_fit`.
+    Compute the three results together so each block is read once.
 
-    Returns ``(W, R, terms)``: W, a dask array (ny, nx, k) of the projections (V S before the final
-    rotation); R, the delayed R factor of all of W (a tree of small QRs); terms, the delayed summed
-    :class:`~btfdist.linalg.ErrorTerms`. Compute them together so each block is read once.
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        As in :func:`build_fit`.
+    blocks : list of Block
+        As in :func:`build_fit`.
+    mean : array of shape (m,) or a future of one
+        The global mean (an array is delayed once into the graph; a future, already scattered to the
+        workers, keeps it out of the graph).
+    U : array of shape (m, k) or a future of one
+        The basis to project on.
+    split_every : int, default 2
+        Children per node of the R-factor tree.
+    backend : {"numpy", "cupy"}, default "numpy"
+        As in :func:`build_fit`.
+    dtype : numpy dtype, default float32
+        As in :func:`build_fit`.
+    n_components : int, optional
+        k, needed when ``U`` is a future.
+    store : ChunkStore, optional
+        As in :func:`build_fit`.
+    tf32 : bool, default False
+        As in :func:`build_fit`.
+    residuals : bool, default False
+        Also return each texel's squared residual (a fourth value).
 
-    With ``residuals`` a fourth value follows: a delayed float64 NumPy array (ny, nx) of each texel's
-    squared residual, from which the error of every prefix of the final factors is exact
-    (:func:`btfdist.graph.diagnostics.build_prefix_rmse`).
+    Returns
+    -------
+    W : dask.array.Array of shape (ny, nx, k)
+        The projections (V S before the final rotation).
+    R : dask.delayed.Delayed
+        The R factor of all of W (a tree of small QRs).
+    terms : dask.delayed.Delayed
+        The summed :class:`~btfdist.linalg.ErrorTerms`.
+    residual_map : dask.delayed.Delayed
+        Only with ``residuals``: a float64 NumPy array (ny, nx) of each texel's squared residual, from which
+        the error of every prefix of the final factors is exact
+        (:func:`btfdist.graph.diagnostics.build_prefix_rmse`).
     """
     k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
     _check_backend(backend, tf32)
@@ -190,7 +295,7 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
               for b in row] for row in block_grid(blocks)]
     W = da.block(tiles)
     rs = [dask.delayed(itemgetter(1))(outputs[b.index], dask_key_name=f"r-{token}-{b.index}") for b in blocks]
-    R = _named_tree(rs, stack_r, f"r-merge-{token}", split_every)
+    R = _named_tree(rs, stack_r, "r-merge", token, split_every)
     terms = [dask.delayed(itemgetter(2))(outputs[b.index], dask_key_name=f"terms-{token}-{b.index}") for b in blocks]
     total = dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"error-terms-{token}")
     if not residuals:
@@ -211,12 +316,36 @@ def _residual_map(tiles, places, shape):
 
 
 def rotate_store(W, rotation):
-    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data)."""
+    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data), one
+    ``rotate-v`` task per block of W.
+
+    The layer is a plain (materialized) one, not a blockwise ``map_blocks``: dask fuses blockwise layers into
+    the writer's tasks (and ``da.store`` optimizes its sources itself), which would rename them, so the
+    dashboard would never show V being made.
+
+    Parameters
+    ----------
+    W : dask.array.Array of shape (ny, nx, k)
+        The projections of pass 2.
+    rotation : array of shape (k, k)
+        :attr:`btfdist.linalg.Projection.rotation`.
+
+    Returns
+    -------
+    dask.array.Array of shape (ny, nx, k)
+    """
+    from dask.highlevelgraph import HighLevelGraph
+
     rotation = np.asarray(rotation)
-    W = W.rechunk({2: -1})
+    if W.numblocks[-1] != 1:
+        W = W.rechunk({W.ndim - 1: -1})
     # The rotation may keep fewer columns than W has (a rank chosen by target keeps a prefix).
-    return W.map_blocks(rotate, rotation, dtype=W.dtype, name="rotate-v",
-                        chunks=(W.chunks[0], W.chunks[1], (rotation.shape[1],)))
+    # A name of its own per W and rotation: two runs on one client must not share keys.
+    name = f"rotate-v-{tokenize(W, rotation)}"
+    layer = {(name, *index): (rotate, (W.name, *index), rotation) for index in np.ndindex(*W.numblocks)}
+    graph = HighLevelGraph.from_collections(name, layer, dependencies=[W])
+    chunks = (*W.chunks[:-1], (rotation.shape[1],))
+    return da.Array(graph, name, chunks, meta=W._meta)
 
 
 def _evaluate_task(data, V, mean, U, S, block):
@@ -226,10 +355,31 @@ def _evaluate_task(data, V, mean, U, S, block):
 
 
 def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStore | None = None):
-    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + U diag(S) V^T``
-    (:func:`btfdist.linalg.reconstruct`) against the cube, one ``evaluate-block`` task per block. ``mean``
-    (m,), ``U`` (m, k) and ``S`` (k,), float64, are arrays or scattered futures; V is a dask array
-    (ny, nx, k)."""
+    """The error of ``mean + U diag(S) V^T`` (:func:`btfdist.linalg.reconstruct`) against the cube, one
+    ``evaluate-block`` task per block.
+
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        As in :func:`build_fit`.
+    blocks : list of Block
+        As in :func:`build_fit`.
+    mean : array of shape (m,) or a future of one
+        float64.
+    U : array of shape (m, k) or a future of one
+        float64.
+    S : array of shape (k,) or a future of one
+        float64.
+    V : dask.array.Array of shape (ny, nx, k)
+        The compressed BTF's V.
+    store : ChunkStore, optional
+        As in :func:`build_fit`.
+
+    Returns
+    -------
+    dask.delayed.Delayed
+        Of the summed :class:`~btfdist.linalg.ErrorTerms`.
+    """
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, S)
     mean_d = _shared(mean, f"eval-mean-{token}")
     u_d = _shared(U, f"eval-u-{token}")

@@ -23,7 +23,7 @@ from .compress import _block_data, _load, _shared
 class Diagnostics:
     """Summed measures of a reconstruction over column blocks (``a + b`` joins disjoint blocks).
 
-    Attributes
+    Parameters
     ----------
     terms : ErrorTerms
         The error report's sums at the full rank.
@@ -46,14 +46,29 @@ class Diagnostics:
                            self.prefix_sum_rmse + other.prefix_sum_rmse, self.tiles + other.tiles)
 
     def texel_sq(self, ny: int, nx: int) -> np.ndarray:
-        """The (ny, nx) map of squared residuals per texel (NaN where no block covered a texel)."""
+        """The (ny, nx) map of squared residuals per texel (NaN where no block covered a texel).
+
+        Parameters
+        ----------
+        ny, nx : int
+            The texel grid.
+
+        Returns
+        -------
+        numpy.ndarray of shape (ny, nx)
+        """
         out = np.full((ny, nx), np.nan)
         for ys, xs, tile in self.tiles:
             out[ys, xs] = tile
         return out
 
     def prefix_abrdf_rmse(self) -> np.ndarray:
-        """ABRDF RMSE of every prefix k' = 0..k (index k')."""
+        """ABRDF RMSE of every prefix k' = 0..k (index k').
+
+        Returns
+        -------
+        numpy.ndarray of shape (k + 1,)
+        """
         return self.prefix_sum_rmse / self.terms.n_columns
 
 
@@ -76,6 +91,28 @@ def build_diagnostics(cube, blocks: list[Block], mean, U, S, V, *, store=None):
 
     The per-prefix errors are exact for any U (they do not assume orthonormal columns); each task costs
     about twice an ``evaluate-block`` task (one more m x k product with the block).
+
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        The raw BTF as a cube.
+    blocks : list of btfdist.graph.blocks.Block
+        The column blocks.
+    mean : array of shape (m,)
+        The model's mean (float64).
+    U : array of shape (m, k)
+        Its left factor.
+    S : array of shape (k,)
+        Its singular values.
+    V : dask.array.Array of shape (ny, nx, k)
+        Its right factor.
+    store : ChunkStore or CroppedStore, optional
+        The chunk reader the blocks use.
+
+    Returns
+    -------
+    dask.delayed.Delayed
+        The summed :class:`Diagnostics`.
     """
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, S, "diagnostics")
     mean_d = _shared(mean, f"diag-mean-{token}")
@@ -103,6 +140,22 @@ def build_prefix_rmse(W, residual_sq, rotation, n_rows: int):
     ``W`` (ny, nx, k') and ``residual_sq`` (ny, nx) are pass 2's dask arrays (projections on the merged
     basis and each texel's squared residual); ``rotation`` maps W to the final basis scaled by S
     (:attr:`btfdist.linalg.Projection.rotation` times S). Reads W once, never the data.
+
+    Parameters
+    ----------
+    W : dask.array.Array of shape (ny, nx, k')
+        Pass 2's projections.
+    residual_sq : dask.array.Array of shape (ny, nx)
+        Each texel's squared residual at k' components.
+    rotation : array of shape (k', k)
+        Maps a row of W to that texel's row of V S.
+    n_rows : int
+        m.
+
+    Returns
+    -------
+    dask.delayed.Delayed
+        The (k + 1,) sums.
     """
     rotation = np.asarray(rotation, dtype=np.float64)
     W = W.rechunk({2: -1})

@@ -88,7 +88,17 @@ def prefix_column_residuals_projected(residual_sq, W):
 def prefix_sum_rmse(prefix_sq, n_rows: int) -> np.ndarray:
     """Per prefix, ``sum_j sqrt(prefix_sq[k', j] / m)``: the block's share of the ABRDF RMSE times n.
 
-    Returns a float64 NumPy array of shape (k + 1,) (small: the block's columns are summed on its device).
+    Parameters
+    ----------
+    prefix_sq : array of shape (k + 1, s)
+        Squared residuals per prefix and column (NumPy or CuPy).
+    n_rows : int
+        m.
+
+    Returns
+    -------
+    numpy.ndarray of shape (k + 1,), float64
+        Summed on the array's device, returned on the host (small).
     """
     xp = namespace(prefix_sq)
     total = xp.sum(xp.sqrt(prefix_sq / float(n_rows)), axis=1)
@@ -97,7 +107,24 @@ def prefix_sum_rmse(prefix_sq, n_rows: int) -> np.ndarray:
 
 def frobenius_prefix(residual_sq: float, S) -> np.ndarray:
     """``||M - M_k'||_F^2`` for k' = 0..k: the residual at k plus the trailing ``S_j^2`` (exact when U is
-    orthonormal and V comes from the projection)."""
+    orthonormal and V comes from the projection).
+
+    Parameters
+    ----------
+    residual_sq : float
+        ``||M - M_k||_F^2``.
+    S : array of shape (k,)
+        The singular values.
+
+    Returns
+    -------
+    numpy.ndarray of shape (k + 1,)
+
+    Examples
+    --------
+    >>> frobenius_prefix(1.0, [2.0, 1.0]).tolist()
+    [6.0, 2.0, 1.0]
+    """
     s2 = np.square(np.asarray(S, dtype=np.float64))
     tail = np.concatenate([np.cumsum(s2[::-1])[::-1], [0.0]])
     return float(residual_sq) + tail
@@ -152,6 +179,22 @@ def estimate_rank(S, energy: float, n_rows: int, n_columns: int, *, target_rmse:
 def pick_rank(values, target: float, *, at_least: bool = False) -> int | None:
     """Smallest index k' with ``values[k'] <= target`` (or ``>=`` with ``at_least``); None if there is none.
 
+    Parameters
+    ----------
+    values : array-like
+        Per rank k', the error (or the captured energy with ``at_least``).
+    target : float
+        What to reach.
+    at_least : bool
+        Look for ``values >= target`` instead.
+
+    Returns
+    -------
+    int or None
+
+    Examples
+    --------
+
     >>> pick_rank([0.5, 0.2, 0.1, 0.05], 0.1)
     2
     >>> pick_rank([0.0, 0.9, 0.99], 0.999, at_least=True) is None
@@ -163,5 +206,17 @@ def pick_rank(values, target: float, *, at_least: bool = False) -> int | None:
 
 
 def rms_from_sq(residual_sq, n_rows: int, n_columns: int) -> float:
-    """Root mean square of a residual with squared Frobenius norm ``residual_sq``."""
+    """Root mean square of a residual with squared Frobenius norm ``residual_sq``.
+
+    Parameters
+    ----------
+    residual_sq : float
+        ``||M - M~||_F^2``.
+    n_rows, n_columns : int
+        m and n.
+
+    Returns
+    -------
+    float
+    """
     return math.sqrt(max(float(residual_sq), 0.0) / (n_rows * n_columns))
