@@ -78,6 +78,8 @@ class CompressInputs:
         The resolved ``compress`` options, with ``k`` and ``keep`` checked against the matrix.
     out : pathlib.Path or None
         The absolute output path, checked.
+    crop : btfdist.btf.crop.Crop or None
+        The texel crop and view / light subsets (``ds``, ``cube`` and ``store`` are restricted to it).
     """
 
     ds: xr.Dataset
@@ -87,9 +89,11 @@ class CompressInputs:
     store: object
     options: dict
     out: Path | None
+    crop: object = None
 
 
-def check_compress_inputs(source, out=None, *, config_file=None, **options) -> CompressInputs:
+def check_compress_inputs(source, out=None, *, config_file=None, texels=None, views=None, lights=None,
+                          **options) -> CompressInputs:
     """Open and check everything :func:`compress` reads and writes, before any cluster work.
 
     :func:`compress` starts with it; the CLI calls it before it starts a cluster, so a bad input is a
@@ -103,6 +107,8 @@ def check_compress_inputs(source, out=None, *, config_file=None, **options) -> C
         As in :func:`compress`.
     config_file : path, optional
         As in :func:`compress`.
+    texels, views, lights : optional
+        As in :func:`compress`: the crop is checked and applied.
     **options
         The ``compress`` options of :func:`compress` (``k``, ``keep``, ``overwrite``, ``reader``, ...);
         None takes the configured default.
@@ -125,6 +131,9 @@ def check_compress_inputs(source, out=None, *, config_file=None, **options) -> C
     opts = resolve("compress", options, config_file=config_file)
     ds, source_name = open_source(source)
     store = chunk_store_for(source, opts["reader"])
+    from .btf.crop import Crop, apply_crop
+
+    ds, store, crop = apply_crop(ds, store, Crop.from_options(ds["btf"].shape, texels, views, lights))
     cube, row_shape = as_cube(ds)
     m, ny, nx = cube.shape
     opts["k"] = k = check_rank(opts["k"], m, ny * nx)
@@ -134,14 +143,16 @@ def check_compress_inputs(source, out=None, *, config_file=None, **options) -> C
     if out is not None:
         out = absolute(out)
         check_output(out, [source], overwrite=opts["overwrite"])
-    return CompressInputs(ds, source_name, cube, row_shape, store, opts, out)
+    return CompressInputs(ds, source_name, cube, row_shape, store, opts, out, crop)
 
 
 def compress(source, out=None, *, k: int | None = None, iters: int | None = None, keep: int | None = None,
              split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
              reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
-             progress: bool = False, config_file=None) -> xr.Dataset:
+             progress: bool = False, config_file=None, target_rmse: float | None = None,
+             energy: float | None = None, texels=None, views=None, lights=None, color: str | None = None,
+             chroma_k: int | None = None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -180,13 +191,33 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         Draw progress bars on stderr.
     config_file : path, optional
         YAML file of options (sections ``compress`` and ``cluster``).
+    target_rmse, energy : float, optional
+        Deliver the smallest rank (at most ``k``) whose ABRDF RMSE is at most ``target_rmse``, or whose
+        captured energy fraction is at least ``energy`` (one of them). Estimated from pass 1's spectrum,
+        projected with a few components more and verified exactly in pass 2; attrs ``rank_selection``
+        records the estimate, the rank delivered and whether the target was met, and a
+        :class:`btfdist.scene.TargetWarning` says when it was not or when the estimate was too small.
+    texels, views, lights : optional
+        Compress only part of the BTF (:mod:`btfdist.btf.crop`): ``texels`` ``"Y0:Y1,X0:X1"`` or a pair of
+        slices, ``views`` and ``lights`` ``"0:10,20"``, a slice or increasing indices. Only the chunks that
+        overlap the crop are read (``bytes_read`` counts their files); a view or light subset reads whole
+        chunks (they hold every direction) and keeps only its rows. attrs ``crop`` records the selection in
+        the raw BTF's indices; :func:`evaluate` applies it to the raw BTF.
+    color : {"ycocg", "ycbcr"}, optional
+        Decorrelate the colour first and give each channel its own rank: ``k`` for luma, ``chroma_k``
+        (default ``ceil(k / 4)``) for each chroma channel (:func:`btfdist.scene.compress_per_channel`;
+        the output is the per-channel kind of :mod:`btfdist.btf.percolor`).
+    chroma_k : int, optional
+        Components per chroma channel (with ``color``).
 
     Returns
     -------
     xarray.Dataset
         ``U[view, light, channel, component]``, ``S[component]``, ``V[y, x, component]``,
         ``mean[view, light, channel]``, the raw coordinates and attrs with every parameter, the versions,
-        timings per pass, bytes read and the error report. Lazily opened from ``out`` when given.
+        timings per pass, bytes read and the error report, which holds the ABRDF RMSE, relative Frobenius
+        error and captured energy of every prefix k' = 0..k (``abrdf_rmse_prefix``, ...). Lazily opened from
+        ``out`` when given.
 
     Raises
     ------
@@ -208,11 +239,26 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     >>> if __name__ == "__main__":                                    # doctest: +SKIP
     ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
+    if color is not None:
+        from .scene import compress_per_channel
+
+        return compress_per_channel(
+            source, out, color=color, k=k, chroma_k=chroma_k, overwrite=overwrite, texels=texels, views=views,
+            lights=lights, client=client, cluster=cluster, progress=progress, config_file=config_file,
+            iters=iters, keep=keep, split_every=split_every, seed=seed, block_cols=block_cols, dtype=dtype,
+            backend=backend, reader=reader, tf32=tf32, target_rmse=target_rmse, energy=energy)
+    if chroma_k is not None:
+        raise ValueError("chroma_k needs a colour decorrelation (color='ycocg' or 'ycbcr'; CLI: --color)")
+    from . import scene
+
+    target = scene.check_target(target_rmse, energy)
     given = dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed, block_cols=block_cols,
                  dtype=dtype, overwrite=overwrite, reader=reader, tf32=tf32)
-    inputs = check_compress_inputs(source, out, config_file=config_file, **given)
+    inputs = check_compress_inputs(source, out, config_file=config_file, texels=texels, views=views,
+                                   lights=lights, **given)
     opts, cube, row_shape, store, ds, out = (inputs.options, inputs.cube, inputs.row_shape, inputs.store,
                                              inputs.ds, inputs.out)
+    crop = inputs.crop
     cluster_opts = resolve("cluster", cluster, config_file=config_file)
     m, ny, nx = cube.shape
     n = ny * nx
@@ -233,7 +279,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         res.check_fits(HOST_COPIES * m * largest * compute_dtype.itemsize,
                        f"a block of {largest} texels x {m} rows ({compute_dtype.name}, {HOST_COPIES} copies)")
         block_bytes = n * m * cube.dtype.itemsize / len(blocks)
-        params = dict(k=k, iters=opts["iters"], keep=keep, split_every=opts["split-every"], seed=opts["seed"],
+        params = dict(k=k, target_rmse=target_rmse, energy=energy, iters=opts["iters"], keep=keep,
+                      split_every=opts["split-every"], seed=opts["seed"],
                       block_cols=block_cols, n_blocks=len(blocks), largest_block_cols=largest,
                       dtype=compute_dtype.name, backend=backend, reader="chunks" if store is not None else "zarr",
                       tf32=bool(opts["tf32"]))
@@ -245,26 +292,32 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                         split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype,
                         store=store, tf32=bool(opts["tf32"]))
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
-        basis = leading_basis(root, k, opts["seed"])
+        k_project, k_estimate = (k, None) if target is None else scene.projection_rank(root, k, m, n, target)
+        basis = leading_basis(root, k_project, opts["seed"])
         # U and the mean are one graph key each (not scattered data): a worker that dies holding the only copy
         # is then recomputed from the graph instead of failing the pass ("already forgotten").
-        W, R, terms = build_projection(cube, blocks, root.mean, basis, split_every=opts["split-every"],
-                                       backend=backend, dtype=compute_dtype, n_components=k, store=store,
-                                       tf32=bool(opts["tf32"]))
+        W, R, terms, resid = build_projection(cube, blocks, root.mean, basis, split_every=opts["split-every"],
+                                              backend=backend, dtype=compute_dtype, n_components=k_project,
+                                              store=store, tf32=bool(opts["tf32"]), residuals=True)
         scratch = None if out is None else Scratch(out, "W.zarr")  # marked: a killed run's is cleaned up later
         try:
             if scratch is None:
-                W = cl.persist(W, optimize_graph=False)   # keeps the project keys R and terms share
-                (R_val, terms_val), t_proj = _progress.compute(cl, [R, terms], label="pass 2", prefix="project",
-                                                               **run)
+                # W comes to this process with R and the terms, from the same project tasks (one graph: a
+                # persisted W could release the project results before a second compute asks for them).
+                (W_val, R_val, terms_val, resid_val), t_proj = _progress.compute(
+                    cl, [W, R, terms, resid], label="pass 2", prefix="project", **run)
+                W = da.from_array(W_val, chunks=W.chunks)
             else:
                 w_write = W.to_zarr(str(scratch.path), compute=False, zarr_format=3)
-                (_, R_val, terms_val), t_proj = _progress.compute(
-                    cl, [w_write, R, terms], label="pass 2", prefix="project", **run)
+                (_, R_val, terms_val, resid_val), t_proj = _progress.compute(
+                    cl, [w_write, R, terms, resid], label="pass 2", prefix="project", **run)
                 W = da.from_zarr(str(scratch.path))
             final = finish_pca(root, basis, R_val, compute_dtype, data_norm=math.sqrt(terms_val.data_sq))
+            # Every prefix's error from W and each texel's residual (no data read), then the rank delivered.
+            choice = scene.rank_from_pass2(cl, W, resid_val, final, terms_val, target, k_estimate, k)
+            final = scene.truncate(final, choice.k)
             V = rotate_store(W, final.rotation)
-            report = terms_val.report()
+            report = choice.report
             report["computed_in"] = "pass 2 (residual of the projection on U, per block)"
             if out is not None:
                 report["computed_in"] += "; V as written checked against it (column norms read back)"
@@ -275,9 +328,11 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                 "versions": _versions(backend),
                 "timings_s": {"pass1_fit": t_fit, "pass2_project": t_proj},
                 "passes_over_data": 2,
-                "bytes_read": int(2 * cube.nbytes),
+                "bytes_read": int(2 * cube.nbytes) if crop is None else 2 * crop.bytes_read(store, blocks, ds),
+                **({} if crop is None else {"crop": crop.record()}),
                 "source": inputs.source_name,
                 "error_report": report,
+                **({} if choice.record is None else {"rank_selection": choice.record}),
                 "raw_attrs": {k_: v for k_, v in ds.attrs.items() if isinstance(v, (str, int, float, bool))},
                 "row_order": ROW_ORDER, "column_order": COLUMN_ORDER,
                 "model": "btf = mean + sum_c U[..., c] * S[c] * V[y, x, c]",
@@ -285,7 +340,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             result = build_compressed(ds, final.U, final.S, V, root.mean, compute_dtype, attrs)
             t2 = time.perf_counter()
             if out is None:
-                result = result.compute()
+                result = result.compute(scheduler=cl)   # this run's cluster, not the newest client
                 result.attrs["timings_s"]["finish"] = time.perf_counter() - t2
                 result.attrs["timings_s"]["total"] = time.perf_counter() - t0
                 return result
@@ -311,7 +366,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
 
 
 def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block_cols: int | None = None,
-             reader: str | None = None, progress: bool = False) -> dict:
+             reader: str | None = None, progress: bool = False, plots=None) -> dict:
     """Error report of a compressed BTF against its raw data, computed out-of-core block by block.
 
     Parameters
@@ -331,6 +386,10 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         As in :func:`compress`.
     progress : bool, default False
         Draw a progress bar on stderr.
+    plots : path, optional
+        A folder for the figures of :func:`btfdist.btf.plots.write_evaluation_plots` (spectrum, error against
+        rank, per-texel and per-direction error). The blocks then also measure every prefix's error (one
+        more m x k product each) and the report gains ``abrdf_rmse_prefix`` and ``plots``.
 
     Returns
     -------
@@ -341,6 +400,14 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
     store = chunk_store_for(raw, reader or resolve("compress")["reader"])
+    if "crop" in comp.attrs and store is not None:   # compressed from part of the raw BTF
+        from .btf.crop import Crop, CroppedStore
+
+        store = CroppedStore(store, Crop.from_attrs(comp.attrs["crop"], store.shape))
+    if plots is not None:
+        from .btf.plots import check_plot_dir
+
+        plots = check_plot_dir(absolute(plots), [raw, compressed])
     cube, _ = as_cube(ds)
     m, ny, nx = cube.shape
     with _in_this_process():
@@ -362,10 +429,20 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
         res.check_fits(EVALUATE_BYTES_PER_VALUE * m * largest,
                        f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
         # graph keys, as in compress: recomputed if the workers holding them die
-        terms = build_evaluate(cube, blocks, mean, U, S, V, store=store)
-        (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix="evaluate-block",
+        if plots is None:
+            terms, prefix = build_evaluate(cube, blocks, mean, U, S, V, store=store), "evaluate-block"
+        else:
+            from .graph.diagnostics import build_diagnostics
+
+            terms, prefix = build_diagnostics(cube, blocks, mean, U, S, V, store=store), "diagnose-block"
+        (total,), seconds = _progress.compute(cl, [terms], label="evaluate", prefix=prefix,
                                               n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                               show=progress, pause_timeout=cluster_opts["pause-timeout"])
+    if plots is not None:
+        from .scene import diagnostics_report
+
+        return diagnostics_report(total, ds, comp, S, plots, seconds=seconds, n_blocks=len(blocks),
+                                  inputs=[raw, compressed])
     report = total.report()
     report["seconds"] = seconds
     report["n_components"] = int(S.shape[0])
@@ -395,6 +472,14 @@ def check_evaluate_inputs(raw, compressed) -> tuple[xr.Dataset, xr.Dataset]:
     """
     ds, _ = open_source(raw)
     comp = compressed if isinstance(compressed, xr.Dataset) else open_compressed(compressed)
+    from .btf.percolor import KIND_PER_CHANNEL, as_joint
+
+    if validate_compressed(comp) == KIND_PER_CHANNEL:   # per-channel factors: their exactly equal joint form
+        comp = as_joint(comp)
+    if "crop" in comp.attrs:   # compressed from part of the raw BTF: compare that part
+        from .btf.crop import Crop
+
+        ds = Crop.from_attrs(comp.attrs["crop"], ds["btf"].shape).apply(ds)
     validate_compressed(comp, ds["btf"].shape, kinds=(KIND_PCA,))
     return ds, comp
 

@@ -48,8 +48,9 @@ def _interrupted(err: KeyboardInterrupt):
 
 def _show_warning(message, category, filename, lineno, file=None, line=None, *, default):
     from .btf.output import LeftoverWarning
+    from .scene import TargetWarning
 
-    if issubclass(category, LeftoverWarning):  # a note for the user, not for a developer: one line
+    if issubclass(category, (LeftoverWarning, TargetWarning)):  # a note for the user, not a developer: one line
         click.echo(f"warning: {message}", err=True)
     else:
         default(message, category, filename, lineno, file, line)
@@ -267,11 +268,26 @@ def _close(client):
 @click.option("--reader", type=click.Choice(["auto", "zarr"]), default=None,
               help="auto: read chunk files directly (threads; pinned memory and nvCOMP on GPUs) where the "
                    "store's layout allows; zarr: through zarr-python [auto].")
+@click.option("--target-rmse", type=click.FloatRange(min=0, min_open=True), default=None, metavar="X",
+              help="Deliver the smallest rank <= k whose ABRDF RMSE is <= X (estimated in pass 1, verified in "
+                   "pass 2; a warning line if it is not met).")
+@click.option("--energy", type=click.FloatRange(min=0, max=1, min_open=True), default=None, metavar="F",
+              help="Deliver the smallest rank <= k that captures the fraction F (e.g. 0.999) of the centred "
+                   "energy.")
+@click.option("--texels", default=None, metavar="Y0:Y1,X0:X1",
+              help="Compress only this texel rectangle (reads only the chunks that overlap it).")
+@click.option("--views", default=None, metavar="LIST",
+              help="Only these views, e.g. 0:10,20 (every chunk holds all directions: saves compute, not reads).")
+@click.option("--lights", default=None, metavar="LIST", help="Only these lights, e.g. 0:40.")
+@click.option("--color", type=click.Choice(["ycocg", "ycbcr"]), default=None,
+              help="Decorrelate the colour first; luma gets k components, each chroma channel --chroma-k.")
+@click.option("--chroma-k", type=click.IntRange(min=1), default=None,
+              help="With --color: components per chroma channel [ceil(k/4)].")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
-def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, overwrite, as_json,
-             config_file, **cluster):
+def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, target_rmse, energy,
+             texels, views, lights, color, chroma_k, overwrite, as_json, config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW).
 
     With --config FILE, RAW and OUT may come from the file's job section (job.input, job.output), as
@@ -281,25 +297,48 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
 
     from .api import check_compress_inputs, compress as run
 
+    if target_rmse is not None and energy is not None:
+        raise click.UsageError("give --target-rmse or --energy, not both")
+    if color is not None and (target_rmse is not None or energy is not None):
+        raise click.UsageError("--color takes k and --chroma-k, not --target-rmse / --energy")
+    if chroma_k is not None and color is None:
+        raise click.UsageError("--chroma-k needs --color")
     raw, out = job_paths(raw, out, config_file)
-    # The API's own checks of RAW, OUT and the options, before a cluster starts.
+    # The API's own checks of RAW, OUT, the options and the crop, before a cluster starts.
     options = dict(k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every, seed=seed,
                    dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite)
-    check_compress_inputs(raw, out, config_file=config_file, **options)
+    check_compress_inputs(raw, out, config_file=config_file, texels=texels, views=views, lights=lights, **options)
     client, progress = _client(config_file, **cluster)
     try:
-        ds = run(raw, out, client=client, progress=progress, config_file=config_file, **options)
+        ds = run(raw, out, client=client, progress=progress, config_file=config_file, target_rmse=target_rmse,
+                 energy=energy, texels=texels, views=views, lights=lights, color=color, chroma_k=chroma_k,
+                 **options)
     finally:
         _close(client)
     summary = {"out": str(out), "parameters": ds.attrs["parameters"], "timings_s": ds.attrs["timings_s"],
                "bytes_read": ds.attrs["bytes_read"], "error_report": ds.attrs["error_report"]}
+    if color is not None:
+        summary["channel_ranks"] = ds.attrs["channel_ranks"]
+        if as_json:
+            click.echo(json.dumps(summary, indent=2, allow_nan=False))
+        else:
+            ranks = ", ".join(f"{c} {r}" for c, r in summary["channel_ranks"].items())
+            click.echo(f"wrote {out}: {color} with per-channel ranks {ranks}; {ds.attrs['passes_over_data']} passes; "
+                       f"`btfdist evaluate` gives the RGB error")
+        return
+    if "rank_selection" in ds.attrs:
+        summary["rank_selection"] = ds.attrs["rank_selection"]
+        if "warning" in summary["rank_selection"]:   # the run's own warnings went to its log file
+            click.echo(f"warning: {summary['rank_selection']['warning']}", err=True)
     if as_json:
         click.echo(json.dumps(summary, indent=2, allow_nan=False))
         return
     p, e, t = summary["parameters"], summary["error_report"], summary["timings_s"]
     blocks = (f"1 block of {p['largest_block_cols']} texels" if p["n_blocks"] == 1
               else f"{p['n_blocks']} blocks of <= {p['largest_block_cols']} texels")
-    click.echo(f"wrote {out}: k={p['k']}, {blocks}, "
+    delivered = ds.sizes["component"]
+    chosen = f"k={delivered} (chosen by target; at most {p['k']})" if "rank_selection" in summary else f"k={p['k']}"
+    click.echo(f"wrote {out}: {chosen}, {blocks}, "
                f"{p['backend']}; pass 1 {t['pass1_fit']:.1f} s, pass 2 {t['pass2_project']:.1f} s, "
                f"total {t['total']:.1f} s; ABRDF RMSE {e['abrdf_rmse']:.4g}, "
                f"relative Frobenius error {e['relative_frobenius_error']:.4g}")
@@ -309,17 +348,24 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
 @click.argument("raw", type=click.Path())
 @click.argument("compressed", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--plots", "plots", type=click.Path(file_okay=False), default=None, metavar="DIR",
+              help="Write spectrum, error-against-rank, per-texel and per-direction error PNGs into DIR "
+                   "(and report the ABRDF RMSE of every prefix of the components).")
 @cluster_options
-def evaluate(raw, compressed, as_json, config_file, **cluster):
+def evaluate(raw, compressed, as_json, plots, config_file, **cluster):
     """Error report of COMPRESSED against RAW: ABRDF RMSE, relative Frobenius error, PSNR, captured energy."""
     import json
 
     from .api import check_evaluate_inputs, evaluate as run
 
     check_evaluate_inputs(raw, compressed)
+    if plots is not None:
+        from .btf.plots import check_plot_dir
+
+        check_plot_dir(plots, [raw, compressed])
     client, progress = _client(config_file, **cluster)
     try:
-        report = run(raw, compressed, client=client, progress=progress)
+        report = run(raw, compressed, client=client, progress=progress, plots=plots)
     finally:
         _close(client)
     if as_json:
@@ -329,6 +375,8 @@ def evaluate(raw, compressed, as_json, config_file, **cluster):
                 "n_rows", "n_columns", "n_blocks", "seconds"):
         value = "infinite (exact)" if key == "psnr_db" and report[key] is None else report[key]
         click.echo(f"{key:<26} {value:.6g}" if isinstance(value, float) else f"{key:<26} {value}")
+    for path in report.get("plots", []):
+        click.echo(f"wrote {path}")
 
 
 @main.command()

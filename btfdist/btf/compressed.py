@@ -422,3 +422,7 @@ def check_written_v(path, S, dtype) -> None:
         f"workers may not write where this process reads: write the output to a file system that every worker "
         f"and this process share (with an absolute path); nothing was committed"
     )
+
+
+# The other kinds register themselves when imported; import them here so that every reader knows them.
+from . import percolor as _percolor  # noqa: E402,F401  (the per-channel kind)

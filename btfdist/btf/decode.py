@@ -85,6 +85,10 @@ def decode(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=Non
         If ``compressed`` is not a compressed BTF this function decodes
         (:func:`btfdist.btf.compressed.validate_compressed`).
     """
+    from .percolor import as_joint, is_per_channel
+
+    if is_per_channel(compressed):   # per-channel factors (colour decorrelated): the equal joint RGB form
+        compressed = as_joint(compressed)
     validate_compressed(compressed, kinds=(KIND_PCA,))
     sizes = {d: compressed["U"].sizes[d] for d in ("view", "light", "channel")}
     sizes.update({d: compressed["V"].sizes[d] for d in ("y", "x")})

@@ -39,7 +39,7 @@ def _block_data(cube, store, block: Block):
 def _load(data, block: Block, backend: str, dtype):
     """A block as an (m, s) matrix of ``dtype`` on the backend's device, and whether the task owns it (a
     fresh buffer it may overwrite, not a view of the caller's array)."""
-    if isinstance(data, ChunkStore):
+    if hasattr(data, "read_block"):   # a ChunkStore, or a CroppedStore over one
         matrix = data.read_block(block.y, block.x, device=backend == "cupy")
         return matrix.astype(dtype, copy=False), True
     source = data.reshape(data.shape[0], -1)
@@ -207,18 +207,20 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
     return dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
 
 
-def _project_task(data, block, mean, U, backend, dtype, tf32=False):
+def _project_task(data, block, mean, U, backend, dtype, tf32=False, residuals=False):
     if backend == "cupy":
         set_tf32(tf32)
     with stage("read block"):
         m, _ = _load(data, block, backend, dtype)
     xp = namespace(m)
     with stage("projection", device=backend == "cupy"):
-        W, terms = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index)
+        W, terms, resid = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index,
+                                              return_residuals=True)
         R = r_factor(W)
     shape = (block.y.stop - block.y.start, block.x.stop - block.x.start, W.shape[1])
     with stage("W to host"):
-        return to_numpy(W).reshape(shape), to_numpy(R), terms
+        out = to_numpy(W).reshape(shape), to_numpy(R), terms
+        return (*out, to_numpy(resid).reshape(shape[:2])) if residuals else out
 
 
 def _shared(value, name):
@@ -231,7 +233,7 @@ def _shared(value, name):
 
 def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2, backend: str = "numpy",
                      dtype=np.float32, n_components: int | None = None, store: ChunkStore | None = None,
-                     tf32: bool = False):
+                     tf32: bool = False, residuals: bool = False):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
 
     Compute the three results together so each block is read once.
@@ -259,6 +261,8 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
         As in :func:`build_fit`.
     tf32 : bool, default False
         As in :func:`build_fit`.
+    residuals : bool, default False
+        Also return each texel's squared residual (a fourth value).
 
     Returns
     -------
@@ -268,15 +272,20 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
         The R factor of all of W (a tree of small QRs).
     terms : dask.delayed.Delayed
         The summed :class:`~btfdist.linalg.ErrorTerms`.
+    residual_map : dask.delayed.Delayed
+        Only with ``residuals``: a float64 NumPy array (ny, nx) of each texel's squared residual, from which
+        the error of every prefix of the final factors is exact
+        (:func:`btfdist.graph.diagnostics.build_prefix_rmse`).
     """
     k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
     _check_backend(backend, tf32)
-    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str, tf32)
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str, tf32,
+                     residuals)
     mean_d = _shared(mean, f"global-mean-{token}")
     u_d = _shared(U, f"merged-basis-{token}")
     outputs = {
-        b.index: dask.delayed(_project_task, pure=True, nout=3)(
-            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32,
+        b.index: dask.delayed(_project_task, pure=True, nout=4 if residuals else 3)(
+            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32, residuals,
             dask_key_name=f"project-{token}-{b.index}")
         for b in blocks
     }
@@ -289,7 +298,21 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
     R = _named_tree(rs, stack_r, "r-merge", token, split_every)
     terms = [dask.delayed(itemgetter(2))(outputs[b.index], dask_key_name=f"terms-{token}-{b.index}") for b in blocks]
     total = dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"error-terms-{token}")
-    return W, R, total
+    if not residuals:
+        return W, R, total
+    # Delayed, not a dask array: array graph optimization would fuse copies of the project tasks into it.
+    res = [dask.delayed(itemgetter(3))(outputs[b.index], dask_key_name=f"res-{token}-{b.index}") for b in blocks]
+    shape = (int(cube.shape[1]), int(cube.shape[2]))
+    residual_map = dask.delayed(_residual_map, pure=True)(res, [(b.y, b.x) for b in blocks], shape,
+                                                          dask_key_name=f"residual-map-{token}")
+    return W, R, total, residual_map
+
+
+def _residual_map(tiles, places, shape):
+    out = np.empty(shape, dtype=np.float64)
+    for tile, (ys, xs) in zip(tiles, places):
+        out[ys, xs] = tile
+    return out
 
 
 def rotate_store(W, rotation):
@@ -316,6 +339,7 @@ def rotate_store(W, rotation):
     rotation = np.asarray(rotation)
     if W.numblocks[-1] != 1:
         W = W.rechunk({W.ndim - 1: -1})
+    # The rotation may keep fewer columns than W has (a rank chosen by target keeps a prefix).
     # A name of its own per W and rotation: two runs on one client must not share keys.
     name = f"rotate-v-{tokenize(W, rotation)}"
     layer = {(name, *index): (rotate, (W.name, *index), rotation) for index in np.ndindex(*W.numblocks)}
