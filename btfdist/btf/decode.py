@@ -39,7 +39,20 @@ def _indices(selector, size: int, dim: str) -> np.ndarray:
 
 
 def nearest_direction(ds: xr.Dataset, which: str, theta: float, phi: float) -> int:
-    """Index of the view (``which="view"``) or light closest in angle to (theta, phi), in degrees."""
+    """Index of the view (``which="view"``) or light closest in angle to (theta, phi), in degrees.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A raw or compressed BTF with direction coordinates.
+    which : {"view", "light"}
+    theta, phi : float
+        The direction, degrees (theta in [0, 90]).
+
+    Returns
+    -------
+    int
+    """
     if which not in ("view", "light"):
         raise ValueError(f"which must be 'view' or 'light', got {which!r}")
     if not (0 <= theta <= 90 and np.isfinite(phi)):
@@ -72,6 +85,10 @@ def decode(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=Non
         If ``compressed`` is not a compressed BTF this function decodes
         (:func:`btfdist.btf.compressed.validate_compressed`).
     """
+    from .percolor import as_joint, is_per_channel
+
+    if is_per_channel(compressed):   # per-channel factors (colour decorrelated): the equal joint RGB form
+        compressed = as_joint(compressed)
     validate_compressed(compressed, kinds=(KIND_PCA,))
     sizes = {d: compressed["U"].sizes[d] for d in ("view", "light", "channel")}
     sizes.update({d: compressed["V"].sizes[d] for d in ("y", "x")})

@@ -40,7 +40,7 @@ def _block_data(cube, store, block: Block):
 def _load(data, block: Block, backend: str, dtype):
     """A block as an (m, s) matrix of ``dtype`` on the backend's device, and whether the task owns it (a
     fresh buffer it may overwrite, not a view of the caller's array)."""
-    if isinstance(data, ChunkStore):
+    if hasattr(data, "read_block"):   # a ChunkStore, or a CroppedStore over one
         matrix = data.read_block(block.y, block.x, device=backend == "cupy")
         return matrix.astype(dtype, copy=False), True
     source = data.reshape(data.shape[0], -1)
@@ -53,8 +53,22 @@ def _load(data, block: Block, backend: str, dtype):
 
 
 def check_block_finite(data, block: Block, row_shape) -> None:
-    """Raise ValueError naming the first NaN/Inf of a block (an (m, by, bx) or (m, by*bx) array, NumPy or
-    CuPy) by view, light, channel and texel (the scan is :func:`btfdist.linalg._validation.first_non_finite`)."""
+    """Raise ValueError naming the first NaN/Inf of a block by view, light, channel and texel.
+
+    Parameters
+    ----------
+    data : array of shape (m, by, bx) or (m, by * bx), NumPy or CuPy
+        The block as read (scanned on its device, :func:`btfdist.linalg._validation.first_non_finite`).
+    block : Block
+        Where it lies.
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``.
+
+    Raises
+    ------
+    ValueError
+        With the count of non-finite values and the first one's place.
+    """
     found = first_non_finite(data.reshape(data.shape[0], -1))
     if found is None:
         return
@@ -108,12 +122,38 @@ def _to_host(space: Eigenspace) -> Eigenspace:
                       float(to_numpy(space.energy)), tuple(space.iterations))
 
 
-def _named_tree(items, func, prefix: str, split_every: int, *args):
-    """tree_reduce over delayed values with readable, unique task keys ``prefix-<level>-<j>``."""
+_NUMBER_WORDS = ("zero one two three four five six seven eight nine ten eleven twelve thirteen fourteen fifteen "
+                 "sixteen seventeen eighteen nineteen").split()
+_TENS_WORDS = "twenty thirty forty fifty sixty seventy eighty ninety".split()
+
+
+def level_word(level: int) -> str:
+    """A tree level spelled in words, so that it survives in a task's prefix (dask's ``key_split`` drops a
+    key's words from the first one with a digit: ``merge-2-...`` would show as ``merge``).
+
+    >>> level_word(1), level_word(21)
+    ('one', 'twenty-one')
+    """
+    if level < 20:
+        return _NUMBER_WORDS[level]
+    tens, units = divmod(level, 10)
+    if level >= 100:
+        raise ValueError(f"a merge tree of {level} levels: split-every or the blocks are wrong")
+    return _TENS_WORDS[tens - 2] + (f"-{_NUMBER_WORDS[units]}" if units else "")
+
+
+def _named_tree(items, func, prefix: str, token: str, split_every: int, *args):
+    """tree_reduce over delayed values with readable, unique task keys ``<prefix>-<level>-<token>-<j>``: the
+    level (in words, 1 above the leaves) is part of the prefix the dashboard shows (``merge-two``)."""
     counter = itertools.count()
+    levels = {}
 
     def combine(group):
-        return dask.delayed(func, pure=True)(list(group), *args, dask_key_name=f"{prefix}-{next(counter)}")
+        level = 1 + max(levels.get(getattr(item, "key", None), 0) for item in group)
+        node = dask.delayed(func, pure=True)(list(group), *args,
+                                             dask_key_name=f"{prefix}-{level_word(level)}-{token}-{next(counter)}")
+        levels[node.key] = level
+        return node
 
     return tree_reduce(items, combine, split_every)
 
@@ -122,20 +162,57 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
               split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32,
               store: ChunkStore | None = None, tf32: bool = False, oversample: int = 0, tol: float | None = None,
               solver: str = "em", merge: str = "tree", coordinates: bool = False):
-    """Pass 1: one ``empca-block`` task per block and a ``merge`` tree over them.
+    """Pass 1: one ``empca-block`` task per block and a tree of merges over them (task prefixes
+    ``merge-one``, ``merge-two``, ... by level; ``merge-chain`` in the sequential order).
 
-    With ``store`` (the cube's own chunk files), each block task reads its chunks itself instead of receiving
-    them through dask; ``cube`` then only gives shapes. ``tf32`` lets the float32 products of CuPy blocks
-    use TF32 tensor cores. ``oversample``, ``tol`` and ``solver`` go to every block's
-    :func:`~btfdist.linalg.block_eigenspace` (blocks hand ``k + oversample`` components to the merges);
-    ``merge`` is "tree" (``split_every`` children a node) or "sequential" (the seed's order, one chain).
+    Building it computes nothing.
 
-    Returns a delayed host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean (its
-    ``iterations`` are each block's, in block order). Building it computes nothing. With ``coordinates``
-    (V in one pass) it returns ``(root, kept)`` instead, ``kept`` a delayed list with, per block, its own
-    host eigenspace, its coordinates in it (c x s), its centred columns' squared norms, ``||M_i||_F^2`` and
-    ``max |M_i|``: all that :func:`~btfdist.linalg.coordinates_in` and
-    :func:`~btfdist.linalg.project.one_pass_terms` need, without a second read.
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        The raw BTF (:func:`btfdist.btf.reader.as_cube`).
+    blocks : list of Block
+        The plan (:func:`~btfdist.graph.blocks.plan_blocks`).
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``, for error messages.
+    k : int
+        Wanted components per block (each computes ``k + oversample``).
+    iters : int, default 15
+        Most EM-PCA iterations per block (the stopping rule's cap).
+    keep : int, optional
+        Components each merge keeps (default 2k).
+    split_every : int, default 2
+        Children per merge node.
+    seed : int, default 0
+        Seeds every block's start together with its index.
+    backend : {"numpy", "cupy"}, default "numpy"
+        Array library of the block tasks.
+    dtype : numpy dtype, default float32
+        Dtype of the big products.
+    store : ChunkStore, optional
+        The cube's own chunk files: each block task reads its chunks itself instead of receiving them
+        through dask (``cube`` then only gives shapes).
+    tf32 : bool, default False
+        Let the float32 products of CuPy blocks use TF32 tensor cores.
+    oversample : int, default 0
+        Extra columns per block; blocks hand ``k + oversample`` components to the merges.
+    tol : float, optional
+        The stopping rule of :func:`~btfdist.linalg.block_eigenspace` (None or 0: every iteration).
+    solver : {"em", "randomized", "exact"}, default "em"
+        Per-block solver.
+    merge : {"tree", "sequential"}, default "tree"
+        A ``split_every``-ary tree, or the seed's left-to-right chain.
+    coordinates : bool, default False
+        V in one pass: also keep what the end needs of every block (see Returns).
+
+    Returns
+    -------
+    dask.delayed.Delayed or (Delayed, Delayed)
+        Of the host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean (its ``iterations``
+        are each block's, in block order). With ``coordinates``, also a delayed list with, per block, its own
+        host eigenspace, its coordinates in it (c x s), its centred columns' squared norms, ``||M_i||_F^2`` and
+        ``max |M_i|``: all that :func:`~btfdist.linalg.project.one_pass_projections` needs, without a
+        second read.
     """
     _check_backend(backend, tf32)
     keep = 2 * k if keep is None else keep
@@ -157,25 +234,28 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
     if merge == "sequential":
         root = spaces[0]
         for j, other in enumerate(spaces[1:]):
-            root = dask.delayed(_merge_task, pure=True)([root, other], keep, dask_key_name=f"merge-{token}-{j}")
+            root = dask.delayed(_merge_task, pure=True)([root, other], keep,
+                                                        dask_key_name=f"merge-chain-{token}-{j}")
     else:
-        root = _named_tree(spaces, _merge_task, f"merge-{token}", split_every, keep)
+        root = _named_tree(spaces, _merge_task, "merge", token, split_every, keep)
     root = dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
     return root if kept is None else (root, kept)
 
 
-def _project_task(data, block, mean, U, backend, dtype, tf32=False):
+def _project_task(data, block, mean, U, backend, dtype, tf32=False, residuals=False):
     if backend == "cupy":
         set_tf32(tf32)
     with stage("read block"):
         m, _ = _load(data, block, backend, dtype)
     xp = namespace(m)
     with stage("projection", device=backend == "cupy"):
-        W, terms = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index)
+        W, terms, resid = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index,
+                                              return_residuals=True)
         R = r_factor(W)
     shape = (block.y.stop - block.y.start, block.x.stop - block.x.start, W.shape[1])
     with stage("W to host"):
-        return to_numpy(W).reshape(shape), to_numpy(R), terms
+        out = to_numpy(W).reshape(shape), to_numpy(R), terms
+        return (*out, to_numpy(resid).reshape(shape[:2])) if residuals else out
 
 
 def _shared(value, name):
@@ -188,24 +268,59 @@ def _shared(value, name):
 
 def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2, backend: str = "numpy",
                      dtype=np.float32, n_components: int | None = None, store: ChunkStore | None = None,
-                     tf32: bool = False):
+                     tf32: bool = False, residuals: bool = False):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
 
-    ``mean`` and ``U`` are arrays (delayed once into the graph) or futures of them scattered to the
-    workers (then pass ``n_components``). ``store`` and ``tf32`` as in :func:`build_fit`.
+    Compute the three results together so each block is read once.
 
-    Returns ``(W, R, terms)``: W, a dask array (ny, nx, k) of the projections (V S before the final
-    rotation); R, the delayed R factor of all of W (a tree of small QRs); terms, the delayed summed
-    :class:`~btfdist.linalg.ErrorTerms`. Compute them together so each block is read once.
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        As in :func:`build_fit`.
+    blocks : list of Block
+        As in :func:`build_fit`.
+    mean : array of shape (m,) or a future of one
+        The global mean (an array is delayed once into the graph; a future, already scattered to the
+        workers, keeps it out of the graph).
+    U : array of shape (m, k) or a future of one
+        The basis to project on.
+    split_every : int, default 2
+        Children per node of the R-factor tree.
+    backend : {"numpy", "cupy"}, default "numpy"
+        As in :func:`build_fit`.
+    dtype : numpy dtype, default float32
+        As in :func:`build_fit`.
+    n_components : int, optional
+        k, needed when ``U`` is a future.
+    store : ChunkStore, optional
+        As in :func:`build_fit`.
+    tf32 : bool, default False
+        As in :func:`build_fit`.
+    residuals : bool, default False
+        Also return each texel's squared residual (a fourth value).
+
+    Returns
+    -------
+    W : dask.array.Array of shape (ny, nx, k)
+        The projections (V S before the final rotation).
+    R : dask.delayed.Delayed
+        The R factor of all of W (a tree of small QRs).
+    terms : dask.delayed.Delayed
+        The summed :class:`~btfdist.linalg.ErrorTerms`.
+    residual_map : dask.delayed.Delayed
+        Only with ``residuals``: a float64 NumPy array (ny, nx) of each texel's squared residual, from which
+        the error of every prefix of the final factors is exact
+        (:func:`btfdist.graph.diagnostics.build_prefix_rmse`).
     """
     k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
     _check_backend(backend, tf32)
-    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str, tf32)
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str, tf32,
+                     residuals)
     mean_d = _shared(mean, f"global-mean-{token}")
     u_d = _shared(U, f"merged-basis-{token}")
     outputs = {
-        b.index: dask.delayed(_project_task, pure=True, nout=3)(
-            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32,
+        b.index: dask.delayed(_project_task, pure=True, nout=4 if residuals else 3)(
+            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32, residuals,
             dask_key_name=f"project-{token}-{b.index}")
         for b in blocks
     }
@@ -215,16 +330,57 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
               for b in row] for row in block_grid(blocks)]
     W = da.block(tiles)
     rs = [dask.delayed(itemgetter(1))(outputs[b.index], dask_key_name=f"r-{token}-{b.index}") for b in blocks]
-    R = _named_tree(rs, stack_r, f"r-merge-{token}", split_every)
+    R = _named_tree(rs, stack_r, "r-merge", token, split_every)
     terms = [dask.delayed(itemgetter(2))(outputs[b.index], dask_key_name=f"terms-{token}-{b.index}") for b in blocks]
     total = dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"error-terms-{token}")
-    return W, R, total
+    if not residuals:
+        return W, R, total
+    # Delayed, not a dask array: array graph optimization would fuse copies of the project tasks into it.
+    res = [dask.delayed(itemgetter(3))(outputs[b.index], dask_key_name=f"res-{token}-{b.index}") for b in blocks]
+    shape = (int(cube.shape[1]), int(cube.shape[2]))
+    residual_map = dask.delayed(_residual_map, pure=True)(res, [(b.y, b.x) for b in blocks], shape,
+                                                          dask_key_name=f"residual-map-{token}")
+    return W, R, total, residual_map
+
+
+def _residual_map(tiles, places, shape):
+    out = np.empty(shape, dtype=np.float64)
+    for tile, (ys, xs) in zip(tiles, places):
+        out[ys, xs] = tile
+    return out
 
 
 def rotate_store(W, rotation):
-    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data)."""
+    """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data), one
+    ``rotate-v`` task per block of W.
+
+    The layer is a plain (materialized) one, not a blockwise ``map_blocks``: dask fuses blockwise layers into
+    the writer's tasks (and ``da.store`` optimizes its sources itself), which would rename them, so the
+    dashboard would never show V being made.
+
+    Parameters
+    ----------
+    W : dask.array.Array of shape (ny, nx, k)
+        The projections of pass 2.
+    rotation : array of shape (k, k)
+        :attr:`btfdist.linalg.Projection.rotation`.
+
+    Returns
+    -------
+    dask.array.Array of shape (ny, nx, k)
+    """
+    from dask.highlevelgraph import HighLevelGraph
+
     rotation = np.asarray(rotation)
-    return W.map_blocks(rotate, rotation, dtype=W.dtype, name="rotate-v")
+    if W.numblocks[-1] != 1:
+        W = W.rechunk({W.ndim - 1: -1})
+    # The rotation may keep fewer columns than W has (a rank chosen by target keeps a prefix).
+    # A name of its own per W and rotation: two runs on one client must not share keys.
+    name = f"rotate-v-{tokenize(W, rotation)}"
+    layer = {(name, *index): (rotate, (W.name, *index), rotation) for index in np.ndindex(*W.numblocks)}
+    graph = HighLevelGraph.from_collections(name, layer, dependencies=[W])
+    chunks = (*W.chunks[:-1], (rotation.shape[1],))
+    return da.Array(graph, name, chunks, meta=W._meta)
 
 
 def _evaluate_task(data, V, mean, U, S, block):
@@ -234,10 +390,31 @@ def _evaluate_task(data, V, mean, U, S, block):
 
 
 def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStore | None = None):
-    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of ``mean + U diag(S) V^T``
-    (:func:`btfdist.linalg.reconstruct`) against the cube, one ``evaluate-block`` task per block. ``mean``
-    (m,), ``U`` (m, k) and ``S`` (k,), float64, are arrays or scattered futures; V is a dask array
-    (ny, nx, k)."""
+    """The error of ``mean + U diag(S) V^T`` (:func:`btfdist.linalg.reconstruct`) against the cube, one
+    ``evaluate-block`` task per block.
+
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        As in :func:`build_fit`.
+    blocks : list of Block
+        As in :func:`build_fit`.
+    mean : array of shape (m,) or a future of one
+        float64.
+    U : array of shape (m, k) or a future of one
+        float64.
+    S : array of shape (k,) or a future of one
+        float64.
+    V : dask.array.Array of shape (ny, nx, k)
+        The compressed BTF's V.
+    store : ChunkStore, optional
+        As in :func:`build_fit`.
+
+    Returns
+    -------
+    dask.delayed.Delayed
+        Of the summed :class:`~btfdist.linalg.ErrorTerms`.
+    """
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, S)
     mean_d = _shared(mean, f"eval-mean-{token}")
     u_d = _shared(U, f"eval-u-{token}")

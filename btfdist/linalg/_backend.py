@@ -50,7 +50,13 @@ def eps(dtype) -> float:
 
 def set_tf32(on: bool) -> None:
     """Let CuPy's float32 products use the tensor cores' TF32 mode (10-bit mantissa inputs, float32
-    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice."""
+    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice.
+
+    Parameters
+    ----------
+    on : bool
+        TF32 on or off.
+    """
     from cupy._core import _routines_linalg
 
     # COMPUTE_TYPE_TF32 (7) / COMPUTE_TYPE_DEFAULT (1) of cupy/_core/_routines_linalg.pyx, as CUPY_TF32 sets
@@ -89,8 +95,8 @@ def svd_flip(u, v=None):
     Examples
     --------
     >>> u = np.array([[0.6, -0.8], [-0.8, -0.6]])
-    >>> svd_flip(u)[0]
-    array([[-0.6, -0.8],
+    >>> svd_flip(u)[0]          # both columns' largest entries (-0.8) become positive
+    array([[-0.6,  0.8],
            [ 0.8,  0.6]])
     """
     from sklearn.utils.extmath import svd_flip as _svd_flip

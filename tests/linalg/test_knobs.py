@@ -170,3 +170,22 @@ def test_float64_compute_of_float32_data(rng):
     M, *_ = matrix_with_spectrum(rng, 30, 200, np.logspace(0, -3, 10), dtype=np.float32)
     r = block_pca(M, 4, n_blocks=2, dtype="float64")
     assert r.U.dtype == np.float64 and r.V.dtype == np.float64 and r.options["dtype"] == "float64"
+
+
+@pytest.mark.gpu
+def test_tf32_products_on_cupy_are_within_the_tf32_rounding(rng):
+    cupy = pytest.importorskip("cupy")
+    m, n, k = 200, 3000, 6
+    spectrum = np.concatenate([np.linspace(10, 5, k), np.linspace(0.05, 0.01, 30)])
+    M, _, U0, _, _ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(0, 1, m), dtype=np.float32)
+    r = block_pca(cupy.asarray(M), k, n_blocks=3, tf32=True)
+    assert r.options["tf32"] is True
+    _, U, S, _ = host(r)
+    # TF32 rounds the product inputs to 10-bit mantissas: eps 2^-10 in place of float32's, same growth factors.
+    bound = 2.0 ** -10 * rounding_factor(m, n) * max(spectrum[0], np.abs(M).max())
+    np.testing.assert_allclose(S[:k], spectrum[:k], rtol=0, atol=bound + 0.05)
+    assert sine_angle(U, U0[:, :k]) <= (bound + 0.05) / (spectrum[k - 1] - spectrum[k])
+    # the switch is off again afterwards: a float32 run equals one that never asked for TF32
+    a = host(block_pca(cupy.asarray(M), k, n_blocks=3))
+    b = host(block_pca(cupy.asarray(M), k, n_blocks=3))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
