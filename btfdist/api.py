@@ -178,18 +178,6 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         components each merge keeps (max(2k, k + oversample)), children per merge node (2), the seed (0) and texels per block
         (from the workers' memory). None takes the configured default. Checked against
         :data:`btfdist.config.OPTIONS` (e.g. ``iters >= 1``).
-    tol, oversample, solver, merge
-        The numerical knobs of pass 1 (:func:`btfdist.linalg.block_pca`): the stopping rule's tolerance (0:
-        every iteration), extra columns per block, the per-block solver ("em", "randomized", "exact"), the
-        merge order ("tree", "sequential"). None takes the configured default. ``iters`` caps the stopping
-        rule; ``keep`` defaults to ``max(2k, k + oversample)``.
-    v : {"projection", "one-pass"}, optional
-        V by a second pass projecting the data on U (default), or in one pass from each block's coordinates
-        kept from pass 1 (half the reads; its error report is then an estimate, flagged as such: measure it
-        with :func:`evaluate`).
-    preset : {"fast", "balanced", "exact"}, optional
-        Settings of the knobs from the trade-off sweep (:data:`btfdist.tradeoff.PRESETS`); an option given
-        explicitly wins over its preset value, a preset over the config.
     dtype : {"float32", "float64"}, optional
         Dtype of the large products (configured default float32).
     overwrite : bool, optional
@@ -203,6 +191,24 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     tf32 : bool, optional
         GPU only: float32 products on TF32 tensor cores (faster, inputs rounded to 10-bit mantissas; the error
         against float32 is in the README). Default from the config (false).
+    tol : float, optional
+        Stopping rule of each block (:func:`btfdist.linalg.block_eigenspace`): stop once its leading-k
+        subspace moves by a principal angle of sine at most ``tol`` between iterations, ``iters`` the cap; 0
+        runs every iteration (configured default 1e-3).
+    oversample : int, optional
+        Extra columns per block: blocks hand ``k + oversample`` components to the merges, the cut to k comes
+        after the root (configured default 20).
+    solver : {"em", "randomized", "exact"}, optional
+        Per-block solver (configured default "em").
+    v : {"projection", "one-pass"}, optional
+        V by a second pass projecting the data on U (default), or in one pass from each block's coordinates
+        kept from pass 1 (half the reads; its error report is then an estimate, flagged as such: measure it
+        with :func:`evaluate`).
+    merge : {"tree", "sequential"}, optional
+        Merge order (configured default "tree").
+    preset : {"fast", "balanced", "exact"}, optional
+        Settings of the knobs from the trade-off sweep (:data:`btfdist.tradeoff.PRESETS`); an option given
+        explicitly wins over its preset value, a preset over the config.
     client : distributed.Client, optional
         Cluster to run on; default the current client, else a new one from ``cluster`` options (section
         ``cluster`` of the config: workers, memory_limit, scheduler, gpu, ...).

@@ -109,7 +109,21 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
         return self
 
     def fit_transform(self, X, y=None):
-        """Fit on ``X`` and return its scores, ``U S`` of the block method (no second product with X)."""
+        """Fit on ``X`` and return its scores, ``V S`` of the block method (no second product with X).
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            Training data.
+        y : None
+            Ignored.
+
+        Returns
+        -------
+        ndarray of shape (n_samples, n_components)
+            ``(X - mean_) @ components_.T`` as the fit computed it (from each block's kept coordinates with
+            ``v="one-pass"``).
+        """
         result = self._fit(X)
         return np.ascontiguousarray((result.V * result.S[None, :]).astype(self.components_.dtype))
 

@@ -28,15 +28,36 @@ from .linalg import (DEFAULT_ITERS, DEFAULT_OVERSAMPLE, DEFAULT_TOL, abrdf_rmse_
                      largest_principal_angle)
 from .linalg._backend import namespace, to_numpy
 
+__all__ = ["PRESETS", "default_config_path", "device_name", "hdr_log_effect", "hdr_matrix", "load_config",
+           "preset_options", "rerender", "run_sweep"]
+
 # What `btfdist compress --preset` means (chosen from benchmarks/results/tradeoff-cpu.md; see the README).
 PRESETS: dict[str, dict[str, Any]] = {
     "fast": dict(iters=4, tol=0.0, oversample=10, solver="randomized"),
     "balanced": dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE, solver="em"),
-    "exact": dict(iters=30, tol=1e-4, oversample=20, solver="em"),
+    "exact": dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=30, solver="em"),
 }
 
 def preset_options(name: str) -> dict:
-    """The options of a preset, or ValueError naming the presets.
+    """The options of a preset.
+
+    Parameters
+    ----------
+    name : {"fast", "balanced", "exact"}
+        A key of :data:`PRESETS`.
+
+    Returns
+    -------
+    dict
+        Its options (a copy).
+
+    Raises
+    ------
+    ValueError
+        An unknown name; the message lists the presets.
+
+    Examples
+    --------
 
     >>> preset_options("balanced")["oversample"] == DEFAULT_OVERSAMPLE
     True
@@ -51,7 +72,7 @@ TIME_BAND = ERROR_BAND = 1.05   # "on the Pareto front or within 5 % of it"
 
 
 @dataclass
-class Case:
+class _Case:
     """One matrix of the sweep and its exact float64 reference."""
 
     name: str
@@ -62,7 +83,7 @@ class Case:
     exact_U: Any           # (m, k) float64
 
 
-def exact_reference(M, k: int):
+def _exact_reference(M, k: int):
     """ABRDF RMSE and U of the exact float64 rank-k truncated SVD of the columns of ``M`` about their mean."""
     A = np.asarray(M, dtype=np.float64)
     mean = A.mean(axis=1)
@@ -71,11 +92,11 @@ def exact_reference(M, k: int):
     return abrdf_rmse_columns(A, approx), u[:, :k]
 
 
-def spectrum_of(kind: str, rank: int, k: int) -> np.ndarray:
+def _spectrum_of(kind: str, rank: int, k: int) -> np.ndarray:
     """The known spectra of the sweep: "flat" (decays by 2 over the rank: gap s_k/s_(k+1) near 1), "power-law"
     (s_i = 1/i) and "gap" (a factor 10 between s_k and s_(k+1)).
 
-    >>> spectrum_of("gap", 6, 2).round(3).tolist()
+    >>> _spectrum_of("gap", 6, 2).round(3).tolist()
     [10.0, 5.0, 1.0, 0.7, 0.4, 0.1]
     """
     i = np.arange(1, rank + 1, dtype=np.float64)
@@ -88,11 +109,11 @@ def spectrum_of(kind: str, rank: int, k: int) -> np.ndarray:
     raise ValueError(f"unknown spectrum {kind!r}; choose flat, power-law or gap")
 
 
-def spectrum_matrix(kind: str, m: int, n: int, rank: int, k: int, seed: int = 0, noise: float = 0.0) -> np.ndarray:
+def _spectrum_matrix(kind: str, m: int, n: int, rank: int, k: int, seed: int = 0, noise: float = 0.0) -> np.ndarray:
     """``mean 1^T + U diag(s) V^T (+ noise)`` in float32, with orthonormal U, V (V centred) and s from
     :func:`spectrum_of`."""
     rng = np.random.default_rng(seed)
-    s = spectrum_of(kind, rank, k)
+    s = _spectrum_of(kind, rank, k)
     u, _ = np.linalg.qr(rng.standard_normal((m, rank)))
     g = rng.standard_normal((n, rank))
     v, _ = np.linalg.qr(g - g.mean(axis=0))
@@ -102,7 +123,7 @@ def spectrum_matrix(kind: str, m: int, n: int, rank: int, k: int, seed: int = 0,
     return M.astype(np.float32)
 
 
-def btf_matrix(material: str, size: int, sampling, noise: float, seed: int = 0) -> np.ndarray:
+def _btf_matrix(material: str, size: int, sampling, noise: float, seed: int = 0) -> np.ndarray:
     """A small synthetic BTF as its float32 matrix M (rows view, light, channel; columns texels)."""
     from .btf.directions import ring_set
     from .btf.layout import as_matrix
@@ -115,23 +136,23 @@ def btf_matrix(material: str, size: int, sampling, noise: float, seed: int = 0) 
     return np.asarray(as_matrix(ds).compute(scheduler="threads"), dtype=np.float32)
 
 
-def make_cases(config: dict) -> list[Case]:
+def _make_cases(config: dict) -> list[_Case]:
     """The sweep's matrices from the ``btf`` and ``spectra`` sections of a config."""
     cases = []
     b = config.get("btf") or {}
     for material, noise in itertools.product(b.get("materials", []), b.get("noise", [])):
-        M = btf_matrix(material, b["size"], b.get("sampling", "ubo2003"), noise, b.get("seed", 0))
-        rmse, U = exact_reference(M, b["k"])
-        cases.append(Case(f"btf {material} {b['size']}^2 noise {noise:g}", "btf", M, b["k"], rmse, U))
+        M = _btf_matrix(material, b["size"], b.get("sampling", "ubo2003"), noise, b.get("seed", 0))
+        rmse, U = _exact_reference(M, b["k"])
+        cases.append(_Case(f"btf {material} {b['size']}^2 noise {noise:g}", "btf", M, b["k"], rmse, U))
     s = config.get("spectra") or {}
     for kind in s.get("kinds", []):
-        M = spectrum_matrix(kind, s["m"], s["n"], s["rank"], s["k"], s.get("seed", 0), s.get("noise", 0.0))
-        rmse, U = exact_reference(M, s["k"])
-        cases.append(Case(f"spectrum {kind} {s['m']}x{s['n']}", "spectrum", M, s["k"], rmse, U))
+        M = _spectrum_matrix(kind, s["m"], s["n"], s["rank"], s["k"], s.get("seed", 0), s.get("noise", 0.0))
+        rmse, U = _exact_reference(M, s["k"])
+        cases.append(_Case(f"spectrum {kind} {s['m']}x{s['n']}", "spectrum", M, s["k"], rmse, U))
     return cases
 
 
-def settings(config: dict) -> list[dict]:
+def _settings(config: dict) -> list[dict]:
     """The block method's settings: the grids of the ``sweep`` section, then each variant on the default."""
     sweep = config.get("sweep") or {}
     out: list[dict] = []
@@ -144,11 +165,11 @@ def settings(config: dict) -> list[dict]:
     out.append(dict(DEFAULT_SETTING))
     unique: dict[str, dict] = {}
     for option in out:
-        unique.setdefault(label(option), option)
+        unique.setdefault(_label(option), option)
     return list(unique.values())
 
 
-def label(option: dict) -> str:
+def _label(option: dict) -> str:
     """A setting's name in the table and the plot, e.g. ``em i15 p10 tol1e-04``."""
     parts = [option.get("solver", "em")]
     if option.get("solver") != "exact":
@@ -167,7 +188,7 @@ def _sync(xp) -> None:
         xp.cuda.Device().synchronize()
 
 
-def _measure(case: Case, approx_rmse: float, U) -> dict:
+def _measure(case: _Case, approx_rmse: float, U) -> dict:
     excess = 100.0 * (approx_rmse / case.exact_rmse - 1.0) if case.exact_rmse > 0 else 0.0
     return dict(abrdf_rmse=approx_rmse, exact_rmse=case.exact_rmse, excess_percent=excess,
                 largest_angle=largest_principal_angle(to_numpy(U).astype(np.float64), case.exact_U))
@@ -183,7 +204,7 @@ def _best_of(repeats: int, func):
     return value, best
 
 
-def run_block(case: Case, option: dict, *, n_blocks: int, xp=np, repeats: int = 1) -> dict:
+def _run_block(case: _Case, option: dict, *, n_blocks: int, xp=np, repeats: int = 1) -> dict:
     """One setting of block_pca on one case: time (least of ``repeats``), products, passes, iterations and
     the errors."""
     kwargs = {key: value for key, value in option.items()}
@@ -205,12 +226,12 @@ def run_block(case: Case, option: dict, *, n_blocks: int, xp=np, repeats: int = 
     approx = result.mean[:, None].astype(xp.float64) + (result.U.astype(xp.float64) * result.S.astype(xp.float64)) \
         @ result.V.astype(xp.float64).T
     rmse = abrdf_rmse_columns(M, approx)
-    return dict(case=case.name, method="btfdist block_pca", setting=label(option), options=result.options,
+    return dict(case=case.name, method="btfdist block_pca", setting=_label(option), options=result.options,
                 seconds=seconds, gflop=gflop, products=result.products, passes=result.passes,
                 mean_iterations=float(np.mean(result.iterations)), **_measure(case, rmse, result.U))
 
 
-def run_sklearn(case: Case, n_iter: int, oversample: int, repeats: int = 1) -> dict:
+def _run_sklearn(case: _Case, n_iter: int, oversample: int, repeats: int = 1) -> dict:
     """scikit-learn ``randomized_svd`` of the centred matrix, QR-normalized power iterations (host)."""
     from sklearn.utils.extmath import randomized_svd
 
@@ -230,12 +251,12 @@ def run_sklearn(case: Case, n_iter: int, oversample: int, repeats: int = 1) -> d
                 passes=2 * n_iter + 2, mean_iterations=float(n_iter), **_measure(case, abrdf_rmse_columns(M, approx), u))
 
 
-def _peer_gflop(case: Case, n_iter: int, oversample: int) -> float:
+def _peer_gflop(case: _Case, n_iter: int, oversample: int) -> float:
     m, n = case.M.shape
     return 2 * m * n * (case.k + oversample) * (2 * n_iter + 2) / 1e9
 
 
-def run_dask(case: Case, n_iter: int, oversample: int, n_blocks: int, repeats: int = 1) -> dict:
+def _run_dask(case: _Case, n_iter: int, oversample: int, n_blocks: int, repeats: int = 1) -> dict:
     """dask ``svd_compressed`` of the centred matrix (column chunks as the blocks), ``iterator="QR"``."""
     import dask
     import dask.array as da
@@ -258,8 +279,11 @@ def run_dask(case: Case, n_iter: int, oversample: int, n_blocks: int, repeats: i
                 passes=2 * n_iter + 2, mean_iterations=float(n_iter), **_measure(case, abrdf_rmse_columns(M, approx), u))
 
 
-def summarize(rows: list[dict]) -> list[dict]:
-    """One line per setting over all cases: total seconds, mean and largest excess, mean products."""
+def _summarize(rows: list[dict]) -> list[dict]:
+    """One line per setting over all cases: total seconds, mean and largest excess, mean products.
+
+    Settings with another block count than the sweep's (``n_blocks=`` variants) are shown but kept off the
+    fronts: the block width is set by the workers' memory, not traded for accuracy."""
     by: dict[str, list[dict]] = {}
     for row in rows:
         by.setdefault(row["setting"], []).append(row)
@@ -272,18 +296,24 @@ def summarize(rows: list[dict]) -> list[dict]:
                         max_angle=float(np.max([r["largest_angle"] for r in group])),
                         products=float(np.mean([r["products"] for r in group])),
                         passes=float(np.mean([r["passes"] for r in group])),
-                        mean_iterations=float(np.mean([r["mean_iterations"] for r in group]))))
-    mark_front(out, cost="gflop", suffix="_gflop")
-    return mark_front(out)
+                        mean_iterations=float(np.mean([r["mean_iterations"] for r in group])),
+                        comparable="n_blocks=" not in name))
+    comparable = [r for r in out if r["comparable"]]
+    _mark_front(comparable, cost="gflop", suffix="_gflop")
+    _mark_front(comparable)
+    for r in out:
+        if not r["comparable"]:
+            r.update(pareto=None, within_5_percent=None, pareto_gflop=None, within_5_percent_gflop=None)
+    return out
 
 
-def mark_front(summary: list[dict], floor: float = 1e-6, *, cost: str = "seconds", suffix: str = "") -> list[dict]:
+def _mark_front(summary: list[dict], floor: float = 1e-6, *, cost: str = "seconds", suffix: str = "") -> list[dict]:
     """Mark each setting ``pareto`` (no other is at least as fast and as accurate, and better in one) and
     ``within_5_percent`` (no other is both 5 % faster and 5 % more accurate). Errors below ``floor`` percent
     count as equal (rounding). ``cost`` names the cost (``seconds``, or ``gflop`` of the products' model) and
     ``suffix`` is appended to the two keys.
 
-    >>> rows = mark_front([dict(seconds=1, mean_excess_percent=1.0), dict(seconds=2, mean_excess_percent=0.1),
+    >>> rows = _mark_front([dict(seconds=1, mean_excess_percent=1.0), dict(seconds=2, mean_excess_percent=0.1),
     ...                    dict(seconds=2.02, mean_excess_percent=0.5)])
     >>> [(r["pareto"], r["within_5_percent"]) for r in rows]
     [(True, True), (True, True), (False, True)]
@@ -299,7 +329,7 @@ def mark_front(summary: list[dict], floor: float = 1e-6, *, cost: str = "seconds
     return summary
 
 
-def plot(summary: list[dict], default: str, path, title: str) -> None:
+def _plot(summary: list[dict], default: str, path, title: str) -> None:
     """Mean excess error over the exact truncated SVD against time (left) and against the products' GFLOP
     (right, the cost model that holds at scale), one point per setting; each front drawn, the default starred."""
     import matplotlib
@@ -319,6 +349,9 @@ def plot(summary: list[dict], default: str, path, title: str) -> None:
             ax.scatter(r[cost], max(r["mean_excess_percent"], 1e-4), marker=styles.get(r["method"], "o"),
                        s=22, color=colour, alpha=0.7)
         front = sorted((r for r in summary if r["pareto" + suffix]), key=lambda r: r[cost])
+        for r in summary:
+            if not r["comparable"]:
+                ax.annotate(r["setting"].split()[-1], (r[cost], max(r["mean_excess_percent"], 1e-4)), fontsize=7)
         ax.step([r[cost] for r in front], [max(r["mean_excess_percent"], 1e-4) for r in front], "k-", lw=1,
                 where="post", label="Pareto front")
         ax.scatter(d[cost], max(d["mean_excess_percent"], 1e-4), marker="*", s=260, color="gold",
@@ -330,6 +363,7 @@ def plot(summary: list[dict], default: str, path, title: str) -> None:
             ax.scatter([], [], color=colour, marker=marker, label=name)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(xlabel)
         ax.set_ylabel("mean ABRDF RMSE above the exact truncated SVD (%)")
         ax.grid(True, which="both", alpha=0.3)
@@ -340,7 +374,7 @@ def plot(summary: list[dict], default: str, path, title: str) -> None:
     plt.close(fig)
 
 
-def markdown(result: dict) -> str:
+def _markdown(result: dict) -> str:
     """The sweep as a markdown table (one line per setting over all cases, then the per-case rows of the
     default and the peers)."""
     lines = [f"# Trade-off sweep: {result['device']}", "",
@@ -355,11 +389,15 @@ def markdown(result: dict) -> str:
              f"Default `{result['default']}`: in time, on the Pareto front: {result['default_row']['pareto']}, "
              f"within 5 % of it: {result['default_row']['within_5_percent']}; in GFLOP of the products (the cost "
              f"at scale, free of this machine's load), on the front: {result['default_row']['pareto_gflop']}, "
-             f"within 5 %: {result['default_row']['within_5_percent_gflop']}.", "",
+             f"within 5 %: {result['default_row']['within_5_percent_gflop']}. Fronts among the settings with "
+             f"{result['n_blocks']} blocks and the peers; rows with other block counts show what blocking costs "
+             "(the block width follows the workers' memory).", "",
              "| setting | method | time s | GFLOP | mean excess % | max excess % | max angle | products | passes | "
              "iterations | front (time) | front (GFLOP) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def mark(r, suffix):
+        if r["pareto" + suffix] is None:
+            return "(other blocks)"
         return "front" if r["pareto" + suffix] else ("5 %" if r["within_5_percent" + suffix] else "")
 
     for r in sorted(result["summary"], key=lambda r: r["gflop"]):
@@ -380,7 +418,18 @@ def markdown(result: dict) -> str:
 
 
 def device_name(backend: str) -> str:
-    """The machine in words: the GPU's name on CuPy, else the CPU and its core count."""
+    """The machine in words.
+
+    Parameters
+    ----------
+    backend : {"numpy", "cupy"}
+        Where the sweep runs.
+
+    Returns
+    -------
+    str
+        The GPU's name on CuPy, else the CPU and its core count.
+    """
     if backend == "cupy":
         import cupy
 
@@ -392,7 +441,18 @@ def device_name(backend: str) -> str:
 
 
 def default_config_path() -> Path:
-    """``configs/tradeoff.yaml`` of the source tree (an installed package has none: pass ``--config``)."""
+    """The sweep definition that ships with the source tree.
+
+    Returns
+    -------
+    pathlib.Path
+        ``configs/tradeoff.yaml`` of the source tree.
+
+    Raises
+    ------
+    FileNotFoundError
+        An installed package has no source tree: pass ``--config``.
+    """
     tree = Path(__file__).resolve().parents[1] / "configs" / "tradeoff.yaml"
     if not tree.is_file():
         raise FileNotFoundError(f"no sweep config at {tree}; pass --config FILE (see configs/tradeoff.yaml)")
@@ -400,7 +460,18 @@ def default_config_path() -> Path:
 
 
 def load_config(path) -> dict:
-    """The ``tradeoff`` section of a YAML file (or the whole file when it has none)."""
+    """Read a sweep definition.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A YAML file like ``configs/tradeoff.yaml``.
+
+    Returns
+    -------
+    dict
+        Its ``tradeoff`` section (or the whole file when it has none).
+    """
     data = yaml.safe_load(Path(path).read_text()) or {}
     return data.get("tradeoff", data)
 
@@ -418,6 +489,10 @@ def run_sweep(config: dict, out_prefix, *, backend: str = "numpy", command: str 
     backend : {"numpy", "cupy"}
         Where block_pca runs (the peers always run on the host: scikit-learn has no GPU path; dask's runs
         on NumPy chunks).
+    command : str
+        The command line that ran it, recorded in the outputs.
+    log : callable
+        Called with one line per case as the sweep goes.
 
     Returns
     -------
@@ -445,8 +520,8 @@ def _sweep(config, out_prefix, backend, command, log) -> dict:
     out_prefix.parent.mkdir(parents=True, exist_ok=True)
     n_blocks = int(config.get("n_blocks", 4))
     repeats = int(config.get("repeats", 1))
-    cases = make_cases(config)
-    options = settings(config)
+    cases = _make_cases(config)
+    options = _settings(config)
     if backend == "cupy":
         options += [{**o, "tf32": True} for o in options if o.get("dtype", "float32") != "float64"
                     and config.get("tf32", True)]
@@ -454,15 +529,15 @@ def _sweep(config, out_prefix, backend, command, log) -> dict:
     rows = []
     for case in cases:
         log(f"{case.name}: m={case.M.shape[0]} n={case.M.shape[1]} k={case.k}, exact ABRDF RMSE {case.exact_rmse:.5g}")
-        run_block(case, DEFAULT_SETTING, n_blocks=n_blocks, xp=xp)   # warm-up (imports, kernel caches)
+        _run_block(case, DEFAULT_SETTING, n_blocks=n_blocks, xp=xp)   # warm-up (imports, kernel caches)
         for option in options:
-            rows.append(run_block(case, option, n_blocks=n_blocks, xp=xp, repeats=repeats))
+            rows.append(_run_block(case, option, n_blocks=n_blocks, xp=xp, repeats=repeats))
         for q in peers.get("n_iter", []):
             for p in peers.get("oversample", [10]):
-                rows.append(run_sklearn(case, q, p, repeats))
-                rows.append(run_dask(case, q, p, n_blocks, repeats))
-    summary = summarize(rows)
-    default = label(DEFAULT_SETTING)
+                rows.append(_run_sklearn(case, q, p, repeats))
+                rows.append(_run_dask(case, q, p, n_blocks, repeats))
+    summary = _summarize(rows)
+    default = _label(DEFAULT_SETTING)
     default_row = next(r for r in summary if r["setting"] == default)
     result = dict(device=device_name(backend), backend=backend, command=command, n_blocks=n_blocks,
                   default=default, default_row=default_row,
@@ -470,9 +545,36 @@ def _sweep(config, out_prefix, backend, command, log) -> dict:
                               exact_rmse=c.exact_rmse) for c in cases],
                   rows=rows, summary=summary, config=config)
     out_prefix.with_suffix(".json").write_text(json.dumps(result, indent=1, allow_nan=False, default=_plain))
-    out_prefix.with_suffix(".md").write_text(markdown(result))
-    plot(summary, default, out_prefix.with_suffix(".png"),
+    out_prefix.with_suffix(".md").write_text(_markdown(result))
+    _plot(summary, default, out_prefix.with_suffix(".png"),
          f"btfdist trade-off sweep on {result['device']}: {len(cases)} cases, {n_blocks} blocks")
+    return result
+
+
+def rerender(json_path, out_prefix=None) -> dict:
+    """Recompute the summary, the table and the plot of a sweep's JSON from its measured rows (no rerun).
+
+    Parameters
+    ----------
+    json_path : str or path-like
+        A ``run_sweep`` JSON.
+    out_prefix : str or path-like, optional
+        Where to write (default: beside the JSON).
+
+    Returns
+    -------
+    dict
+        The updated result.
+    """
+    json_path = Path(json_path)
+    result = json.loads(json_path.read_text())
+    prefix = Path(out_prefix) if out_prefix else json_path.with_suffix("")
+    result["summary"] = _summarize(result["rows"])
+    result["default_row"] = next(r for r in result["summary"] if r["setting"] == result["default"])
+    prefix.with_suffix(".json").write_text(json.dumps(result, indent=1, allow_nan=False, default=_plain))
+    prefix.with_suffix(".md").write_text(_markdown(result))
+    _plot(result["summary"], result["default"], prefix.with_suffix(".png"),
+          f"btfdist trade-off sweep on {result['device']}: {len(result['cases'])} cases, {result['n_blocks']} blocks")
     return result
 
 
@@ -486,8 +588,26 @@ LOG_OFFSET = 1e-5   # Bonn's tools store log(x + 1e-5)
 
 
 def hdr_matrix(m: int, n: int, decades: float = 12.0, rank: int = 3, noise: float = 0.01, seed: int = 0):
-    """A positive HDR matrix spanning ``decades`` orders of magnitude around 1 (1e-6 .. 1e6 by default): a
-    sum of ``rank`` products of log-uniform row and column factors, with multiplicative noise."""
+    """A positive HDR matrix spanning about ``decades`` orders of magnitude around 1 (1e-6 .. 1e6 by default).
+
+    Parameters
+    ----------
+    m, n : int
+        Shape.
+    decades : float
+        Orders of magnitude the values span.
+    rank : int
+        Products of log-uniform row and column factors summed (weights 1, 1/2, 1/4, ...).
+    noise : float
+        Relative standard deviation of multiplicative Gaussian noise.
+    seed : int
+        Seeds the factors and the noise.
+
+    Returns
+    -------
+    numpy.ndarray of shape (m, n), float32
+        Non-negative values.
+    """
     rng = np.random.default_rng(seed)
     half = decades / 4
     M = sum(np.outer(10 ** rng.uniform(-half, half, m), 10 ** rng.uniform(-half, half, n)) * 0.5 ** i
@@ -497,8 +617,23 @@ def hdr_matrix(m: int, n: int, decades: float = 12.0, rank: int = 3, noise: floa
 
 def hdr_log_effect(M, ks, *, n_blocks: int = 4) -> list[dict]:
     """The error of compressing HDR data as it is (linear) or as ``log(x + 1e-5)`` (decoded by ``exp - 1e-5``),
-    measured in linear radiance: ABRDF RMSE, and the median and 99th-percentile relative error per value
-    (what a renderer's tone mapping sees), for each k."""
+    measured in linear radiance.
+
+    Parameters
+    ----------
+    M : numpy.ndarray of shape (m, n), float32
+        Non-negative HDR data.
+    ks : sequence of int
+        Ranks to compress at.
+    n_blocks : int
+        Column blocks of :func:`~btfdist.linalg.block_pca` (default knobs otherwise).
+
+    Returns
+    -------
+    list of dict
+        Per k and mapping: ABRDF RMSE, the median and 99th-percentile relative error per value (against
+        ``max(x, 1e-5)``: what a renderer's tone mapping sees), seconds, and whether every value is finite.
+    """
     rows = []
     L = np.log(M.astype(np.float64) + LOG_OFFSET).astype(np.float32)
     scale = np.maximum(M.astype(np.float64), LOG_OFFSET)

@@ -175,7 +175,7 @@ def test_cli_preset_choices_and_config_defaults_match_the_code():
 
 
 def test_the_shipped_sweep_config_defines_every_part():
-    from btfdist.tradeoff import default_config_path, load_config, settings
+    from btfdist.tradeoff import _settings as settings, default_config_path, load_config
 
     config = load_config(default_config_path())
     assert {"btf", "spectra", "sweep", "n_blocks"} <= set(config)

@@ -97,3 +97,34 @@ def check_iters(iters) -> int:
     if iters < 1:
         raise ValueError(f"iters must be at least 1, got {int(iters)}: {ITERS_REASON}")
     return int(iters)
+
+
+SOLVERS = ("em", "randomized", "exact")
+
+
+def check_solver(solver) -> str:
+    """Return ``solver`` after checking it is one of :data:`SOLVERS`."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    return solver
+
+
+def check_tol(tol) -> float | None:
+    """Return ``tol`` as a float in [0, 1) or None (no stopping rule: run every iteration)."""
+    if tol is None:
+        return None
+    if isinstance(tol, bool) or not isinstance(tol, (int, float, numbers.Real)):
+        raise TypeError(f"tol must be a number or None, got {tol!r}")
+    tol = float(tol)
+    if not 0.0 <= tol < 1.0:
+        raise ValueError(f"tol must be in [0, 1) (the sine of a principal angle), got {tol!r}")
+    return tol
+
+
+def check_oversample(oversample) -> int:
+    """Return ``oversample`` as an int >= 0."""
+    if isinstance(oversample, bool) or not isinstance(oversample, numbers.Integral):
+        raise TypeError(f"oversample must be an integer, got {oversample!r}")
+    if oversample < 0:
+        raise ValueError(f"oversample must be at least 0, got {int(oversample)}")
+    return int(oversample)

@@ -9,9 +9,9 @@ from typing import Any
 import numpy as np
 
 from ._backend import is_cupy, namespace, set_tf32
-from ._validation import check_iters, check_matrix, check_rank
+from ._validation import check_iters, check_matrix, check_oversample, check_rank, check_solver, check_tol
 from .eigenspace import Eigenspace
-from .empca import block_eigenspace, check_oversample, check_solver, check_tol, products
+from .empca import block_eigenspace, products
 from .merge import merge_all, tree_reduce
 from .project import coordinates_in, finish_pca, project, r_factor, rotate, stack_r
 
@@ -26,7 +26,25 @@ DEFAULT_OVERSAMPLE = 20
 
 
 def default_keep(k: int, oversample: int) -> int:
-    """Components each merge keeps when ``keep`` is not given: ``max(2k, k + oversample)``."""
+    """Components each merge keeps when ``keep`` is not given.
+
+    Parameters
+    ----------
+    k : int
+        Components wanted.
+    oversample : int
+        Extra columns per block.
+
+    Returns
+    -------
+    int
+        ``max(2k, k + oversample)``: every component a block hands up survives the first merge.
+
+    Examples
+    --------
+    >>> default_keep(24, 20), default_keep(8, 20)
+    (48, 28)
+    """
     return max(2 * int(k), int(k) + int(oversample))
 
 
@@ -35,7 +53,24 @@ def check_options(k: int, m: int, n: int, *, iters=DEFAULT_ITERS, tol=DEFAULT_TO
                   dtype=None) -> dict:
     """Every numerical option of the block method checked and normalized (defaults filled in).
 
-    Raises ``ValueError`` or ``TypeError`` with a one-line message naming the option.
+    Parameters
+    ----------
+    k : int
+        Components wanted.
+    m, n : int
+        Rows and columns of the matrix.
+    iters, tol, oversample, keep, merge, split_every, solver, v, dtype : optional
+        As in :func:`block_pca`.
+
+    Returns
+    -------
+    dict
+        The options by name (``split_every``, ``keep`` filled in; ``dtype`` None for the data's).
+
+    Raises
+    ------
+    ValueError, TypeError
+        A one-line message naming the option and what it accepts.
 
     Examples
     --------

@@ -6,7 +6,7 @@ import numpy as np
 
 from ._backend import namespace
 from ._validation import check_finite as _check_finite
-from ._validation import check_iters, check_matrix
+from ._validation import SOLVERS, check_iters, check_matrix, check_oversample, check_solver, check_tol
 from .eigenspace import Eigenspace
 
 
@@ -50,14 +50,23 @@ def left_singular(p):
     return u, s
 
 
-SOLVERS = ("em", "randomized", "exact")
 
 
 def subspace_sine(prev, new) -> float:
-    """sin of the largest principal angle between span(prev) and span(new), both orthonormal m x k float64.
+    """sin of the largest principal angle between span(prev) and span(new).
 
     From the residual ``new - prev (prev^T new)`` (accurate for tiny angles, unlike the cosine form); its
     2-norm from the k x k Gram matrix of the residual, so only k x k work follows the m x k products.
+
+    Parameters
+    ----------
+    prev, new : arrays of shape (m, k), float64, NumPy or CuPy
+        Orthonormal bases of the two subspaces.
+
+    Returns
+    -------
+    float
+        The sine, in [0, 1].
     """
     xp = namespace(prev, new)
     resid = new - prev @ (prev.T @ new)
@@ -68,34 +77,6 @@ def subspace_sine(prev, new) -> float:
 def _texel_start(s: int, c: int, seed: int, block_index: int, xp):
     """The seeded s x c Gaussian test matrix of the randomized range finder (Halko et al. 2011, alg. 4.4)."""
     return random_start(s, c, seed, block_index, xp)
-
-
-def check_solver(solver) -> str:
-    """Return ``solver`` after checking it is one of :data:`SOLVERS`."""
-    if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
-    return solver
-
-
-def check_tol(tol) -> float | None:
-    """Return ``tol`` as a float in [0, 1) or None (no stopping rule: run every iteration)."""
-    if tol is None:
-        return None
-    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating, np.integer)):
-        raise TypeError(f"tol must be a number or None, got {tol!r}")
-    tol = float(tol)
-    if not 0.0 <= tol < 1.0:
-        raise ValueError(f"tol must be in [0, 1) (the sine of a principal angle), got {tol!r}")
-    return tol
-
-
-def check_oversample(oversample) -> int:
-    """Return ``oversample`` as an int >= 0."""
-    if isinstance(oversample, bool) or not isinstance(oversample, (int, np.integer)):
-        raise TypeError(f"oversample must be an integer, got {oversample!r}")
-    if oversample < 0:
-        raise ValueError(f"oversample must be at least 0, got {int(oversample)}")
-    return int(oversample)
 
 
 def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index: int = 0,
@@ -219,8 +200,25 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
 
 
 def products(iterations: int, solver: str = "em") -> int:
-    """Block-sized products (each one pass over the block in memory) that one block's eigenspace cost:
-    two per iteration and the final projection, plus the randomized start's ``A G``; 0 for an exact SVD."""
+    """Block-sized products (each one pass over the block in memory) that one block's eigenspace cost.
+
+    Parameters
+    ----------
+    iterations : int
+        Iterations the block ran (:attr:`Eigenspace.iterations`).
+    solver : {"em", "randomized", "exact"}
+        Its solver.
+
+    Returns
+    -------
+    int
+        Two per iteration and the final projection, plus the randomized start's ``A G``; 0 for an exact SVD.
+
+    Examples
+    --------
+    >>> products(15), products(4, "randomized"), products(0, "exact")
+    (31, 10, 0)
+    """
     if solver == "exact" or iterations == 0:
         return 0
     return 2 * int(iterations) + 1 + (solver == "randomized")

@@ -316,6 +316,30 @@ def one_pass_terms(column_sq, block_U, coords, block_mean, mean, U, W, *, data_s
     ``||a_j + d||^2 ~ ||a_j||^2 + 2 (U_i^T d) . c_j + ||d||^2`` (exact when d lies in span(U_i)). The estimate
     is clipped at 0 and loses what lies below ``eps * ||a_j||^2`` (a second pass measures it exactly).
     ``centred_sq`` is exact: the ``a_j`` of a block sum to zero, so the cross terms cancel in the sum.
+
+    Parameters
+    ----------
+    column_sq : array of shape (s,), float64
+        ``||a_j||^2`` of the block's columns about the block's mean.
+    block_U : array of shape (m, c), float64
+        The block's own basis.
+    coords : array of shape (c, s)
+        The block's coordinates in it.
+    block_mean, mean : arrays of shape (m,)
+        The block's mean and the global mean.
+    U : array of shape (m, k)
+        The final basis.
+    W : array of shape (s, k)
+        The block's projection (:func:`coordinates_in`).
+    data_sq : float
+        ``||M_i||_F^2`` (uncentred), kept from pass 1.
+    peak : float
+        ``max |M_i|``, kept from pass 1.
+
+    Returns
+    -------
+    ErrorTerms
+        The block's terms; ``sum_column_rmse`` and ``residual_sq`` estimated as above.
     """
     xp = namespace(coords, U)
     d = block_mean - mean
