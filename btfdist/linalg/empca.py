@@ -50,8 +50,6 @@ def left_singular(p):
     return u, s
 
 
-
-
 def subspace_sine(prev, new) -> float:
     """sin of the largest principal angle between span(prev) and span(new).
 
