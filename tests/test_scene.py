@@ -410,3 +410,26 @@ def test_bad_colour_options(raw, tmp_path, kwargs, match):
     with pytest.raises(ValueError, match=match):
         btfdist.compress(path, tmp_path / "c.zarr", k=2, client=object(), **kwargs)
     assert not (tmp_path / "c.zarr").exists()
+
+
+@pytest.mark.gpu
+def test_target_crop_and_subset_on_gpu_workers_match_numpy(tiled_raw, tmp_path):
+    """CuPy blocks through the CroppedStore (pinned reads, rows taken on the device) and every prefix's
+    error: the same model as NumPy workers, to float32 rounding."""
+    pytest.importorskip("cupy")
+    raw5, path = tiled_raw
+    kwargs = dict(k=10, target_rmse=None, texels="3:13,2:11", views="0,2:4", lights="1:5", dtype="float32")
+    results = {}
+    for backend in ("numpy", "cupy"):
+        with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=":0") as cluster, \
+                Client(cluster) as c:
+            results[backend] = btfdist.compress(path, tmp_path / f"{backend}.zarr", client=c, backend=backend,
+                                                block_cols=16, **kwargs)
+    cpu, gpu = results["numpy"], results["cupy"]
+    assert gpu.attrs["parameters"]["backend"] == "cupy"
+    assert gpu.attrs["bytes_read"] == cpu.attrs["bytes_read"]
+    scale = float(np.max(np.abs(raw5)))
+    bound = tol(np.float32, rounding_factor(36, 90), scale)
+    np.testing.assert_allclose(gpu.S.values, cpu.S.values, rtol=0, atol=bound * 10)
+    np.testing.assert_allclose(gpu.attrs["error_report"]["abrdf_rmse_prefix"],
+                               cpu.attrs["error_report"]["abrdf_rmse_prefix"], rtol=0, atol=bound)
