@@ -24,6 +24,7 @@ from .btf.compressed import (KIND_PCA, WrittenDataError, build_compressed, check
 from .btf.layout import COLUMN_ORDER, ROW_ORDER, open_btf
 from .btf.output import Scratch, check_output
 from .btf.reader import absolute, as_cube, chunk_store_for, open_source
+from .checkpoint import check_before_start
 from .config import resolve
 from .graph import build_fit, build_projection, plan_blocks, rotate_store
 from .graph.blocks import EVALUATE_BYTES_PER_VALUE, HOST_COPIES, auto_block_columns
@@ -134,6 +135,7 @@ def check_compress_inputs(source, out=None, *, config_file=None, **options) -> C
     if out is not None:
         out = absolute(out)
         check_output(out, [source], overwrite=opts["overwrite"])
+    check_before_start(out, checkpoint=opts["checkpoint"], resume=opts["resume"], overwrite=opts["overwrite"])
     return CompressInputs(ds, source_name, cube, row_shape, store, opts, out)
 
 
@@ -141,7 +143,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
              split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
              reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
-             progress: bool = False, config_file=None) -> xr.Dataset:
+             progress: bool = False, config_file=None, resume: bool | None = None,
+             checkpoint: bool | None = None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -174,6 +177,12 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         Draw progress bars on stderr.
     config_file : path, optional
         YAML file of options (sections ``compress`` and ``cluster``).
+    checkpoint : bool, optional
+        Save each finished block eigenspace and merge node beside ``out`` (``.NAME.checkpoint/``, removed
+        once ``out`` is committed; :mod:`btfdist.checkpoint`). Default from the config (true).
+    resume : bool, optional
+        Continue the run whose checkpoint is beside ``out``: saved blocks and nodes are loaded, not
+        recomputed. Without it, a checkpoint found there stops the run (``overwrite`` discards it).
 
     Returns
     -------
@@ -203,7 +212,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
     given = dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed, block_cols=block_cols,
-                 dtype=dtype, overwrite=overwrite, reader=reader, tf32=tf32)
+                 dtype=dtype, overwrite=overwrite, reader=reader, tf32=tf32, resume=resume, checkpoint=checkpoint)
     inputs = check_compress_inputs(source, out, config_file=config_file, **given)
     opts, cube, row_shape, store, ds, out = (inputs.options, inputs.cube, inputs.row_shape, inputs.store,
                                              inputs.ds, inputs.out)
@@ -222,6 +231,16 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         max_cols = opts["block-cols"] or auto_block_columns(
             m, k, compute_dtype.itemsize, res.memory_limit, res.threads, res.gpu_memory, n_columns=n,
             total_threads=res.total_threads, host_available=res.available)
+        ckpt = check_before_start(out, checkpoint=opts["checkpoint"], resume=opts["resume"], overwrite=False)
+        identity = dict(source=inputs.source_name, shape=list(ds["btf"].shape), k=k, iters=opts["iters"], keep=keep,
+                        split_every=opts["split-every"], seed=opts["seed"], dtype=compute_dtype.name,
+                        backend=backend, tf32=bool(opts["tf32"]))
+        resumed = ckpt is not None and ckpt.exists()
+        if resumed:   # the blocks of the run it continues, whatever the workers would choose now
+            max_cols = opts["block-cols"] or ckpt.identity().get("block_cols", max_cols)
+            ckpt.check({**identity, "block_cols": max_cols})
+        elif ckpt is not None:
+            ckpt.start({**identity, "block_cols": max_cols})
         blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
         largest = max(b.n_columns for b in blocks)
         res.check_fits(HOST_COPIES * m * largest * compute_dtype.itemsize,
@@ -237,8 +256,14 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         t0 = time.perf_counter()
         fit = build_fit(cube, blocks, row_shape, k=k, iters=opts["iters"], keep=keep,
                         split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype,
-                        store=store, tf32=bool(opts["tf32"]))
-        (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
+                        store=store, tf32=bool(opts["tf32"]), checkpoint=ckpt)
+        from dask.utils import key_split
+
+        tasks = [key_split(key) for key in dict(fit.__dask_graph__())]
+        params["checkpoint"] = {"resumed": resumed, "blocks_loaded": tasks.count("checkpoint-block"),
+                                "merges_loaded": tasks.count("checkpoint-merge")} if ckpt is not None else None
+        (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block",
+                                           **{**run, "n_blocks": tasks.count("empca-block")})
         basis = leading_basis(root, k, opts["seed"])
         # U and the mean are one graph key each (not scattered data): a worker that dies holding the only copy
         # is then recomputed from the graph instead of failing the pass ("already forgotten").
@@ -293,6 +318,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             with dask.config.set({"optimization.fuse.active": False}):
                 write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source],
                                  before_commit=before_commit)
+            if ckpt is not None:   # committed: nothing left to resume
+                ckpt.remove()
         except OSError as exc:
             if exc.errno is None or exc.filename is not None:
                 raise

@@ -13,6 +13,8 @@ btfdist:
     overwrite: false    # replace an existing output store
     tf32: false         # GPU: float32 products on TF32 tensor cores
     reader: auto        # auto: read chunk files directly where the layout allows (btf/chunks.py); zarr: zarr-python
+    checkpoint: true    # save finished block eigenspaces and merge nodes beside the output (.NAME.checkpoint/)
+    resume: false       # continue from the checkpoint of an interrupted run instead of refusing to start
   cluster:
     workers: null       # LocalCluster worker processes; null = sized to the machine
     threads-per-worker: null

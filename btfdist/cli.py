@@ -268,10 +268,14 @@ def _close(client):
               help="auto: read chunk files directly (threads; pinned memory and nvCOMP on GPUs) where the "
                    "store's layout allows; zarr: through zarr-python [auto].")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
+@click.option("--resume", is_flag=True, default=None,
+              help="Continue an interrupted run from its checkpoint beside OUT: finished blocks are not recomputed.")
+@click.option("--checkpoint/--no-checkpoint", default=None,
+              help="Save finished blocks and merges beside OUT (.OUT.checkpoint/) for --resume [on].")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
-def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, overwrite, as_json,
-             config_file, **cluster):
+def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, overwrite, resume,
+             checkpoint, as_json, config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW).
 
     With --config FILE, RAW and OUT may come from the file's job section (job.input, job.output), as
@@ -284,7 +288,7 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     raw, out = job_paths(raw, out, config_file)
     # The API's own checks of RAW, OUT and the options, before a cluster starts.
     options = dict(k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every, seed=seed,
-                   dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite)
+                   dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, resume=resume, checkpoint=checkpoint)
     check_compress_inputs(raw, out, config_file=config_file, **options)
     client, progress = _client(config_file, **cluster)
     try:

@@ -104,6 +104,8 @@ OPTIONS: dict[str, dict[str, Option]] = {
         "overwrite": Option(bool),
         "tf32": Option(bool),
         "reader": Option(str, choices=("auto", "zarr")),
+        "checkpoint": Option(bool),
+        "resume": Option(bool),
     },
     "cluster": {
         "workers": Option(int, nullable=True, minimum=1),

@@ -116,16 +116,39 @@ def level_word(level: int) -> str:
     return _TENS_WORDS[tens - 2] + (f"-{_NUMBER_WORDS[units]}" if units else "")
 
 
-def _named_tree(items, func, prefix: str, token: str, split_every: int, *args):
+def _named_tree(items, func, prefix: str, token: str, split_every: int, *args, checkpoint=None, ranges=None,
+                backend: str = "numpy"):
     """tree_reduce over delayed values with readable, unique task keys ``<prefix>-<level>-<token>-<j>``: the
-    level (in words, 1 above the leaves) is part of the prefix the dashboard shows (``merge-two``)."""
+    level (in words, 1 above the leaves) is part of the prefix the dashboard shows (``merge-two``).
+
+    With a :class:`~btfdist.checkpoint.Checkpoint` (and ``ranges``: the first and last block of each item, by
+    key), every node saves its result as ``node-<first>-<last>``, and a node saved by an earlier run is
+    loaded instead (``checkpoint-merge`` task): its whole subtree is then out of the graph.
+    """
+    from ..checkpoint import load_task, saving
+
     counter = itertools.count()
     levels = {}
+    ranges = dict(ranges or {})
+    saved = set(checkpoint.names()) if checkpoint is not None else set()
 
     def combine(group):
         level = 1 + max(levels.get(getattr(item, "key", None), 0) for item in group)
-        node = dask.delayed(func, pure=True)(list(group), *args,
-                                             dask_key_name=f"{prefix}-{level_word(level)}-{token}-{next(counter)}")
+        j = next(counter)
+        key = f"{prefix}-{level_word(level)}-{token}-{j}"
+        if checkpoint is None:
+            node = dask.delayed(func, pure=True)(list(group), *args, dask_key_name=key)
+        else:
+            covered = [ranges[item.key] for item in group]
+            span = (min(lo for lo, _ in covered), max(hi for _, hi in covered))
+            name = f"node-{span[0]}-{span[1]}"
+            if name in saved:
+                node = dask.delayed(load_task, pure=True)(checkpoint, name, backend,
+                                                          dask_key_name=f"checkpoint-merge-{token}-{j}")
+            else:
+                node = dask.delayed(saving(func, checkpoint, name), pure=True)(list(group), *args,
+                                                                               dask_key_name=key)
+            ranges[node.key] = span
         levels[node.key] = level
         return node
 
@@ -134,9 +157,12 @@ def _named_tree(items, func, prefix: str, token: str, split_every: int, *args):
 
 def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, keep: int | None = None,
               split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32,
-              store: ChunkStore | None = None, tf32: bool = False):
+              store: ChunkStore | None = None, tf32: bool = False, checkpoint=None):
     """Pass 1: one ``empca-block`` task per block and a tree of merges over them (task prefixes
     ``merge-one``, ``merge-two``, ... by level).
+
+    With ``checkpoint`` (a :class:`~btfdist.checkpoint.Checkpoint`), every block eigenspace and tree node is
+    saved by its task, and those an earlier run saved are loaded instead of computed.
 
     With ``store`` (the cube's own chunk files), each block task reads its chunks itself instead of receiving
     them through dask; ``cube`` then only gives shapes. ``tf32`` lets the float32 products of CuPy blocks
@@ -149,13 +175,23 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
     keep = 2 * k if keep is None else keep
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], k, iters, keep, split_every, seed, backend,
                      np.dtype(dtype).str, tf32)
-    spaces = [
-        dask.delayed(_eigenspace_task, pure=True)(
+    from ..checkpoint import load_task, saving
+
+    saved = set(checkpoint.names()) if checkpoint is not None else set()
+    spaces = []
+    for b in blocks:
+        name = f"block-{b.index}"
+        if name in saved:   # finished by an earlier run: read back, not recomputed
+            spaces.append(dask.delayed(load_task, pure=True)(checkpoint, name, backend,
+                                                             dask_key_name=f"checkpoint-block-{token}-{b.index}"))
+            continue
+        task = _eigenspace_task if checkpoint is None else saving(_eigenspace_task, checkpoint, name)
+        spaces.append(dask.delayed(task, pure=True)(
             _block_data(cube, store, b), b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype), tf32,
-            dask_key_name=f"empca-block-{token}-{b.index}")
-        for b in blocks
-    ]
-    root = _named_tree(spaces, _merge_task, "merge", token, split_every, keep)
+            dask_key_name=f"empca-block-{token}-{b.index}"))
+    ranges = {space.key: (b.index, b.index) for space, b in zip(spaces, blocks)}
+    root = _named_tree(spaces, _merge_task, "merge", token, split_every, keep, checkpoint=checkpoint,
+                       ranges=ranges, backend=backend)
     return dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
 
 

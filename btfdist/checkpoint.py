@@ -1,0 +1,175 @@
+"""Checkpoints of pass 1, so that a compression whose client or scheduler died resumes without recomputing a
+finished block (``btfdist compress --resume``).
+
+Every finished block eigenspace and every merge-tree node is written, by the task that made it, into
+``.NAME.checkpoint/`` beside the output ``NAME`` (a folder every worker can write, since they write the
+output there too). The folder is removed once the output is committed, and kept after a failure, an
+interrupt or a kill.
+
+How this stays apart from the output-safety rules of :mod:`btfdist.btf.output`:
+
+- The folder's name has no writer id (``.NAME.checkpoint``, not ``.NAME.<kind>-<id>``): the leftover
+  cleaning of dead writers' temporaries (:func:`~btfdist.btf.output.clean_leftovers`) never matches it, so
+  a run that cleans up after a killed one keeps what ``--resume`` needs.
+- A run without ``--resume`` that finds a checkpoint refuses to start (one line naming it), so that hours of
+  blocks are not thrown away by a forgotten flag; with ``--overwrite`` it discards the checkpoint instead.
+- ``run.json`` records what determines the blocks' numbers (the source, its shape, k, iters, keep,
+  split-every, seed, dtype, backend, TF32 and the block size); ``--resume`` with anything else is refused.
+- Each file is written to a temporary name and renamed, so a task killed mid-write leaves no half file that
+  a resume would read.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from .linalg.eigenspace import Eigenspace
+
+RUN_FILE = "run.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that this run may not use or leave alone (a ValueError: the CLI reports it in one line)."""
+
+
+def checkpoint_path(out) -> Path:
+    """The checkpoint folder of the output ``out``: ``.NAME.checkpoint`` beside it."""
+    out = Path(out)
+    return out.with_name(f".{out.name}.checkpoint")
+
+
+class Checkpoint:
+    """The checkpoint folder of one output.
+
+    Parameters
+    ----------
+    folder : path
+        Usually :func:`checkpoint_path` of the output.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> folder = Path(tempfile.mkdtemp()) / ".out.zarr.checkpoint"
+    >>> ck = Checkpoint(folder)
+    >>> ck.start({"k": 2})
+    >>> space = Eigenspace(3, np.zeros(2), np.eye(2), np.ones(2), 2.0)
+    >>> ck.save("block-0", space)
+    >>> ck.names(), ck.load("block-0").n
+    (['block-0'], 3)
+    >>> ck.remove(); folder.exists()
+    False
+    """
+
+    def __init__(self, folder):
+        self.folder = Path(folder)
+
+    def exists(self) -> bool:
+        """Whether an earlier run left this checkpoint."""
+        return (self.folder / RUN_FILE).is_file()
+
+    def identity(self) -> dict:
+        """What the run that made it recorded (``run.json``)."""
+        return json.loads((self.folder / RUN_FILE).read_text())
+
+    def start(self, identity: dict) -> None:
+        """Create the folder and record ``identity`` (a new run)."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        _write_atomically(self.folder / RUN_FILE, json.dumps(identity, indent=1, sort_keys=True).encode())
+
+    def check(self, identity: dict) -> None:
+        """Raise :class:`CheckpointError` unless ``identity`` is the recorded one, naming what differs."""
+        recorded = self.identity()
+        differ = sorted(k for k in set(recorded) | set(identity) if recorded.get(k) != identity.get(k))
+        if differ:
+            what = ", ".join(f"{k} {recorded.get(k)!r} then, {identity.get(k)!r} now" for k in differ)
+            raise CheckpointError(f"the checkpoint {self.folder} is of another run ({what}): resume with the same "
+                                  "options, or start afresh with --overwrite (which discards it)")
+
+    def names(self) -> list[str]:
+        """Names of the eigenspaces saved (``block-<i>``, ``node-<first>-<last>``)."""
+        if not self.folder.is_dir():
+            return []
+        return sorted(p.name[:-len(".npz")] for p in self.folder.glob("*.npz") if ".tmp-" not in p.name)
+
+    def save(self, name: str, space: Eigenspace) -> None:
+        """Write ``space`` (host or device arrays) as ``name``, atomically."""
+        from .linalg._backend import to_numpy
+
+        path = self.folder / f"{name}.npz"
+        temporary = path.with_name(f"{name}.tmp-{uuid.uuid4().hex}.npz")
+        np.savez(temporary, n=np.asarray(space.n), mean=to_numpy(space.mean), U=to_numpy(space.U),
+                 S=to_numpy(space.S), energy=np.asarray(float(to_numpy(space.energy))))
+        os.replace(temporary, path)
+
+    def load(self, name: str) -> Eigenspace:
+        """The eigenspace saved as ``name`` (NumPy arrays)."""
+        with np.load(self.folder / f"{name}.npz") as f:
+            return Eigenspace(int(f["n"]), f["mean"], f["U"], f["S"], float(f["energy"]))
+
+    def remove(self) -> None:
+        """Delete the folder (the output is committed)."""
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    temporary = path.with_name(f"{path.name}.tmp-{uuid.uuid4().hex}")
+    temporary.write_bytes(data)
+    os.replace(temporary, path)
+
+
+def saving(func, checkpoint: Checkpoint, name: str):
+    """``func`` whose result (an eigenspace) is saved as ``name`` before it is returned: the task that made
+    it writes it, so nothing more goes through the scheduler."""
+    def task(*args):
+        space = func(*args)
+        checkpoint.save(name, space)
+        return space
+
+    task.__name__ = getattr(func, "__name__", "task")
+    return task
+
+
+def load_task(checkpoint: Checkpoint, name: str, backend: str = "numpy") -> Eigenspace:
+    """(A task) the saved eigenspace ``name``, on the backend's device."""
+    space = checkpoint.load(name)
+    if backend == "cupy":
+        import cupy
+
+        return Eigenspace(space.n, cupy.asarray(space.mean), cupy.asarray(space.U), cupy.asarray(space.S),
+                          space.energy)
+    return space
+
+
+def check_before_start(out, *, checkpoint: bool, resume: bool, overwrite: bool) -> "Checkpoint | None":
+    """The checkpoint a compress to ``out`` will use (None: no output or checkpoints off), after the rule for
+    one left by an earlier run: ``resume`` continues it; else ``overwrite`` discards it (with a
+    :class:`~btfdist.btf.output.LeftoverWarning` line); else the run is refused.
+
+    Raises
+    ------
+    CheckpointError
+        A checkpoint exists and neither ``resume`` nor ``overwrite`` is given.
+    """
+    if out is None or not checkpoint:
+        return None
+    ck = Checkpoint(checkpoint_path(out))
+    if not ck.exists() or resume:
+        return ck
+    if overwrite:
+        import warnings
+
+        from .btf.output import LeftoverWarning
+
+        warnings.warn(f"discarded the checkpoint of an earlier interrupted run: {ck.folder}", LeftoverWarning,
+                      stacklevel=2)
+        ck.remove()
+        return ck
+    raise CheckpointError(f"{out} has a checkpoint of an interrupted run ({ck.folder}, {len(ck.names())} "
+                          "eigenspaces saved): continue it with --resume, or start afresh with --overwrite "
+                          "(which discards it)")
