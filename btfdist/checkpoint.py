@@ -103,9 +103,13 @@ class Checkpoint:
 
         path = self.folder / f"{name}.npz"
         temporary = path.with_name(f"{name}.tmp-{uuid.uuid4().hex}.npz")
-        np.savez(temporary, n=np.asarray(space.n), mean=to_numpy(space.mean), U=to_numpy(space.U),
-                 S=to_numpy(space.S), energy=np.asarray(float(to_numpy(space.energy))))
-        os.replace(temporary, path)
+        try:
+            np.savez(temporary, n=np.asarray(space.n), mean=to_numpy(space.mean), U=to_numpy(space.U),
+                     S=to_numpy(space.S), energy=np.asarray(float(to_numpy(space.energy))))
+            os.replace(temporary, path)
+        except BaseException:   # a full disk: no half file stays behind
+            temporary.unlink(missing_ok=True)
+            raise
 
     def load(self, name: str) -> Eigenspace:
         """The eigenspace saved as ``name`` (NumPy arrays)."""

@@ -173,7 +173,9 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
             where = scheduler or f"the address in {scheduler_file}"
             raise ClusterError(f"no Dask scheduler answered at {where} within {timeout:g} s ({type(exc).__name__})") from None
     _check_not_bootstrapping()
-    address = (dashboard_address or f"{host}:0") if dashboard else None
+    # A batch cluster's scheduler listens where the compute nodes reach it (host), its dashboard stays on this
+    # node's loopback unless configured (an ssh tunnel reaches it).
+    address = (dashboard_address or ("127.0.0.1:0" if jobqueue else f"{host}:0")) if dashboard else None
     protocol = {"protocol": "tls://", "security": security} if security is not None else {}
     if jobqueue:
         cluster = jobqueue_cluster(jobqueue, host=host, dashboard_address=address, security=security)

@@ -359,7 +359,9 @@ def test_interrupt_in_pass_2_cleans_up(long_raw, tmp_path, how, exit_code, line)
     assert proc.returncode == exit_code, stderr
     assert stderr.strip().splitlines()[-1] == line and error_lines(stderr) == [line], stderr
     assert "Traceback" not in stderr  # neither the CLI nor its workers died mid-write
-    assert os.listdir(tmp_path) == []  # no output, no .out.zarr.scratch-* / .partial-*
+    # No output, no .out.zarr.scratch-* / .partial-*; pass 1's checkpoint stays for --resume (btfdist.checkpoint).
+    assert os.listdir(tmp_path) == [".out.zarr.checkpoint"]
+    assert (tmp_path / ".out.zarr.checkpoint" / "run.json").is_file()
     assert tree_hash(long_raw) == before
     assert not _reap(children), "the LocalCluster's workers outlived the command"
 
@@ -372,11 +374,13 @@ def test_the_run_after_a_sigkill_removes_its_leftovers(long_raw, tmp_path):
     proc.kill()  # no cleanup can run: the scratch store stays
     proc.communicate(timeout=60)
     _reap(children)  # the workers exit when their parent goes away
-    assert hidden_siblings(out) == [scratch]
+    assert hidden_siblings(out) == sorted([scratch, ".out.zarr.checkpoint"])   # the checkpoint is for --resume
     writer = json.loads((tmp_path / scratch / ".btfdist-writer").read_text())
     assert writer["pid"] == proc.pid and writer["host"] == socket.gethostname()
 
-    result = run_cli("compress", long_raw, out, "-k", "2", "--iters", "1", "--workers", "1")
+    # The resumed run removes the dead writer's scratch, keeps (and uses) the checkpoint, and removes it once
+    # the output is committed.
+    result = run_cli("compress", long_raw, out, "-k", "2", "--iters", "1", "--workers", "1", "--resume")
     assert result.returncode == 0, result.stderr
     warning = [ln for ln in result.stderr.splitlines() if ln.startswith("warning:")]
     assert warning == [f"warning: removed 1 leftover(s) of an earlier interrupted run (pid {proc.pid}): {scratch}"], \
@@ -441,7 +445,9 @@ def test_full_disk_in_pass_2(tmp_path, rng):
     errors = error_lines(result.stderr)
     assert len(errors) == 1 and result.stderr.strip().splitlines()[-1] == errors[0]
     assert "File too large" in errors[0]
-    assert os.listdir(tmp_path) == ["raw.zarr"] and tree_hash(raw) == before
+    # No output and no half file; the checkpoint folder of the failed run stays (for --resume once there is room).
+    assert sorted(os.listdir(tmp_path)) == [".out.zarr.checkpoint", "raw.zarr"] and tree_hash(raw) == before
+    assert not [p for p in (tmp_path / ".out.zarr.checkpoint").iterdir() if ".tmp-" in p.name]
 
 
 def test_full_disk_while_exporting(tmp_path, rng):
