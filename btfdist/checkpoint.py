@@ -39,7 +39,17 @@ class CheckpointError(ValueError):
 
 
 def checkpoint_path(out) -> Path:
-    """The checkpoint folder of the output ``out``: ``.NAME.checkpoint`` beside it."""
+    """The checkpoint folder of an output: ``.NAME.checkpoint`` beside it.
+
+    Parameters
+    ----------
+    out : str or path-like
+        The output store.
+
+    Returns
+    -------
+    pathlib.Path
+    """
     out = Path(out)
     return out.with_name(f".{out.name}.checkpoint")
 
@@ -70,20 +80,47 @@ class Checkpoint:
         self.folder = Path(folder)
 
     def exists(self) -> bool:
-        """Whether an earlier run left this checkpoint."""
+        """Whether an earlier run left this checkpoint.
+
+        Returns
+        -------
+        bool
+        """
         return (self.folder / RUN_FILE).is_file()
 
     def identity(self) -> dict:
-        """What the run that made it recorded (``run.json``)."""
+        """What the run that made it recorded (``run.json``).
+
+        Returns
+        -------
+        dict
+        """
         return json.loads((self.folder / RUN_FILE).read_text())
 
     def start(self, identity: dict) -> None:
-        """Create the folder and record ``identity`` (a new run)."""
+        """Create the folder and record a new run's identity.
+
+        Parameters
+        ----------
+        identity : dict
+            What determines the blocks' numbers (JSON values).
+        """
         self.folder.mkdir(parents=True, exist_ok=True)
         _write_atomically(self.folder / RUN_FILE, json.dumps(identity, indent=1, sort_keys=True).encode())
 
     def check(self, identity: dict) -> None:
-        """Raise :class:`CheckpointError` unless ``identity`` is the recorded one, naming what differs."""
+        """Check that a resumed run is the recorded one.
+
+        Parameters
+        ----------
+        identity : dict
+            The resuming run's identity, as :meth:`start` takes it.
+
+        Raises
+        ------
+        CheckpointError
+            Naming each value that differs.
+        """
         recorded = self.identity()
         differ = sorted(k for k in set(recorded) | set(identity) if recorded.get(k) != identity.get(k))
         if differ:
@@ -92,13 +129,25 @@ class Checkpoint:
                                   "options, or start afresh with --overwrite (which discards it)")
 
     def names(self) -> list[str]:
-        """Names of the eigenspaces saved (``block-<i>``, ``node-<first>-<last>``)."""
+        """Names of the eigenspaces saved (``block-<i>``, ``node-<first>-<last>``).
+
+        Returns
+        -------
+        list of str
+        """
         if not self.folder.is_dir():
             return []
         return sorted(p.name[:-len(".npz")] for p in self.folder.glob("*.npz") if ".tmp-" not in p.name)
 
     def save(self, name: str, space: Eigenspace) -> None:
-        """Write ``space`` (host or device arrays) as ``name``, atomically."""
+        """Write an eigenspace (host or device arrays), atomically.
+
+        Parameters
+        ----------
+        name : str
+            ``block-<i>`` or ``node-<first>-<last>``.
+        space : btfdist.linalg.Eigenspace
+        """
         from .linalg._backend import to_numpy
 
         path = self.folder / f"{name}.npz"
@@ -112,7 +161,18 @@ class Checkpoint:
             raise
 
     def load(self, name: str) -> Eigenspace:
-        """The eigenspace saved as ``name`` (NumPy arrays)."""
+        """An eigenspace saved earlier.
+
+        Parameters
+        ----------
+        name : str
+            As given to :meth:`save`.
+
+        Returns
+        -------
+        btfdist.linalg.Eigenspace
+            With NumPy arrays.
+        """
         with np.load(self.folder / f"{name}.npz") as f:
             return Eigenspace(int(f["n"]), f["mean"], f["U"], f["S"], float(f["energy"]))
 
@@ -128,8 +188,21 @@ def _write_atomically(path: Path, data: bytes) -> None:
 
 
 def saving(func, checkpoint: Checkpoint, name: str):
-    """``func`` whose result (an eigenspace) is saved as ``name`` before it is returned: the task that made
-    it writes it, so nothing more goes through the scheduler."""
+    """A task function that saves what ``func`` returns (an eigenspace) before returning it: the task that
+    made it writes it, so nothing more goes through the scheduler.
+
+    Parameters
+    ----------
+    func : callable
+        The task's function.
+    checkpoint : Checkpoint
+    name : str
+        Name to save the result as.
+
+    Returns
+    -------
+    callable
+    """
     def task(*args):
         space = func(*args)
         checkpoint.save(name, space)
@@ -140,7 +213,18 @@ def saving(func, checkpoint: Checkpoint, name: str):
 
 
 def load_task(checkpoint: Checkpoint, name: str, backend: str = "numpy") -> Eigenspace:
-    """(A task) the saved eigenspace ``name``, on the backend's device."""
+    """(A task) an eigenspace saved earlier, on the backend's device.
+
+    Parameters
+    ----------
+    checkpoint : Checkpoint
+    name : str
+    backend : {"numpy", "cupy"}
+
+    Returns
+    -------
+    btfdist.linalg.Eigenspace
+    """
     space = checkpoint.load(name)
     if backend == "cupy":
         import cupy
@@ -151,9 +235,25 @@ def load_task(checkpoint: Checkpoint, name: str, backend: str = "numpy") -> Eige
 
 
 def check_before_start(out, *, checkpoint: bool, resume: bool, overwrite: bool) -> "Checkpoint | None":
-    """The checkpoint a compress to ``out`` will use (None: no output or checkpoints off), after the rule for
-    one left by an earlier run: ``resume`` continues it; else ``overwrite`` discards it (with a
+    """The checkpoint a compress to ``out`` will use, after the rule for one left by an earlier run:
+    ``resume`` continues it; else ``overwrite`` discards it (with a
     :class:`~btfdist.btf.output.LeftoverWarning` line); else the run is refused.
+
+    Parameters
+    ----------
+    out : path or None
+        The output (None: computed into memory, no checkpoint).
+    checkpoint : bool
+        Whether the run keeps checkpoints (``compress.checkpoint``).
+    resume : bool
+        ``--resume``.
+    overwrite : bool
+        ``--overwrite``.
+
+    Returns
+    -------
+    Checkpoint or None
+        None without an output or with checkpoints off.
 
     Raises
     ------
@@ -177,3 +277,30 @@ def check_before_start(out, *, checkpoint: bool, resume: bool, overwrite: bool) 
     raise CheckpointError(f"{out} has a checkpoint of an interrupted run ({ck.folder}, {len(ck.names())} "
                           "eigenspaces saved): continue it with --resume, or start afresh with --overwrite "
                           "(which discards it)")
+
+
+def source_fingerprint(source) -> str:
+    """A token of the data a run reads, so that ``--resume`` refuses blocks made from other data.
+
+    Parameters
+    ----------
+    source : path, xarray.Dataset or xarray.DataArray
+        A store path: the names, sizes and modification times of its files (no data is read); an in-memory
+        dataset: dask's token of it.
+
+    Returns
+    -------
+    str
+    """
+    import hashlib
+
+    if isinstance(source, (str, os.PathLike)):
+        root = Path(source)
+        digest = hashlib.sha256()
+        for path in sorted(p for p in root.rglob("*") if p.is_file()):
+            stat = path.stat()
+            digest.update(f"{path.relative_to(root)}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
+        return digest.hexdigest()
+    from dask.base import tokenize
+
+    return tokenize(source)

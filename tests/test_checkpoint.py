@@ -17,7 +17,8 @@ from distributed import Client, get_task_stream
 
 import btfdist
 from btfdist.btf.layout import write_btf
-from btfdist.checkpoint import Checkpoint, CheckpointError, check_before_start, checkpoint_path
+from btfdist.checkpoint import (Checkpoint, CheckpointError, check_before_start, checkpoint_path,
+                                source_fingerprint)
 from btfdist.linalg.eigenspace import Eigenspace
 from test_api import low_rank_btf
 from test_cli_cluster import BIN, Cluster, assert_one_error_line, env_with
@@ -44,6 +45,14 @@ def test_rules_for_a_checkpoint_left_beside_the_output(tmp_path):
     # A task killed mid-write leaves a temporary name, which is never read back.
     (ck.folder / "block-1.tmp-0123.npz").write_bytes(b"half")
     assert ck.names() == ["block-0"]
+    # Blocks of other data are refused: the store's files are part of the identity.
+    store = tmp_path / "raw.zarr"
+    store.mkdir()
+    (store / "c0").write_bytes(b"1234")
+    before = source_fingerprint(store)
+    assert source_fingerprint(store) == before
+    os.utime(store / "c0", ns=(1, 1))
+    assert source_fingerprint(store) != before
     with pytest.warns(UserWarning, match="discarded the checkpoint of an earlier interrupted run"):
         check_before_start(out, checkpoint=True, resume=False, overwrite=True)
     assert not ck.folder.exists()
@@ -71,11 +80,19 @@ def _wait_for_blocks(ck: Checkpoint, at_least: int, proc, timeout=180):
     raise AssertionError(f"no {at_least} blocks saved in time (exit {proc.poll()})")
 
 
+def _executing(dask_worker):
+    return len(dask_worker.state.executing)
+
+
 def _quiet(client, timeout=60):
-    """Wait until no worker runs a task (tasks running when their client died finish, and save)."""
+    """Wait until no worker executes a task: a task that ran when its client died still finishes (the
+    scheduler has forgotten it, the worker has not) and saves its block."""
     deadline = time.monotonic() + timeout
-    while any(client.processing().values()) and time.monotonic() < deadline:
+    while time.monotonic() < deadline:
+        if not any(client.run(_executing).values()) and not any(client.processing().values()):
+            return
         time.sleep(0.1)
+    raise AssertionError("the workers did not become idle")
 
 
 @pytest.fixture
@@ -90,7 +107,10 @@ def setup(tmp_path):
 @pytest.mark.timeout(400)
 def test_a_run_whose_client_died_resumes_without_recomputing_saved_blocks(setup):
     tmp_path, logs, raw = setup
-    cluster = Cluster(tmp_path, tmp_path / "workers")
+    # The workers import this module to run _executing.
+    tests = str(Path(__file__).parent)
+    cluster = Cluster(tmp_path, tmp_path / "workers",
+                      env={"PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])})
     try:
         with Client(scheduler_file=str(cluster.file), timeout="30s") as client:
             reference = btfdist.compress(raw, tmp_path / "reference.zarr", k=4, iters=ITERS, block_cols=80,
