@@ -301,11 +301,15 @@ def _close(client):
 @click.option("--chroma-k", type=click.IntRange(min=1), default=None,
               help="With --color: components per chroma channel [ceil(k/4)].")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
+@click.option("--resume", is_flag=True, default=None,
+              help="Continue an interrupted run from its checkpoint beside OUT: finished blocks are not recomputed.")
+@click.option("--checkpoint/--no-checkpoint", default=None,
+              help="Save finished blocks and merges beside OUT (.OUT.checkpoint/) for --resume [on].")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
 def compress(raw, out, k, preset, iters, tol, oversample, solver, v, keep, merge, block_cols, split_every, seed, dtype,
-             tf32, reader, target_rmse, energy, texels, views, lights, color, chroma_k, overwrite, as_json,
-             config_file, **cluster):
+             tf32, reader, target_rmse, energy, texels, views, lights, color, chroma_k, overwrite, resume, checkpoint,
+             as_json, config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW; one with --v one-pass).
 
     With --config FILE, RAW and OUT may come from the file's job section (job.input, job.output), as
@@ -325,7 +329,7 @@ def compress(raw, out, k, preset, iters, tol, oversample, solver, v, keep, merge
     # The API's own checks of RAW, OUT, the options and the crop, before a cluster starts.
     options = dict(k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every, seed=seed,
                    dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, tol=tol, oversample=oversample,
-                   solver=solver, v=v, merge=merge, preset=preset)
+                   solver=solver, v=v, merge=merge, preset=preset, resume=resume, checkpoint=checkpoint)
     check_compress_inputs(raw, out, config_file=config_file, texels=texels, views=views, lights=lights, **options)
     client, progress = _client(config_file, **cluster)
     try:
