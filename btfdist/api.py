@@ -14,6 +14,7 @@ import xarray as xr
 
 from . import __version__
 from . import progress as _progress
+from .btf.localpca import check_localpca, is_localpca
 from .btf.layout import BTFFormatError, ROW_DIMS, is_zarr_store, open_btf, validate_dataset
 from .btf.output import AtomicOutput, Scratch, check_output, compute_writes, mark
 from .btf.reader import checked_variable
@@ -197,7 +198,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
              split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
              reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
-             progress: bool = False, config_file=None) -> xr.Dataset:
+             progress: bool = False, config_file=None, method: str = "pca", clusters: int | None = None,
+             cluster_k: int | None = None, cluster_iters: int | None = None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -230,6 +232,10 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         Draw progress bars on stderr.
     config_file : path, optional
         YAML file of options (sections ``compress`` and ``cluster``).
+    method : {"pca", "localpca"}
+        "localpca": clusters of texels with ``cluster_k`` components each, after the full factorization
+        (:func:`btfdist.localpca.compress_localpca`, which documents ``clusters``, ``cluster_k`` and
+        ``cluster_iters`` and the Dataset it returns).
 
     Returns
     -------
@@ -258,6 +264,12 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     >>> if __name__ == "__main__":                                    # doctest: +SKIP
     ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
+    if method != "pca" or clusters is not None or cluster_k is not None or cluster_iters is not None:
+        return _compress_method(method, source, out, clusters=clusters, cluster_k=cluster_k,
+                                cluster_iters=cluster_iters, k=k, iters=iters, keep=keep, split_every=split_every,
+                                seed=seed, block_cols=block_cols, dtype=dtype, overwrite=overwrite, backend=backend,
+                                reader=reader, tf32=tf32, client=client, cluster=cluster, progress=progress,
+                                config_file=config_file)
     opts = resolve("compress", dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed,
                                     block_cols=block_cols, dtype=dtype, overwrite=overwrite, reader=reader,
                                     tf32=tf32),
@@ -364,6 +376,23 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             if scratch is not None:  # _progress.compute and write_compressed return once no task writes there
                 scratch.remove()
     return xr.open_zarr(out, consolidated=False)
+
+
+METHODS = ("pca", "localpca")
+
+
+def _compress_method(method, source, out, *, clusters, cluster_k, cluster_iters, **options):
+    """Dispatch to the compression variant ``method`` (the LocalPCA options need method "localpca")."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "pca":
+        raise ValueError("clusters, cluster_k and cluster_iters need method='localpca'")
+    if clusters is None or cluster_k is None:
+        raise ValueError("method 'localpca' needs clusters and cluster_k (--clusters C --cluster-k c)")
+    from .localpca import compress_localpca
+
+    return compress_localpca(source, out, clusters=clusters, cluster_k=cluster_k, cluster_iters=cluster_iters,
+                             **options)
 
 
 class WrittenDataError(OSError):
@@ -523,6 +552,13 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
     store = _chunk_store(raw, reader or resolve("compress")["reader"])
+    if is_localpca(comp):
+        from .localpca import evaluate_localpca
+
+        cluster_opts = resolve("cluster", cluster)
+        with _client_for(client, cluster_opts) as cl:
+            return evaluate_localpca(ds, comp, store, cl, block_cols=block_cols, progress=progress,
+                                     pause_timeout=cluster_opts["pause-timeout"])
     cube, row_shape = _cube(ds)
     m, ny, nx = cube.shape
     with _in_this_process():
@@ -558,6 +594,9 @@ def check_evaluate_inputs(raw, compressed) -> tuple[xr.Dataset, xr.Dataset]:
     """Open and check a raw / compressed pair (shapes must agree) before any cluster work."""
     ds, _ = _as_btf(raw)
     comp = compressed if isinstance(compressed, xr.Dataset) else _open_compressed(compressed)
+    if is_localpca(comp):
+        check_localpca(comp, ds["btf"].shape)
+        return ds, comp
     row_shape = tuple(ds["btf"].shape[:3])
     ny, nx = ds["btf"].shape[3:]
     for name, shape in {"U": (*row_shape, None), "V": (ny, nx, None), "mean": row_shape}.items():

@@ -258,9 +258,17 @@ def _close(client):
                    "store's layout allows; zarr: through zarr-python [auto].")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
+@click.option("--method", type=click.Choice(["pca", "localpca"]), default="pca", show_default=True,
+              help="pca: one factorization of all texels; localpca: after it, --clusters clusters of texels with "
+                   "--cluster-k components each (Mueller et al. 2003).")
+@click.option("--clusters", type=click.IntRange(min=1), default=None, help="LocalPCA: number of clusters C.")
+@click.option("--cluster-k", type=click.IntRange(min=1), default=None,
+              help="LocalPCA: components per cluster c (less than -k).")
+@click.option("--cluster-iters", type=click.IntRange(min=1), default=None,
+              help="LocalPCA: cap on the rounds of k-means and of the local-PCA iteration [20].")
 @cluster_options
 def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, overwrite, as_json,
-             config_file, **cluster):
+             method, clusters, cluster_k, cluster_iters, config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW)."""
     import json
 
@@ -274,7 +282,19 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
     # Validate the input and k before starting a cluster.
     ds = open_btf(raw)
     n_view, n_light, n_channel, ny, nx = ds["btf"].shape
-    check_rank(resolve("compress", {"k": k}, config_file=config_file)["k"], n_view * n_light * n_channel, ny * nx)
+    k_value = check_rank(resolve("compress", {"k": k}, config_file=config_file)["k"], n_view * n_light * n_channel,
+                         ny * nx)
+    localpca = {}
+    if method == "localpca" or clusters is not None or cluster_k is not None or cluster_iters is not None:
+        from .localpca import check_localpca_options
+
+        if method != "localpca":
+            raise click.UsageError("--clusters, --cluster-k and --cluster-iters need --method localpca")
+        if clusters is None or cluster_k is None:
+            raise click.UsageError("--method localpca needs --clusters and --cluster-k")
+        check_localpca_options(clusters, cluster_k, cluster_iters, None, n_view * n_light * n_channel, ny * nx,
+                               k_value)
+        localpca = dict(method=method, clusters=clusters, cluster_k=cluster_k, cluster_iters=cluster_iters)
     replace = resolve("compress", {"overwrite": overwrite}, config_file=config_file)["overwrite"]
     check_output(out, [raw], overwrite=bool(replace))
     client, progress = _client(config_file, **cluster)
@@ -282,7 +302,7 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
         ds = run(raw, out, k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every,
                  seed=seed, dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, client=client,
                  progress=progress,
-                 config_file=config_file)
+                 config_file=config_file, **localpca)
     finally:
         _close(client)
     summary = {"out": str(out), "parameters": ds.attrs["parameters"], "timings_s": ds.attrs["timings_s"],
@@ -291,6 +311,12 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
         click.echo(json.dumps(summary, indent=2, allow_nan=False))
         return
     p, e, t = summary["parameters"], summary["error_report"], summary["timings_s"]
+    if localpca:
+        click.echo(f"wrote {out}: LocalPCA, {p['clusters']} clusters x {p['cluster_k']} components after k={p['k']}, "
+                   f"{p['backend']}; {ds.attrs['passes_over_data']} passes over the data and "
+                   f"{ds.attrs['passes_over_coordinates']} over the coordinates; total {t['total']:.1f} s; "
+                   f"ABRDF RMSE {e['abrdf_rmse']:.4g}, relative Frobenius error {e['relative_frobenius_error']:.4g}")
+        return
     blocks = (f"1 block of {p['largest_block_cols']} texels" if p["n_blocks"] == 1
               else f"{p['n_blocks']} blocks of <= {p['largest_block_cols']} texels")
     click.echo(f"wrote {out}: k={p['k']}, {blocks}, "

@@ -8,6 +8,7 @@ import numpy as np
 import xarray as xr
 
 from .directions import to_vectors
+from .localpca import decode_localpca, is_localpca
 from .output import AtomicOutput, check_output
 
 SELECTABLE = ("view", "light", "channel", "y", "x")
@@ -66,6 +67,8 @@ def decode(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=Non
     IndexError
         A selector out of range, naming the axis and its size.
     """
+    if is_localpca(compressed):
+        return decode_localpca(compressed, view=view, light=light, channel=channel, y=y, x=x)
     for name in ("U", "S", "V", "mean"):
         if name not in compressed:
             raise ValueError(f"not a compressed BTF: no variable {name!r}")
