@@ -160,7 +160,10 @@ def _cluster_project_task(data, block: Block, labels, means, bases, global_mean,
     with stage("localpca projection", device=backend == "cupy"):
         means_d, bases_d = xp.asarray(means), xp.asarray(bases)
         W = project_clusters(m, lab, means_d, bases_d)
-        approx = reconstruct_clusters(lab, means_d, bases_d, W)
+        # The report describes what is stored: means, bases and weights rounded to the stored dtype, the
+        # reconstruction in float64 (as evaluate forms it).
+        stored = [a.astype(dtype).astype(xp.float64) for a in (means_d, bases_d, W)]
+        approx = reconstruct_clusters(lab, *stored[:2], stored[2])
         terms = error_terms(m, approx, xp.asarray(global_mean))
     shape = (block.y.stop - block.y.start, block.x.stop - block.x.start, W.shape[1])
     return to_numpy(W).reshape(shape), terms
