@@ -265,7 +265,12 @@ def members_eigenspace(X, index) -> Eigenspace | None:
     a = X[index].astype(xp.float64).T                        # d x s_j
     mean = xp.mean(a, axis=1)
     a = a - mean[:, None]
-    u, s, _ = xp.linalg.svd(a, full_matrices=False)
+    if a.shape[0] > a.shape[1]:   # tall (the direct method, d = m rows): SVD of the small R factor only
+        q, r = xp.linalg.qr(a)
+        ur, s, _ = xp.linalg.svd(r)
+        u = q @ ur
+    else:
+        u, s, _ = xp.linalg.svd(a, full_matrices=False)
     return Eigenspace(n=int(a.shape[1]), mean=mean, U=u, S=s, energy=xp.sum(xp.square(a)))
 
 

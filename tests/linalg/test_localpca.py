@@ -229,3 +229,12 @@ def test_stored_floats_and_equal_storage_rank():
     assert floats == C * m * (c + 1) + n * (c + 1)
     k = equal_storage_rank(m, n, C, c)
     assert m + k * (m + n + 1) <= floats < m + (k + 1) * (m + n + 1)
+
+
+def test_examples_in_the_docstrings_hold():
+    import doctest
+
+    import btfdist.linalg.localpca
+
+    result = doctest.testmod(btfdist.linalg.localpca)
+    assert result.attempted >= 4 and result.failed == 0
