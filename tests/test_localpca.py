@@ -158,3 +158,22 @@ def test_cli_compress_evaluate_decode(raw, tmp_path):
     decoded = run_cli("decode", out, png, "--view", "0", "--light", "0")
     assert decoded.returncode == 0, decoded.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.gpu
+def test_localpca_on_cupy_blocks_matches_numpy(raw, compressed, client):
+    pytest.importorskip("cupy")
+    from _reference import rounding_factor, tol
+
+    gpu = btfdist.compress(raw, None, k=K, method="localpca", clusters=C, cluster_k=c, block_cols=4 * SIZE,
+                           client=client, backend="cupy")
+    cpu = xr.open_zarr(compressed, consolidated=False)
+    assert gpu.attrs["parameters"]["backend"] == "cupy"
+    np.testing.assert_array_equal(gpu["cluster"].values, cpu["cluster"].values)
+    # Both runs round their float32 products; the error report moves by rounding relative to the data, which
+    # the residual (ABRDF RMSE) magnifies by peak / rmse.
+    e_gpu, e_cpu = gpu.attrs["error_report"], cpu.attrs["error_report"]
+    m, n = e_cpu["n_rows"], e_cpu["n_columns"]
+    peak = float(np.abs(as_matrix(open_btf(raw)).compute()).max())
+    assert e_gpu["abrdf_rmse"] == pytest.approx(e_cpu["abrdf_rmse"],
+                                                rel=tol(np.float32, rounding_factor(m, n), peak / e_cpu["abrdf_rmse"]))
