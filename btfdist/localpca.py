@@ -18,16 +18,105 @@ import xarray as xr
 
 from . import __version__
 from . import progress as _progress
-from .btf.localpca import check_localpca, is_localpca, localpca_dataset
+from .btf.compressed import write_compressed
+from .btf.localpca import KIND_LOCALPCA, VARIABLES, check_localpca, is_localpca, localpca_dataset
 from .btf.output import check_output
+from .btf.reader import absolute, as_cube, chunk_store_for, open_source
 from .config import resolve
 from .graph import plan_blocks
+from .graph.blocks import EVALUATE_BYTES_PER_VALUE, auto_block_columns
 from .graph.localpca import build_cluster_evaluate, build_cluster_fit, build_cluster_projection, build_round
 from .linalg._validation import check_iters, check_rank
 from .linalg.localpca import (DEFAULT_ITERS, check_cluster_sizes, check_options, cluster_bases, equal_storage_rank,
                               iterate, kmeans_model, kmeans_plus_plus, seed_sample, stored_floats)
 
-__all__ = ["compress_localpca", "evaluate_localpca", "check_localpca_options"]
+__all__ = ["compress_localpca", "evaluate_localpca", "check_localpca_options", "compress_method", "is_localpca"]
+
+METHODS = ("pca", KIND_LOCALPCA)
+
+
+def compress_method(method, source, out=None, *, clusters=None, cluster_k=None, cluster_iters=None, others=None,
+                    **options):
+    """:func:`btfdist.compress` for a ``method`` other than "pca" (or LocalPCA options given).
+
+    Parameters
+    ----------
+    method : {"pca", "localpca"}
+    source, out
+        As :func:`btfdist.compress`.
+    clusters, cluster_k, cluster_iters : int, optional
+        The LocalPCA options; "localpca" needs ``clusters`` and ``cluster_k``, "pca" takes none of them.
+    others : dict, optional
+        Options of :func:`btfdist.compress` that LocalPCA does not combine with (target_rmse, energy, crops,
+        colour); any that is set is an error.
+    **options
+        The rest, passed to :func:`compress_localpca`.
+
+    Returns
+    -------
+    xarray.Dataset
+
+    Raises
+    ------
+    ValueError
+        An unknown method, LocalPCA options without method "localpca" or with an option it does not take.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "pca":
+        raise ValueError("clusters, cluster_k and cluster_iters need method='localpca' (CLI: --method localpca)")
+    if clusters is None or cluster_k is None:
+        raise ValueError("method 'localpca' needs clusters and cluster_k (CLI: --clusters C --cluster-k c)")
+    given = sorted(name for name, value in (others or {}).items() if value is not None)
+    if given:
+        raise ValueError(f"method 'localpca' does not take {', '.join(given)}")
+    return compress_localpca(source, out, clusters=clusters, cluster_k=cluster_k, cluster_iters=cluster_iters,
+                             **options)
+
+
+def check_method_options(method, clusters, cluster_k, cluster_iters, inputs, *, others=None) -> dict:
+    """The CLI's check of the method options before a cluster starts; returns the keyword arguments that
+    :func:`btfdist.compress` takes for them (none for method "pca").
+
+    Parameters
+    ----------
+    method : {"pca", "localpca"}
+    clusters, cluster_k, cluster_iters : int or None
+    inputs : btfdist.api.CompressInputs
+        What :func:`btfdist.api.check_compress_inputs` checked (the matrix's shape and k).
+    others : dict, optional
+        Options LocalPCA does not combine with (any that is set is an error).
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    ValueError
+        One line: the option that is missing, out of range or not combinable.
+    """
+    if method == "pca" and clusters is None and cluster_k is None and cluster_iters is None:
+        return {}
+    if method != KIND_LOCALPCA:
+        raise ValueError("--clusters, --cluster-k and --cluster-iters need --method localpca")
+    if clusters is None or cluster_k is None:
+        raise ValueError("--method localpca needs --clusters and --cluster-k")
+    given = sorted(name for name, value in (others or {}).items() if value is not None)
+    if given:
+        raise ValueError(f"--method localpca does not take {', '.join('--' + g.replace('_', '-') for g in given)}")
+    m, ny, nx = inputs.cube.shape
+    check_localpca_options(clusters, cluster_k, cluster_iters, None, m, ny * nx, inputs.options["k"])
+    return dict(method=method, clusters=clusters, cluster_k=cluster_k, cluster_iters=cluster_iters)
+
+
+def summary_line(out, ds) -> str:
+    """The one line ``btfdist compress --method localpca`` prints."""
+    p, e, t = ds.attrs["parameters"], ds.attrs["error_report"], ds.attrs["timings_s"]
+    return (f"wrote {out}: LocalPCA, {p['clusters']} clusters x {p['cluster_k']} components after k={p['k']}, "
+            f"{p['backend']}; {ds.attrs['passes_over_data']} passes over the data and "
+            f"{ds.attrs['passes_over_coordinates']} over the coordinates; total {t['total']:.1f} s; "
+            f"ABRDF RMSE {e['abrdf_rmse']:.4g}, relative Frobenius error {e['relative_frobenius_error']:.4g}")
 
 
 def check_localpca_options(clusters, cluster_k, cluster_iters, cluster_keep, m: int, n: int, k: int):
@@ -93,14 +182,14 @@ def compress_localpca(source, out=None, *, clusters: int, cluster_k: int, cluste
     opts = resolve("compress", dict(k=k, seed=seed, dtype=dtype, overwrite=overwrite, split_every=split_every,
                                     iters=iters), config_file=config_file)
     cluster_opts = resolve("cluster", cluster, config_file=config_file)
-    ds, source_name = api._as_btf(source)
-    cube, row_shape = api._cube(ds)
+    ds, source_name = open_source(source)
+    cube, row_shape = as_cube(ds)
     m, ny, nx = cube.shape
     n = ny * nx
     k = check_rank(opts["k"], m, n)
     C, c, cluster_iters, cluster_keep = check_localpca_options(clusters, cluster_k, cluster_iters, cluster_keep,
                                                                m, n, k)
-    out = None if out is None else api._absolute(out)
+    out = None if out is None else absolute(out)
     if out is not None:
         check_output(out, [source], overwrite=opts["overwrite"])
     compute_dtype = np.dtype(opts["dtype"])
@@ -115,7 +204,7 @@ def compress_localpca(source, out=None, *, clusters: int, cluster_k: int, cluste
         t_full = time.perf_counter() - t0
         p = full.attrs["parameters"]
         backend = p["backend"]
-        store = api._chunk_store(source, p["reader"] if p["reader"] == "zarr" else "auto")
+        store = chunk_store_for(source, "zarr" if p["reader"] == "zarr" else "auto")
         blocks = plan_blocks(cube.chunks[1], cube.chunks[2], p["block_cols"])
         coords = (full["V"].values.astype(np.float32) * full["S"].values.astype(np.float32)).reshape(ny, nx, k)
         global_mean = np.asarray(full["mean"].values, dtype=np.float64).reshape(m)
@@ -184,7 +273,7 @@ def compress_localpca(source, out=None, *, clusters: int, cluster_k: int, cluste
                               compute_dtype, attrs)
     if out is None:
         return result
-    api.write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source])
+    write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source])
     return xr.open_zarr(out, consolidated=False)
 
 
@@ -194,13 +283,13 @@ def evaluate_localpca(ds: xr.Dataset, comp: xr.Dataset, store, cl, *, block_cols
     :func:`btfdist.evaluate` for this variant)."""
     import dask.array as da
 
-    from . import api
 
     check_localpca(comp, ds["btf"].shape)
-    cube, _ = api._cube(ds)
+    cube, _ = as_cube(ds)
     m, ny, nx = cube.shape
     C = comp.sizes["cluster_id"]
     c = comp.sizes["component"]
+    comp = comp.assign({name: comp[name].transpose(*dims) for name, dims in VARIABLES.items()})  # the kind's order
     means = np.asarray(comp["cluster_mean"].values, dtype=np.float64).reshape(C, m)
     bases = np.asarray(comp["cluster_U"].values, dtype=np.float64).reshape(C, m, c)
     gmean = (np.asarray(comp["mean"].values, dtype=np.float64).reshape(m) if "mean" in comp
@@ -210,9 +299,9 @@ def evaluate_localpca(ds: xr.Dataset, comp: xr.Dataset, store, cl, *, block_cols
     from .cluster import worker_resources
 
     res = worker_resources(cl)
-    max_cols = block_cols or api.auto_block_columns(
+    max_cols = block_cols or auto_block_columns(
         m, c, 1, res.memory_limit, res.threads, n_columns=ny * nx, total_threads=res.total_threads,
-        host_available=res.available, copies=api.EVALUATE_BYTES_PER_VALUE)
+        host_available=res.available, copies=EVALUATE_BYTES_PER_VALUE)
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
     means_f, bases_f, gmean_f = cl.scatter([means, bases, gmean], broadcast=True)
     terms = build_cluster_evaluate(cube, blocks, means_f, bases_f, weights, labels, gmean_f, store=store)
@@ -227,5 +316,3 @@ def evaluate_localpca(ds: xr.Dataset, comp: xr.Dataset, store, cl, *, block_cols
     report["n_blocks"] = len(blocks)
     return report
 
-
-__all__ += ["is_localpca"]

@@ -1,6 +1,6 @@
 """The LocalPCA variant of the compressed BTF: its variables, their checks and decoding.
 
-A LocalPCA store (``attrs["method"] == "localpca"``) holds, for C clusters of c components each::
+A LocalPCA store (``attrs["compressed_kind"] == "localpca"``, a kind of :mod:`btfdist.btf.compressed`) holds, for C clusters of c components each::
 
     cluster_mean[cluster_id, view, light, channel]           float32
     cluster_U[cluster_id, view, light, channel, component]   float32, orthonormal columns per cluster (m x c)
@@ -19,16 +19,25 @@ from __future__ import annotations
 import numpy as np
 import xarray as xr
 
+from .compressed import KIND_ATTR, RAW_COORDS, CompressedKind, kind_of, register_kind, validate_compressed
 from .layout import BTFFormatError, ROW_DIMS
 
-METHOD = "localpca"
-VARIABLES = ("cluster_mean", "cluster_U", "weights", "cluster")
+KIND_LOCALPCA = METHOD = "localpca"
+VARIABLES = {
+    "cluster_mean": ("cluster_id",) + ROW_DIMS,
+    "cluster_U": ("cluster_id",) + ROW_DIMS + ("component",),
+    "cluster_S": ("cluster_id", "component"),
+    "cluster_size": ("cluster_id",),
+    "weights": ("y", "x", "component"),
+    "cluster": ("y", "x"),
+    "mean": ROW_DIMS,
+}
 MODEL = "btf = cluster_mean[l] + sum_c cluster_U[l, ..., c] * weights[y, x, c], l = cluster[y, x]"
 
 
 def is_localpca(ds) -> bool:
-    """True if ``ds`` is a LocalPCA compressed BTF (by its ``method`` attribute or its variables)."""
-    return isinstance(ds, xr.Dataset) and (ds.attrs.get("method") == METHOD or "cluster_U" in ds)
+    """True if ``ds`` is a LocalPCA compressed BTF (by its kind attribute)."""
+    return isinstance(ds, xr.Dataset) and kind_of(ds) == KIND_LOCALPCA
 
 
 def localpca_dataset(raw: xr.Dataset, means, bases, S, counts, weights, labels, global_mean, row_shape, dtype,
@@ -47,8 +56,7 @@ def localpca_dataset(raw: xr.Dataset, means, bases, S, counts, weights, labels, 
         Recorded as they are, with ``method`` and ``model`` set.
     """
     C, m, c = bases.shape
-    coords = {name: raw[name] for name in ("view_theta", "view_phi", "light_theta", "light_phi", "channel", "y", "x")
-              if name in raw.coords}
+    coords = {name: raw[name] for name in RAW_COORDS if name in raw.coords}
     return xr.Dataset(
         {
             "cluster_mean": (("cluster_id",) + ROW_DIMS, np.asarray(means, dtype=dtype).reshape(C, *row_shape)),
@@ -61,28 +69,29 @@ def localpca_dataset(raw: xr.Dataset, means, bases, S, counts, weights, labels, 
             "mean": (ROW_DIMS, np.asarray(global_mean, dtype=dtype).reshape(row_shape)),
         },
         coords={**coords, "cluster_id": np.arange(C), "component": np.arange(c)},
-        attrs={**attrs, "method": METHOD, "model": MODEL},
+        attrs={**attrs, KIND_ATTR: KIND_LOCALPCA, "method": METHOD, "model": MODEL},
     )
 
 
+def _check_labels(comp: xr.Dataset) -> None:
+    """The kind's own check: labels index the clusters (read only when the labels are in memory)."""
+    if not hasattr(comp["cluster"].data, "dask") and comp["cluster"].size:
+        labels = np.asarray(comp["cluster"].values)
+        if labels.min() < 0 or labels.max() >= comp.sizes["cluster_id"]:
+            raise BTFFormatError(f"LocalPCA cluster labels must lie in [0, {comp.sizes['cluster_id']}), found "
+                                 f"[{labels.min()}, {labels.max()}]")
+
+
+register_kind(CompressedKind(
+    KIND_LOCALPCA, variables=VARIABLES, check=_check_labels,
+    description="LocalPCA: " + MODEL,
+))
+
+
 def check_localpca(comp: xr.Dataset, raw_shape=None) -> None:
-    """Raise BTFFormatError unless ``comp`` has every LocalPCA variable with consistent shapes (and, given the
-    raw BTF's shape, the same directions, channels and texels)."""
-    for name in VARIABLES:
-        if name not in comp:
-            raise BTFFormatError(f"LocalPCA compressed BTF has no {name}; is it a `btfdist compress --method "
-                                 f"localpca` output?")
-    C = comp.sizes["cluster_id"]
-    rows = tuple(comp["cluster_mean"].shape[1:])
-    texels = tuple(comp["cluster"].shape)
-    expected = {"cluster_U": (C, *rows, comp.sizes["component"]), "weights": (*texels, comp.sizes["component"])}
-    if raw_shape is not None:
-        if rows != tuple(raw_shape[:3]) or texels != tuple(raw_shape[3:]):
-            raise BTFFormatError(f"compressed cluster_mean {comp['cluster_mean'].shape} / cluster {texels} do not "
-                                 f"match the raw BTF {tuple(raw_shape)}")
-    for name, shape in expected.items():
-        if tuple(comp[name].shape) != shape:
-            raise BTFFormatError(f"compressed {name} has shape {comp[name].shape}, expected {shape}")
+    """Raise BTFFormatError unless ``comp`` is a LocalPCA compressed BTF (given the raw BTF's shape, of the
+    same directions, channels and texels): :func:`btfdist.btf.compressed.validate_compressed`."""
+    validate_compressed(comp, raw_shape, kinds=(KIND_LOCALPCA,))
 
 
 def decode_localpca(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=None, x=None) -> xr.DataArray:
@@ -95,13 +104,14 @@ def decode_localpca(compressed: xr.Dataset, *, view=None, light=None, channel=No
     sizes.update({d: compressed["cluster"].sizes[d] for d in ("y", "x")})
     sel = {d: _indices(s, sizes[d], d) for d, s in zip(SELECTABLE, (view, light, channel, y, x))}
     rows = dict(view=sel["view"], light=sel["light"], channel=sel["channel"])
-    labels = compressed["cluster"].isel(y=sel["y"], x=sel["x"]).values
-    W = compressed["weights"].isel(y=sel["y"], x=sel["x"]).values.astype(np.float64)
+    var = {name: compressed[name].transpose(*dims) for name, dims in VARIABLES.items()}   # the kind's dim order
+    labels = var["cluster"].isel(y=sel["y"], x=sel["x"]).values
+    W = var["weights"].isel(y=sel["y"], x=sel["x"]).values.astype(np.float64)
     values = np.empty((len(sel["view"]), len(sel["light"]), len(sel["channel"])) + labels.shape, dtype=np.float32)
     for j in np.unique(labels):
         mask = labels == j
-        U = compressed["cluster_U"].isel(cluster_id=int(j), **rows).values.astype(np.float64)
-        mu = compressed["cluster_mean"].isel(cluster_id=int(j), **rows).values.astype(np.float64)
+        U = var["cluster_U"].isel(cluster_id=int(j), **rows).values.astype(np.float64)
+        mu = var["cluster_mean"].isel(cluster_id=int(j), **rows).values.astype(np.float64)
         values[..., mask] = mu[..., None] + np.einsum("vlck,pk->vlcp", U, W[mask], optimize=True)
     coords = {d: compressed[d].values[sel[d]] for d in SELECTABLE if d in compressed.coords}
     for name, dim in (("view_theta", "view"), ("view_phi", "view"), ("light_theta", "light"),

@@ -1,4 +1,4 @@
-"""Column blocks made of whole store chunks: rectangles of (y, x) tiles."""
+"""Column blocks made of whole store chunks: rectangles of (y, x) tiles, and how wide they may be."""
 
 from __future__ import annotations
 
@@ -8,7 +8,15 @@ from itertools import accumulate
 
 @dataclass(frozen=True)
 class Block:
-    """A rectangle of whole chunks in texel space; its columns are its texels in (y, x) C order."""
+    """A rectangle of whole chunks in texel space; its columns are its texels in (y, x) C order.
+
+    Parameters
+    ----------
+    index : int
+        Position in the plan (seeds the block's random start).
+    y, x : slice
+        Texel ranges, on chunk boundaries.
+    """
 
     index: int
     y: slice
@@ -19,6 +27,12 @@ class Block:
         return (self.y.stop - self.y.start) * (self.x.stop - self.x.start)
 
     def label(self) -> str:
+        """The block as messages name it: ``block 3 (y 0:16, x 16:32)``.
+
+        Returns
+        -------
+        str
+        """
         return f"block {self.index} (y {self.y.start}:{self.y.stop}, x {self.x.start}:{self.x.stop})"
 
 
@@ -26,8 +40,8 @@ def _edges(sizes):
     return [0, *accumulate(sizes)]
 
 
-def plan_blocks(y_chunks, x_chunks, max_columns: int) -> list[Block]:
-    """Group whole chunks into blocks of at most ``max_columns`` texels (at least one chunk each).
+def plan_blocks(y_chunks, x_chunks, block_cols: int) -> list[Block]:
+    """Group whole chunks into blocks of at most ``block_cols`` texels (at least one chunk each).
 
     Whole bands of tile rows are grouped while they fit, so blocks are contiguous ranges of matrix
     columns whenever possible; when one band is too wide, each band is cut into the same groups of tile
@@ -37,19 +51,31 @@ def plan_blocks(y_chunks, x_chunks, max_columns: int) -> list[Block]:
     ----------
     y_chunks, x_chunks : sequence of int
         Chunk sizes along y and x (as in ``dask.array.Array.chunks``).
-    max_columns : int
+    block_cols : int
         Largest block, in texels.
+
+    Returns
+    -------
+    list of Block
+        Covering every texel once, numbered in order.
+
+    Examples
+    --------
+    Four 8 x 8 tiles of a 16 x 16 image, at most 128 texels a block: one band of tile rows each.
+
+    >>> [b.label() for b in plan_blocks([8, 8], [8, 8], 128)]
+    ['block 0 (y 0:8, x 0:16)', 'block 1 (y 8:16, x 0:16)']
     """
-    if max_columns < 1:
-        raise ValueError(f"max_columns must be positive, got {max_columns}")
+    if block_cols < 1:
+        raise ValueError(f"block_cols must be positive, got {block_cols}")
     ye, xe = _edges(y_chunks), _edges(x_chunks)
     width = xe[-1]
     blocks: list[Block] = []
-    if max(y_chunks) * width <= max_columns:
+    if max(y_chunks) * width <= block_cols:
         start = 0
         while start < len(y_chunks):
             stop = start + 1
-            while stop < len(y_chunks) and (ye[stop + 1] - ye[start]) * width <= max_columns:
+            while stop < len(y_chunks) and (ye[stop + 1] - ye[start]) * width <= block_cols:
                 stop += 1
             blocks.append(Block(len(blocks), slice(ye[start], ye[stop]), slice(0, width)))
             start = stop
@@ -60,7 +86,7 @@ def plan_blocks(y_chunks, x_chunks, max_columns: int) -> list[Block]:
     start = 0
     while start < len(x_chunks):
         stop = start + 1
-        while stop < len(x_chunks) and (xe[stop + 1] - xe[start]) * tallest <= max_columns:
+        while stop < len(x_chunks) and (xe[stop + 1] - xe[start]) * tallest <= block_cols:
             stop += 1
         groups.append(slice(xe[start], xe[stop]))
         start = stop
@@ -71,8 +97,103 @@ def plan_blocks(y_chunks, x_chunks, max_columns: int) -> list[Block]:
 
 
 def block_grid(blocks: list[Block]) -> list[list[Block]]:
-    """Blocks arranged as rows of equal y range (the layout ``dask.array.block`` needs)."""
+    """Blocks arranged as rows of equal y range (the layout ``dask.array.block`` needs).
+
+    Parameters
+    ----------
+    blocks : list of Block
+        A plan of :func:`plan_blocks`.
+
+    Returns
+    -------
+    list of list of Block
+        Rows by y, each sorted by x.
+    """
     rows: dict[tuple[int, int], list[Block]] = {}
     for b in blocks:
         rows.setdefault((b.y.start, b.y.stop), []).append(b)
     return [sorted(row, key=lambda b: b.x.start) for _, row in sorted(rows.items())]
+
+
+# --------------------------------------------------------------------------------------------------------
+# block planning: how many texels a block may hold
+
+# Per-task working set, in copies of the block: the chunks dask holds, their concatenation and the
+# centred block, plus a copy's worth of slack for float16 stores and small temporaries (host); on a GPU the
+# block, the centred block and a slack copy.
+HOST_COPIES = 4
+GPU_COPIES = 3
+MEMORY_FRACTION = 0.5
+# evaluate's task holds the float32 block, its float64 copy, the float64 reconstruction, their difference and
+# its square (4 + 4 * 8 bytes per value), plus slack: 40 bytes per value of the block.
+EVALUATE_BYTES_PER_VALUE = 40
+
+
+def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None, threads: int = 1,
+                       gpu_memory: float | None = None, *, n_columns: int | None = None,
+                       total_threads: int | None = None, host_available: float | None = None,
+                       copies: float = HOST_COPIES) -> int:
+    """Texel columns per block so that ``threads`` concurrent blocks fit a worker's memory and, where the
+    data allows it, every thread of the cluster gets a block.
+
+    Parameters
+    ----------
+    m : int
+        Rows of the matrix (view x light x channel).
+    k : int
+        Components; never fewer than 2k columns, where EM-PCA's costs would be dominated by overheads.
+    itemsize : int
+        Bytes per value of the block as the tasks hold it.
+    host_memory : float or None
+        A worker's memory limit in bytes; half of it goes to blocks (the rest is Dask's headroom, the merges'
+        m x 2k factors and the network buffers). None: no limit.
+    threads : int
+        Tasks a worker runs at once (they share its memory).
+    gpu_memory : float, optional
+        A worker's GPU memory in bytes (GPU blocks hold :data:`GPU_COPIES` copies).
+    n_columns, total_threads : int, optional
+        Columns of the whole matrix and threads of the whole cluster: blocks are at most
+        ``n_columns // total_threads`` wide, so there are at least as many blocks as threads.
+    host_available : float, optional
+        Bytes a worker's tasks may add before distributed pauses it (its pause threshold less what its
+        process holds already); the budget never exceeds it.
+    copies : float
+        Copies of the block one task holds (:data:`HOST_COPIES` for compress).
+
+    Returns
+    -------
+    int
+        Texel columns per block, at least ``2 * k``.
+
+    Examples
+    --------
+    A 1.1 GB float32 store (m = 19683 rows, n = 118 x 118 = 13924 texels) on a 2-core laptop's default
+    LocalCluster (2 workers x 1 thread, 16 GiB each): memory alone allows one block of every texel, no
+    parallelism; with the cluster's threads counted there are two blocks.
+
+    >>> auto_block_columns(19683, 32, 4, 16 * 2**30)
+    27275
+    >>> auto_block_columns(19683, 32, 4, 16 * 2**30, n_columns=13924, total_threads=2)
+    6962
+
+    With 600 MiB workers, memory is the bound; one that already uses 200 MiB of it before the 80 % pause
+    threshold leaves 280 MiB for its tasks:
+
+    >>> auto_block_columns(19683, 32, 4, 600 * 2**20, n_columns=13924, total_threads=2)
+    998
+    >>> auto_block_columns(19683, 32, 4, 600 * 2**20, n_columns=13924, total_threads=2,
+    ...                    host_available=0.8 * 600 * 2**20 - 200 * 2**20)
+    932
+    """
+    budgets = []
+    if host_memory:
+        per_worker = MEMORY_FRACTION * host_memory
+        if host_available is not None:
+            per_worker = min(per_worker, host_available)
+        budgets.append(per_worker / max(threads, 1) / (copies * m * itemsize))
+    if gpu_memory:   # the worker's threads share its one GPU
+        budgets.append(MEMORY_FRACTION * gpu_memory / max(threads, 1) / (GPU_COPIES * m * itemsize))
+    cols = int(min(budgets)) if budgets else 65536
+    if n_columns and total_threads and total_threads > 1:
+        cols = min(cols, max(n_columns // total_threads, 1))
+    return max(cols, 2 * k)

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
-from ._backend import eps, namespace
+from ._backend import eps, namespace, svd_flip
 from ._validation import check_matrix
 from .empca import sum_of_squares
 from .metrics import ErrorTerms
@@ -22,11 +23,13 @@ def project(block, mean, U, *, block_index: int = 0):
         The global mean.
     U : array of shape (m, k)
         Orthonormal basis.
+    block_index : int, default 0
+        Names the block in error messages.
 
     Returns
     -------
-    W : array of shape (s, k), in the block's dtype
-        ``(block - mean)^T U``: the block's rows of V S before the final rotation.
+    array of shape (s, k), in the block's dtype
+        ``W = (block - mean)^T U``: the block's rows of V S before the final rotation.
     """
     # Finiteness was checked when pass 1 read the same block; only the shape and dtype are checked here.
     check_matrix(block, f"block {block_index}")
@@ -37,13 +40,38 @@ def _centred(block, mean):
     return block - mean.astype(block.dtype)[:, None]
 
 
-def project_and_measure(block, mean, U, *, block_index: int = 0):
+def project_and_measure(block, mean, U, *, block_index: int = 0, return_residuals: bool = False):
     """:func:`project`, plus the block's :class:`~btfdist.linalg.metrics.ErrorTerms` for the approximation
     ``mean + U U^T (block - mean)``, which is what the final factors reconstruct.
+
+    With ``return_residuals`` a third value is returned: each column's squared residual (s,), float64, from
+    which the error of every prefix of the final factors follows (:mod:`btfdist.linalg.rank`).
 
     The residual ``a - U W^T`` costs one more m x s x k product, a few percent of pass 1's work, and no
     extra pass over the data; its column norms are summed in float64. (Pythagoras,
     ``||a||^2 - ||W||^2``, would save the product but loses everything below ``eps * ||a||^2``.)
+
+    Parameters
+    ----------
+    block : array of shape (m, s)
+        As in :func:`project`.
+    mean : array of shape (m,)
+        As in :func:`project`.
+    U : array of shape (m, k)
+        As in :func:`project`.
+    block_index : int, default 0
+        As in :func:`project`.
+    return_residuals : bool, default False
+        Also return each column's squared residual.
+
+    Returns
+    -------
+    W : array of shape (s, k)
+        As :func:`project` returns it.
+    terms : ErrorTerms
+        Of the block against ``mean + U W^T``.
+    residuals : array of shape (s,), float64
+        Only with ``return_residuals``: ``||block_j - mean - U W_j||^2`` per column.
     """
     check_matrix(block, f"block {block_index}")
     xp = namespace(block, U)
@@ -65,17 +93,39 @@ def project_and_measure(block, mean, U, *, block_index: int = 0):
         centred_sq=float(xp.sum(col_sq)),
         peak=float(xp.max(xp.abs(block))),
     )
+    if return_residuals:
+        return W, terms, resid
     return W, terms
 
 
 def r_factor(W):
-    """R factor (float64) of a block's projection W, so that stacked blocks combine as one tall QR (TSQR)."""
+    """R factor (float64) of a block's projection W, so that stacked blocks combine as one tall QR (TSQR).
+
+    Parameters
+    ----------
+    W : array of shape (s, k)
+
+    Returns
+    -------
+    array of shape (min(s, k), k), float64
+    """
     xp = namespace(W)
     return xp.linalg.qr(W.astype(xp.float64), mode="r")
 
 
 def stack_r(factors):
-    """Combine R factors of row blocks into the R factor of their stack."""
+    """Combine R factors of row blocks into the R factor of their stack.
+
+    Parameters
+    ----------
+    factors : iterable of arrays of shape (r_i, k)
+        R factors of row blocks (:func:`r_factor`), one namespace.
+
+    Returns
+    -------
+    array of shape (min(sum r_i, k), k)
+        ``R`` with ``R^T R = sum_i R_i^T R_i``.
+    """
     factors = list(factors)
     xp = namespace(*factors)
     if len(factors) == 1:
@@ -91,7 +141,7 @@ SLAB = 4096  # columns per slab when temporaries would otherwise be the size of 
 class Projection:
     """The finishing step of pass 2.
 
-    Attributes
+    Parameters
     ----------
     U : array (m, k), float64
         Final left singular vectors, ``U_merged @ Z`` with deterministic signs.
@@ -118,6 +168,21 @@ def finish_projection(R, U, data_norm: float, dtype) -> Projection:
     zero, so rank-deficient data gives zeros, never NaN. ``data_norm`` is ``||M||_F`` (uncentred): storing M
     in ``dtype`` perturbs it by up to ``eps / 2 * ||M||_F`` in norm, so by Weyl's theorem smaller singular
     values are not determined by the stored data at all; the factor covers centring and product rounding.
+
+    Parameters
+    ----------
+    R : array of shape (r, k), float64
+        R factor of all the projections W stacked.
+    U : array of shape (m, k)
+        The basis the data was projected on.
+    data_norm : float
+        ``||M||_F`` (uncentred), for the rank tolerance.
+    dtype : numpy dtype
+        Dtype of the data's products.
+
+    Returns
+    -------
+    Projection
     """
     xp = namespace(R, U)
     m, k = U.shape
@@ -128,24 +193,79 @@ def finish_projection(R, U, data_norm: float, dtype) -> Projection:
         s = xp.concatenate([s, xp.zeros(k - s.shape[0], dtype=s.dtype)])
     tol = RANK_TOL * eps(dtype) * float(data_norm)
     s = xp.where(s > tol, s, 0.0)
-    u = U @ z
-    signs = _signs(u)
-    u *= signs
+    u, zt = svd_flip(U @ z, z.T)
     inv = xp.where(s > 0, 1.0 / xp.where(s > 0, s, 1.0), 0.0)
-    return Projection(U=u, S=s, rotation=z * (signs * inv)[None, :])
+    return Projection(U=u, S=s, rotation=zt.T * inv[None, :])
+
+
+def finish_pca(space, basis, R, dtype, *, data_norm: float | None = None) -> Projection:
+    """The method's last step, shared by :func:`~btfdist.linalg.block_pca` and the graph path: the final
+    ``U``, ``S`` and the rotation that turns every block's projection into its rows of ``V``.
+
+    Pass 1 gives the merged eigenspace ``space`` (its mean and ``basis``, the first k columns of its U, see
+    :func:`~btfdist.linalg.leading_basis`); pass 2 projects every block on ``basis`` about ``space.mean``
+    and combines the R factors of the projections (:func:`r_factor`, :func:`stack_r`) into ``R``. This
+    takes the exact SVD of the projected data from ``R`` (:func:`finish_projection`).
+
+    Parameters
+    ----------
+    space : Eigenspace
+        The root of the merge tree (all columns, about their mean).
+    basis : array of shape (m, k)
+        The orthonormal basis pass 2 projected on.
+    R : array of shape (r, k), r <= k
+        R factor of all the projections stacked, float64.
+    dtype : numpy dtype
+        Dtype of the data's products (sets the rank tolerance).
+    data_norm : float, optional
+        ``||M||_F`` (uncentred). Default: from ``space``, ``sqrt(energy + n ||mean||^2)``; pass 2's summed
+        ``data_sq`` gives the same to rounding.
+
+    Returns
+    -------
+    Projection
+        ``U`` (m x k, deterministic signs), ``S`` (k,), ``rotation`` (k x k), all float64; V of a block is
+        ``rotate(W_block, rotation)``.
+
+    References
+    ----------
+    .. [1] A. R. Benson, D. F. Gleich and J. Demmel, "Direct QR factorizations for tall-and-skinny matrices
+       in MapReduce architectures", IEEE BigData 2013: the SVD of a tall matrix from its (TSQR) R factor.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from btfdist.linalg import block_eigenspace, leading_basis
+    >>> M = np.random.default_rng(0).standard_normal((6, 40))
+    >>> space = block_eigenspace(M, 2, 15, 0, 0)
+    >>> basis = leading_basis(space, 2)
+    >>> W = project(M, space.mean, basis)
+    >>> final = finish_pca(space, basis, r_factor(W), M.dtype)
+    >>> V = rotate(W, final.rotation)
+    >>> bool(np.allclose(V.T @ V, np.eye(2)))
+    True
+    """
+    if data_norm is None:
+        xp = namespace(space.mean)
+        data_norm = math.sqrt(float(space.energy) + space.n * float(xp.sum(xp.square(space.mean))))
+    return finish_projection(R, basis, data_norm, dtype)
 
 
 def rotate(W, rotation):
-    """A block's rows of V from its projection ``W`` (in W's dtype)."""
+    """A block's rows of V from its projection ``W`` (in W's dtype).
+
+    Parameters
+    ----------
+    W : array of shape (s, k)
+        The block's projection (:func:`project`).
+    rotation : array of shape (k, k)
+        :attr:`Projection.rotation`.
+
+    Returns
+    -------
+    array of shape (s, k)
+    """
     return W @ rotation.astype(W.dtype)
-
-
-def _signs(u):
-    """+-1 per column so that each column's largest-magnitude entry is positive (deterministic signs)."""
-    xp = namespace(u)
-    idx = xp.argmax(xp.abs(u), axis=0)
-    signs = xp.sign(u[idx, xp.arange(u.shape[1])])
-    return xp.where(signs == 0, 1.0, signs)
 
 
 def _complete(z, k):
