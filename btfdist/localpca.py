@@ -42,7 +42,9 @@ def compress_method(method, source, out=None, *, clusters=None, cluster_k=None, 
     Parameters
     ----------
     method : {"pca", "localpca"}
-    source, out
+    source : path, xarray.Dataset or xarray.DataArray
+        As :func:`btfdist.compress`.
+    out : path, optional
         As :func:`btfdist.compress`.
     clusters, cluster_k, cluster_iters : int, optional
         The LocalPCA options; "localpca" needs ``clusters`` and ``cluster_k``, "pca" takes none of them.
@@ -111,7 +113,19 @@ def check_method_options(method, clusters, cluster_k, cluster_iters, inputs, *, 
 
 
 def summary_line(out, ds) -> str:
-    """The one line ``btfdist compress --method localpca`` prints."""
+    """The one line ``btfdist compress --method localpca`` prints.
+
+    Parameters
+    ----------
+    out : path
+        Where it was written.
+    ds : xarray.Dataset
+        The LocalPCA compressed BTF written there.
+
+    Returns
+    -------
+    str
+    """
     p, e, t = ds.attrs["parameters"], ds.attrs["error_report"], ds.attrs["timings_s"]
     return (f"wrote {out}: LocalPCA, {p['clusters']} clusters x {p['cluster_k']} components after k={p['k']}, "
             f"{p['backend']}; {ds.attrs['passes_over_data']} passes over the data and "
@@ -120,9 +134,28 @@ def summary_line(out, ds) -> str:
 
 
 def check_localpca_options(clusters, cluster_k, cluster_iters, cluster_keep, m: int, n: int, k: int):
-    """Check the LocalPCA options against the matrix (m x n) and the full factorization's k; return
-    ``(C, c, iters, keep)``. One-line TypeError / ValueError naming the option (see
-    :func:`btfdist.linalg.localpca.check_options`)."""
+    """Check the LocalPCA options against the matrix and the full factorization's k.
+
+    Parameters
+    ----------
+    clusters, cluster_k : int
+        C and c (see :func:`btfdist.linalg.localpca.check_options`).
+    cluster_iters, cluster_keep : int or None
+        Cap on the rounds (default 20) and components per block's cluster eigenspace (default 2c).
+    m, n : int
+        Rows and texels of the matrix.
+    k : int
+        Components of the full factorization.
+
+    Returns
+    -------
+    C, c, iters, keep : int
+
+    Raises
+    ------
+    TypeError, ValueError
+        One line naming the option.
+    """
     C, c = check_options(clusters, cluster_k, n, m, coordinates=k)
     iters = DEFAULT_ITERS if cluster_iters is None else check_iters(cluster_iters)
     keep = 2 * c if cluster_keep is None else check_rank(cluster_keep, 10**18, 10**18, "cluster_keep")
@@ -142,7 +175,9 @@ def compress_localpca(source, out=None, *, clusters: int, cluster_k: int, cluste
 
     Parameters
     ----------
-    source, out
+    source : path, xarray.Dataset or xarray.DataArray
+        As :func:`btfdist.compress`.
+    out : path, optional
         As :func:`btfdist.compress`.
     clusters : int
         Clusters C, ``1 <= C <= n`` (texels).
@@ -154,9 +189,10 @@ def compress_localpca(source, out=None, *, clusters: int, cluster_k: int, cluste
         changes); default 20.
     cluster_keep : int, optional
         Components each block's per-cluster eigenspace hands to the merges (default 2c).
-    k, iters, keep, split_every, seed, block_cols, dtype, overwrite, backend, reader, tf32, client, cluster,
-    progress, config_file
+    k, iters, keep, split_every, seed, block_cols : int, optional
         As :func:`btfdist.compress`; ``k`` is the full factorization's, whose coordinates are clustered.
+    dtype, overwrite, backend, reader, tf32, client, cluster, progress, config_file : optional
+        As :func:`btfdist.compress`.
 
     Returns
     -------
@@ -279,8 +315,31 @@ def compress_localpca(source, out=None, *, clusters: int, cluster_k: int, cluste
 
 def evaluate_localpca(ds: xr.Dataset, comp: xr.Dataset, store, cl, *, block_cols=None, progress: bool = False,
                       pause_timeout=None) -> dict:
-    """Error report of a LocalPCA store against its raw data, block by block on ``cl`` (the part of
-    :func:`btfdist.evaluate` for this variant)."""
+    """Error report of a LocalPCA store against its raw data, block by block (the part of
+    :func:`btfdist.evaluate` for this kind).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        The raw BTF.
+    comp : xarray.Dataset
+        The LocalPCA compressed BTF.
+    store : ChunkStore or None
+        The raw store's chunk files, or None (read through dask).
+    cl : distributed.Client
+        The cluster to run on.
+    block_cols : int, optional
+        Texels per block (default from the workers' memory).
+    progress : bool, default False
+        Draw a progress bar.
+    pause_timeout : float, optional
+        As ``cluster.pause-timeout``.
+
+    Returns
+    -------
+    dict
+        As :func:`btfdist.evaluate`, with ``method``, ``n_clusters`` and ``n_components``.
+    """
     import dask.array as da
 
 

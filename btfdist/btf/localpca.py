@@ -22,6 +22,8 @@ import xarray as xr
 from .compressed import KIND_ATTR, RAW_COORDS, CompressedKind, kind_of, register_kind, validate_compressed
 from .layout import BTFFormatError, ROW_DIMS
 
+__all__ = ["KIND_LOCALPCA", "check_localpca", "decode_localpca", "is_localpca", "localpca_dataset"]
+
 KIND_LOCALPCA = METHOD = "localpca"
 VARIABLES = {
     "cluster_mean": ("cluster_id",) + ROW_DIMS,
@@ -36,7 +38,17 @@ MODEL = "btf = cluster_mean[l] + sum_c cluster_U[l, ..., c] * weights[y, x, c], 
 
 
 def is_localpca(ds) -> bool:
-    """True if ``ds`` is a LocalPCA compressed BTF (by its kind attribute)."""
+    """True if ``ds`` is a LocalPCA compressed BTF (by its kind attribute).
+
+    Parameters
+    ----------
+    ds : object
+        Anything; only an xarray Dataset can be one.
+
+    Returns
+    -------
+    bool
+    """
     return isinstance(ds, xr.Dataset) and kind_of(ds) == KIND_LOCALPCA
 
 
@@ -48,12 +60,30 @@ def localpca_dataset(raw: xr.Dataset, means, bases, S, counts, weights, labels, 
     ----------
     raw : xarray.Dataset
         The raw BTF (for its coordinates).
-    means : (C, m)    bases : (C, m, c)    S : (C, c)    counts : (C,)
-    weights : (ny, nx, c)    labels : (ny, nx)    global_mean : (m,)
-    row_shape : (n_view, n_light, n_channel)
-    dtype : numpy dtype of the stored means, bases and weights
+    means : array of shape (C, m)
+        Cluster means.
+    bases : array of shape (C, m, c)
+        Cluster bases.
+    S : array of shape (C, c)
+        Their singular values.
+    counts : array of shape (C,)
+        Texels per cluster.
+    weights : array of shape (ny, nx, c)
+        Texel weights.
+    labels : array of shape (ny, nx)
+        Texel clusters.
+    global_mean : array of shape (m,)
+        The mean of all texels.
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``.
+    dtype : numpy dtype
+        Of the stored means, bases and weights.
     attrs : dict
-        Recorded as they are, with ``method`` and ``model`` set.
+        Recorded as they are, with the kind, ``method`` and ``model`` set.
+
+    Returns
+    -------
+    xarray.Dataset
     """
     C, m, c = bases.shape
     coords = {name: raw[name] for name in RAW_COORDS if name in raw.coords}
@@ -89,14 +119,34 @@ register_kind(CompressedKind(
 
 
 def check_localpca(comp: xr.Dataset, raw_shape=None) -> None:
-    """Raise BTFFormatError unless ``comp`` is a LocalPCA compressed BTF (given the raw BTF's shape, of the
-    same directions, channels and texels): :func:`btfdist.btf.compressed.validate_compressed`."""
+    """Raise BTFFormatError unless ``comp`` is a LocalPCA compressed BTF.
+
+    Parameters
+    ----------
+    comp : xarray.Dataset
+        The store to check.
+    raw_shape : tuple of 5 int, optional
+        The raw BTF's shape it must match (:func:`btfdist.btf.compressed.validate_compressed`).
+    """
     validate_compressed(comp, raw_shape, kinds=(KIND_LOCALPCA,))
 
 
 def decode_localpca(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=None, x=None) -> xr.DataArray:
-    """Reconstruct ``btf`` from a LocalPCA store on the selected indices only (as
-    :func:`btfdist.btf.decode.decode`); reads only the selected texels' weights and labels."""
+    """Reconstruct ``btf`` from a LocalPCA store on the selected indices only; reads only the selected
+    texels' weights and labels.
+
+    Parameters
+    ----------
+    compressed : xarray.Dataset
+        A LocalPCA compressed BTF.
+    view, light, channel, y, x : None, int, slice or sequence of int
+        As in :func:`btfdist.btf.decode.decode`.
+
+    Returns
+    -------
+    xarray.DataArray
+        ``btf[view, light, channel, y, x]``, float32.
+    """
     from .decode import SELECTABLE, _indices
 
     check_localpca(compressed)

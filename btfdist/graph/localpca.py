@@ -26,6 +26,8 @@ from ..profiling import stage
 from .blocks import Block, block_grid
 from .compress import _block_data, _check_backend, _load, _shared, check_block_finite
 
+__all__ = ["build_cluster_evaluate", "build_cluster_fit", "build_cluster_projection", "build_round"]
+
 
 def _named_tree(items, func, prefix: str, split_every: int):
     """tree_reduce over delayed values with readable, unique task keys ``prefix-<j>``."""
@@ -131,8 +133,33 @@ def build_cluster_fit(cube, blocks: list[Block], labels, row_shape, *, n_cluster
     """Pass 3: per block, an EM-PCA eigenspace of each cluster's columns (``localpca-block`` tasks); per
     cluster, a merge tree over blocks keeping ``keep`` components (``localpca-fit-merge``).
 
-    ``labels`` is the (ny, nx) cluster index of every texel (host array). Returns a delayed list of C host
-    eigenspaces (None for a cluster without texels).
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        The raw BTF's matrix as a cube (gives the blocks' data, or only shapes with ``store``).
+    blocks : list of Block
+        The texel blocks.
+    labels : numpy.ndarray of shape (ny, nx), int
+        The cluster of every texel.
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``, for messages naming a non-finite value.
+    n_clusters : int
+        C.
+    keep : int
+        Components each block's per-cluster eigenspace has and each merge keeps.
+    iters, split_every, seed : int
+        EM-PCA iterations, children per merge node, seed (as in :func:`btfdist.graph.build_fit`).
+    backend : {"numpy", "cupy"}
+        Array library of the blocks.
+    dtype : numpy dtype
+        Of the large products.
+    store : ChunkStore, optional
+        The raw store's chunk files, read by the tasks themselves.
+
+    Returns
+    -------
+    dask.delayed.Delayed
+        A list of C host eigenspaces (None for a cluster without texels).
     """
     _check_backend(backend, False)
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], labels, n_clusters, keep, iters, seed, backend,
@@ -175,10 +202,28 @@ def build_cluster_projection(cube, blocks: list[Block], labels, means, bases, gl
     """Pass 4: per block (``localpca-project`` tasks), every texel's weights in its cluster's basis and the
     error terms of the reconstruction ``mu_l + B_l w`` against the data.
 
-    ``means`` (C, m), ``bases`` (C, m, c) and ``global_mean`` (m,) are arrays or scattered futures (then pass
-    ``n_components`` = c). Returns
-    ``(weights, terms)``: a dask array (ny, nx, c) in ``dtype`` and the delayed summed
-    :class:`~btfdist.linalg.ErrorTerms`; compute them together so each block is read once.
+    Parameters
+    ----------
+    cube, blocks, labels : optional
+        As in :func:`build_cluster_fit`.
+    means : array of shape (C, m), or a future of one
+        The cluster means.
+    bases : array of shape (C, m, c), or a future of one
+        The cluster bases.
+    global_mean : array of shape (m,), or a future of one
+        The mean the error report's captured energy is taken about.
+    backend, dtype, store : optional
+        As in :func:`build_cluster_fit`.
+    n_components : int, optional
+        c, needed when ``bases`` is a future.
+
+    Returns
+    -------
+    weights : dask.array.Array of shape (ny, nx, c)
+        In ``dtype``.
+    terms : dask.delayed.Delayed
+        The summed :class:`~btfdist.linalg.ErrorTerms` of what is stored. Compute both together so each
+        block is read once.
     """
     _check_backend(backend, False)
     c = int(bases.shape[2]) if hasattr(bases, "shape") else int(n_components)
@@ -213,9 +258,30 @@ def _cluster_evaluate_task(data, weights, labels, means, bases, global_mean, blo
 
 def build_cluster_evaluate(cube, blocks: list[Block], means, bases, weights, labels, global_mean, *,
                            store: ChunkStore | None = None):
-    """Delayed summed :class:`~btfdist.linalg.ErrorTerms` of a LocalPCA model against the cube, one
-    ``evaluate-block`` task per block. ``means``, ``bases``, ``global_mean`` are float64 arrays or futures;
-    ``weights`` (ny, nx, c) and ``labels`` (ny, nx) dask arrays (read block by block)."""
+    """The summed error terms of a LocalPCA model against the cube, one ``evaluate-block`` task per block.
+
+    Parameters
+    ----------
+    cube, blocks : optional
+        As in :func:`build_cluster_fit`.
+    means : array of shape (C, m), float64, or a future of one
+        The cluster means.
+    bases : array of shape (C, m, c), float64, or a future of one
+        The cluster bases.
+    weights : dask.array.Array of shape (ny, nx, c)
+        The texels' weights.
+    labels : dask.array.Array of shape (ny, nx)
+        The texels' clusters.
+    global_mean : array of shape (m,), float64, or a future of one
+        The mean the captured energy is taken about.
+    store : ChunkStore, optional
+        As in :func:`build_cluster_fit`.
+
+    Returns
+    -------
+    dask.delayed.Delayed
+        The summed :class:`~btfdist.linalg.ErrorTerms`.
+    """
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], means, bases, global_mean)
     means_d = _shared(means, f"eval-cluster-means-{token}")
     bases_d = _shared(bases, f"eval-cluster-bases-{token}")

@@ -43,6 +43,10 @@ from ._backend import namespace, to_numpy
 from .eigenspace import Eigenspace
 from .merge import merge, tree_reduce
 
+__all__ = ["LocalModel", "LocalPCAFit", "StepResult", "check_cluster_sizes", "check_options", "cluster_step",
+           "equal_storage_rank", "iterate", "kmeans_plus_plus", "local_pca", "project_clusters",
+           "reconstruct_clusters", "stored_floats"]
+
 #: Texels the k-means++ seeding looks at (a seeded uniform sample when there are more).
 SEED_SAMPLE = 8192
 #: Default cap on the rounds of each phase (k-means, then local PCA).
@@ -53,7 +57,7 @@ DEFAULT_ITERS = 20
 class LocalModel:
     """Per-cluster mean and basis of the points' space.
 
-    Attributes
+    Parameters
     ----------
     means : array of shape (C, d), float64
     bases : array of shape (C, d, c), float64
@@ -73,7 +77,7 @@ class LocalModel:
 class StepResult:
     """One block's part of a round: labels, how many changed, per-cluster eigenspaces, relocation candidates.
 
-    Attributes
+    Parameters
     ----------
     labels : array (s,), int64
     changed : int
@@ -94,7 +98,7 @@ class StepResult:
 class LocalPCAFit:
     """The result of :func:`local_pca`.
 
-    Attributes
+    Parameters
     ----------
     labels : array (n,), int64
     model : LocalModel
@@ -140,6 +144,10 @@ def check_options(n_clusters, n_components, n_points: int, dim: int, *, coordina
         components reconstruct every point's coordinates exactly and the assignment would carry no
         information.
 
+    Returns
+    -------
+    C, c : int
+
     Raises
     ------
     TypeError, ValueError
@@ -163,7 +171,20 @@ def check_options(n_clusters, n_components, n_points: int, dim: int, *, coordina
 
 def check_cluster_sizes(counts, n_components: int) -> None:
     """Raise ValueError if a final cluster has fewer than ``c + 1`` texels (``c`` components about its mean
-    are then not determined by its members)."""
+    are then not determined by its members).
+
+    Parameters
+    ----------
+    counts : array of shape (C,)
+        Texels per cluster.
+    n_components : int
+        Components c per cluster.
+
+    Raises
+    ------
+    ValueError
+        Naming the first cluster that is too small and its size.
+    """
     counts = np.asarray(counts)
     small = np.flatnonzero(counts < n_components + 1)
     if small.size:
@@ -197,6 +218,8 @@ def kmeans_plus_plus(X, n_clusters: int, seed: int = 0):
         Points (rows), NumPy or CuPy.
     n_clusters : int
         Centres to draw, at most ``s``.
+    seed : int, default 0
+        Seeds the draws.
 
     Returns
     -------
@@ -285,6 +308,10 @@ def cluster_step(X, model: LocalModel, previous=None) -> StepResult:
         The model of the previous round (same device as X).
     previous : array of shape (s,), optional
         The block's labels of the previous round.
+
+    Returns
+    -------
+    StepResult
     """
     xp = namespace(X, model.means)
     labels, best = assign(X, model)
@@ -475,8 +502,14 @@ def block_cluster_eigenspaces(block, labels, n_clusters: int, n_components: int,
         Components each block hands to the merges (``keep``; more than the final ``c`` makes the merged
         subspace converge faster, as for the full factorization).
     iters, seed : int
-        As :func:`~btfdist.linalg.block_eigenspace`; cluster ``j`` of block ``i`` is seeded with block index
-        ``i * C + j``.
+        As :func:`~btfdist.linalg.block_eigenspace`.
+    block_index : int
+        The block's index; cluster ``j`` of block ``i`` is seeded with block index ``i * C + j``.
+
+    Returns
+    -------
+    list of Eigenspace or None
+        One per cluster, on the block's device.
     """
     from .empca import block_eigenspace
 
@@ -524,6 +557,7 @@ def project_clusters(block, labels, means, bases):
     Returns
     -------
     W : array of shape (s, c), in the block's dtype
+        The weights.
     """
     xp = namespace(block, means)
     labels = xp.asarray(labels)
@@ -536,7 +570,20 @@ def project_clusters(block, labels, means, bases):
 
 
 def reconstruct_clusters(labels, means, bases, W):
-    """``mu_l + B_l w_j`` for every texel j of cluster l: the (m, s) reconstruction, in W's dtype."""
+    """``mu_l + B_l w_j`` for every texel j of cluster l.
+
+    Parameters
+    ----------
+    labels : array of shape (s,), int
+    means : array of shape (C, m)
+    bases : array of shape (C, m, c)
+    W : array of shape (s, c)
+        The texels' weights.
+
+    Returns
+    -------
+    array of shape (m, s), in W's dtype
+    """
     xp = namespace(W, means)
     labels = xp.asarray(labels)
     out = xp.empty((means.shape[1], W.shape[0]), dtype=W.dtype)
@@ -549,6 +596,19 @@ def reconstruct_clusters(labels, means, bases, W):
 def stored_floats(m: int, n: int, n_clusters: int, n_components: int) -> int:
     """Values a LocalPCA model stores: C means and C bases of m rows, c weights and one label per texel.
 
+    Parameters
+    ----------
+    m, n : int
+        Rows and texels of the matrix.
+    n_clusters, n_components : int
+        C and c.
+
+    Returns
+    -------
+    int
+
+    Examples
+    --------
     >>> stored_floats(100, 1000, 4, 2)
     4200
     """
@@ -559,6 +619,19 @@ def equal_storage_rank(m: int, n: int, n_clusters: int, n_components: int) -> in
     """Components k' of a full PCA (mean, U, S, V: ``m + k' (m + n + 1)`` values) storing at most as many
     values as LocalPCA with C clusters of c components (:func:`stored_floats`); at least 1.
 
+    Parameters
+    ----------
+    m, n : int
+        Rows and texels of the matrix.
+    n_clusters, n_components : int
+        C and c.
+
+    Returns
+    -------
+    int
+
+    Examples
+    --------
     >>> equal_storage_rank(100, 1000, 4, 2)
     3
     """
