@@ -20,7 +20,7 @@ from ..linalg import error_terms, merge_all
 from ..linalg._backend import namespace, to_numpy
 from ..linalg.eigenspace import Eigenspace
 from ..linalg.localpca import (LocalModel, StepResult, block_cluster_eigenspaces, cluster_step, merge_candidates,
-                               merge_cluster_spaces, project_clusters, reconstruct_clusters)
+                               merge_cluster_spaces, project_and_measure_clusters, reconstruct_clusters)
 from ..linalg.merge import tree_reduce
 from ..profiling import stage
 from .blocks import Block, block_grid
@@ -186,12 +186,9 @@ def _cluster_project_task(data, block: Block, labels, means, bases, global_mean,
     lab = _device(labels.reshape(-1), backend)
     with stage("localpca projection", device=backend == "cupy"):
         means_d, bases_d = xp.asarray(means), xp.asarray(bases)
-        W = project_clusters(m, lab, means_d, bases_d)
         # The report describes what is stored: means, bases and weights rounded to the stored dtype, the
-        # reconstruction in float64 (as evaluate forms it).
-        stored = [a.astype(dtype).astype(xp.float64) for a in (means_d, bases_d, W)]
-        approx = reconstruct_clusters(lab, *stored[:2], stored[2])
-        terms = error_terms(m, approx, xp.asarray(global_mean))
+        # reconstruction in float64 (as evaluate forms it), a slab of columns at a time.
+        W, terms = project_and_measure_clusters(m, lab, means_d, bases_d, xp.asarray(global_mean), dtype)
     shape = (block.y.stop - block.y.start, block.x.stop - block.x.start, W.shape[1])
     return to_numpy(W).reshape(shape), terms
 

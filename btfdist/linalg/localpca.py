@@ -44,8 +44,8 @@ from .eigenspace import Eigenspace
 from .merge import merge, tree_reduce
 
 __all__ = ["LocalModel", "LocalPCAFit", "StepResult", "check_cluster_sizes", "check_options", "cluster_step",
-           "equal_storage_rank", "iterate", "kmeans_plus_plus", "local_pca", "project_clusters",
-           "reconstruct_clusters", "stored_floats"]
+           "equal_storage_rank", "iterate", "kmeans_plus_plus", "local_pca", "project_and_measure_clusters",
+           "project_clusters", "reconstruct_clusters", "stored_floats"]
 
 #: Texels the k-means++ seeding looks at (a seeded uniform sample when there are more).
 SEED_SAMPLE = 8192
@@ -567,6 +567,61 @@ def project_clusters(block, labels, means, bases):
             a = block[:, index] - means[j].astype(block.dtype)[:, None]
             W[index] = a.T @ bases[j].astype(block.dtype)
     return W
+
+
+#: Columns per slab of :func:`project_and_measure_clusters`: its float64 temporaries stay slab-sized.
+SLAB = 1024
+
+
+def project_and_measure_clusters(block, labels, means, bases, global_mean, stored_dtype=None):
+    """:func:`project_clusters`, plus the error terms of the reconstruction that is stored, with temporaries of
+    one slab of :data:`SLAB` columns (not of the block: a pass-4 task must fit where a pass-1 task did).
+
+    Parameters
+    ----------
+    block : array of shape (m, s)
+        Whole columns of M.
+    labels : array of shape (s,), int
+        The cluster of each column.
+    means : array of shape (C, m)
+        Cluster means.
+    bases : array of shape (C, m, c)
+        Cluster bases.
+    global_mean : array of shape (m,)
+        The mean the centred energy of the report is taken about.
+    stored_dtype : numpy dtype, optional
+        The dtype means, bases and weights are stored in: the error is that of the values rounded to it,
+        reconstructed in float64 (as :func:`btfdist.evaluate` forms it). None: the block's dtype.
+
+    Returns
+    -------
+    W : array of shape (s, c), in the block's dtype
+        The weights.
+    terms : ErrorTerms
+        Of the stored reconstruction against the block.
+    """
+    from .metrics import error_terms
+
+    xp = namespace(block, means)
+    dtype = block.dtype
+    stored = dtype if stored_dtype is None else np.dtype(stored_dtype)
+    labels = xp.asarray(labels)
+    W = xp.zeros((block.shape[1], bases.shape[2]), dtype=dtype)
+    terms = None
+    for j, index in enumerate(members(labels, means.shape[0])):
+        if not int(index.shape[0]):
+            continue
+        mu, b = means[j].astype(dtype), bases[j].astype(dtype)
+        mu64, b64 = (means[j].astype(stored).astype(xp.float64), bases[j].astype(stored).astype(xp.float64))
+        for start in range(0, int(index.shape[0]), SLAB):
+            cols = index[start:start + SLAB]
+            a = block[:, cols]
+            w = (a - mu[:, None]).T @ b
+            W[cols] = w
+            approx = mu64[:, None] + b64 @ w.astype(stored).astype(xp.float64).T
+            part = error_terms(a, approx, global_mean)
+            terms = part if terms is None else terms + part
+    return W, terms
 
 
 def reconstruct_clusters(labels, means, bases, W):

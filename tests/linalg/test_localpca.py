@@ -238,3 +238,28 @@ def test_examples_in_the_docstrings_hold():
 
     result = doctest.testmod(btfdist.linalg.localpca)
     assert result.attempted >= 4 and result.failed == 0
+
+
+@pytest.mark.parametrize("stored", [None, np.float32])
+def test_project_and_measure_in_slabs_matches_the_whole_block(xp, rng, monkeypatch, stored):
+    # Pass 4 measures a slab of columns at a time; with slabs of 7 columns (many per cluster) it must give the
+    # weights and the error terms of the whole-block formulas, for the factors rounded to the stored dtype.
+    import btfdist.linalg.localpca as lp
+    from btfdist.linalg import error_terms
+
+    monkeypatch.setattr(lp, "SLAB", 7)
+    M, labels = clustered(rng)
+    C, c = len(SIZES), len(SPREAD)
+    Md, lab = xp.asarray(M), xp.asarray(labels)
+    spaces = block_cluster_eigenspaces(Md, lab, C, 2 * c)
+    means, bases, _ = cluster_bases(spaces, c)
+    W, terms = lp.project_and_measure_clusters(Md, lab, means, bases, xp.asarray(M.mean(axis=1)), stored)
+    # The same products on fewer columns: equal to rounding (BLAS may block them differently).
+    np.testing.assert_allclose(to_numpy(W), to_numpy(project_clusters(Md, lab, means, bases)), rtol=0,
+                               atol=tol(np.float64, rounding_factor(*M.shape), np.abs(M).max()))
+    rounded = [a if stored is None else a.astype(stored).astype(np.float64) for a in (means, bases, W)]
+    expected = error_terms(Md, reconstruct_clusters(lab, *rounded), xp.asarray(M.mean(axis=1)))
+    scale = tol(np.float64, rounding_factor(*M.shape))
+    for field in ("sum_column_rmse", "residual_sq", "data_sq", "centred_sq"):
+        assert getattr(terms, field) == pytest.approx(getattr(expected, field), rel=scale), field
+    assert (terms.n_columns, terms.n_rows, terms.peak) == (expected.n_columns, expected.n_rows, expected.peak)
