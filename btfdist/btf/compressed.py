@@ -426,3 +426,4 @@ def check_written_v(path, S, dtype) -> None:
 
 # The other kinds register themselves when imported; import them here so that every reader knows them.
 from . import percolor as _percolor  # noqa: E402,F401  (the per-channel kind)
+from . import localpca as _localpca  # noqa: E402,F401  (the LocalPCA kind)
