@@ -193,9 +193,11 @@ def compress_localpca(source, out=None, *, clusters: int, cluster_k: int, cluste
         Components each block's per-cluster eigenspace hands to the merges (default 2c).
     k, iters, keep, split_every, seed, block_cols : int, optional
         As :func:`btfdist.compress`; ``k`` is the full factorization's, whose coordinates are clustered.
+    dtype, overwrite, backend, reader, tf32 : optional
+        As :func:`btfdist.compress`.
     tol, oversample, solver, v, merge, preset : optional
         The full factorization's knobs, as :func:`btfdist.compress` takes them.
-    dtype, overwrite, backend, reader, tf32, client, cluster, progress, config_file : optional
+    client, cluster, progress, config_file : optional
         As :func:`btfdist.compress`.
 
     Returns
