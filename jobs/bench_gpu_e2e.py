@@ -7,7 +7,8 @@ paper's Figures 2 and 3 (runtime against m * n and against k).
 
 Every row names the device. ABRDF RMSE (the seed's eq. 7) of every method is measured the same way, by one
 more pass over the store on the GPU (``--no-check`` skips it). Parts (``--parts``, comma separated):
-``layouts``, ``e2e``, ``peers``, ``tf32``, ``sweep-n``, ``sweep-k``. Results: OUT.json and OUT.md.
+``layouts``, ``e2e``, ``peers``, ``tf32``, ``knobs`` (the seed's setting, the default, presets, TF32, one-pass V), ``sweep-n``,
+``sweep-k``. Results: OUT.json and OUT.md.
 """
 
 from __future__ import annotations
@@ -85,7 +86,7 @@ def compressed_factors(path):
     return g["mean"][...].reshape(-1), U, (S[:, None] * V.T)
 
 
-def run_btfdist(raw, out, k, iters, client, label, profile=False, check=True, tf32=False):
+def run_btfdist(raw, out, k, iters, client, label, profile=False, check=True, tf32=False, **options):
     from btfdist import profiling
     from btfdist.api import compress
 
@@ -93,7 +94,8 @@ def run_btfdist(raw, out, k, iters, client, label, profile=False, check=True, tf
         client.run(profiling.enable)
         client.run(profiling.snapshot, reset=True)
     t = time.perf_counter()
-    ds = compress(str(raw), str(out), k=k, iters=iters, client=client, overwrite=True, progress=False, tf32=tf32)
+    ds = compress(str(raw), str(out), k=k, iters=iters, client=client, overwrite=True, progress=False, tf32=tf32,
+                  **options)
     seconds = time.perf_counter() - t
     stages = None
     if profile:
@@ -101,7 +103,11 @@ def run_btfdist(raw, out, k, iters, client, label, profile=False, check=True, tf
         client.run(profiling.enable, False)
     a = ds.attrs
     row = {"method": label, "seconds": seconds, "pass1_s": a["timings_s"]["pass1_fit"],
-           "pass2_s": a["timings_s"]["pass2_project"], "finish_s": a["timings_s"].get("finish_write"),
+           "pass2_s": a["timings_s"].get("pass2_project"), "finish_s": a["timings_s"].get("finish_write"),
+           "options": {key: a["parameters"].get(key) for key in ("iters", "tol", "oversample", "keep", "solver", "v",
+                                                                 "tf32")},
+           "block_iterations": a["parameters"].get("block_iterations"),
+           "products_per_block": a["parameters"].get("products"),
            "n_blocks": a["parameters"]["n_blocks"], "reader": a["parameters"]["reader"],
            "abrdf_rmse_pass2": a["error_report"]["abrdf_rmse"], "k": k, "iters": iters, "stages": stages}
     if check:
@@ -270,7 +276,7 @@ def main():
         result["layouts"] = layouts(work, a.layout_size, a.directions, device, a.threads)
         save()
     raw = work / f"lowrank-{a.size}-{a.directions}.zarr"
-    if parts & {"e2e", "peers", "tf32", "sweep-k"}:
+    if parts & {"e2e", "peers", "tf32", "sweep-k", "knobs"}:
         t = time.perf_counter()
         write_lowrank(raw, size=a.size, directions=a.directions, rank=200, noise=0.01, overwrite=True)
         t_synth = time.perf_counter() - t
@@ -307,6 +313,30 @@ def main():
                 row.update(bytes=result["store"]["bytes"], device=device)
                 result["rows"].append(row)
                 print(row, flush=True)
+                save()
+        finally:
+            client.close()
+            cluster.close()
+    if "knobs" in parts:
+        # Issue 11's knobs end to end on one warm cluster: the seed's setting (k columns, every iteration)
+        # against the oversampled default with its stopping rule, the presets, TF32 and V in one pass.
+        settings = [
+            ("warm-up (default)", dict()),
+            ("seed's setting: iters 15, oversample 0, no stopping rule", dict(oversample=0, tol=0)),
+            ("default: oversample 20, tol 1e-3, iters <= 15", dict()),
+            ("default --tf32", dict(tf32=True)),
+            ("--preset fast", dict(preset="fast")),
+            ("default, V in one pass", dict(v="one-pass")),
+            ("default (again)", dict()),
+        ]
+        cluster, client, _ = gpu_cluster()
+        try:
+            for label, options in settings:
+                iters = None if "preset" in options else a.iters
+                row = run_btfdist(raw, work / "out-knobs.zarr", a.k, iters, client, label, False, a.check, **options)
+                row.update(bytes=result["store"]["bytes"], device=device, part="knobs")
+                result["rows"].append(row)
+                print({k: v for k, v in row.items() if k not in ("stages", "block_iterations")}, flush=True)
                 save()
         finally:
             client.close()
@@ -365,15 +395,17 @@ def markdown(result) -> str:
                   f"Cluster start (excluded below): {result.get('cluster_start_s', float('nan')):.1f} s.", ""]
     if result["rows"]:
         lines += ["| method | seconds | GB/s (store bytes / s) | pass 1 (s) | pass 2 (s) | rotate + write V (s) | "
-                  "ABRDF RMSE |", "|---|---|---|---|---|---|---|"]
+                  "iterations per block | ABRDF RMSE |", "|---|---|---|---|---|---|---|---|"]
         for r in result["rows"]:
             if "error" in r:
-                lines.append(f"| {r['method']} | failed: {r['error']} | | | | | |")
+                lines.append(f"| {r['method']} | failed: {r['error']} | | | | | | |")
                 continue
             rmse = r.get("abrdf_rmse")
+            its = r.get("block_iterations")
+            its = "" if not its else (f"{min(its)}" if min(its) == max(its) else f"{min(its)}-{max(its)}")
             lines.append(f"| {r['method']} | {r['seconds']:.2f} | {r['bytes'] / r['seconds'] / GB:.2f} | "
-                         f"{r.get('pass1_s', float('nan')):.2f} | {r.get('pass2_s', float('nan')):.2f} | "
-                         f"{r.get('finish_s') or float('nan'):.2f} | {'' if rmse is None else f'{rmse:.6g}'} |")
+                         f"{r.get('pass1_s') or float('nan'):.2f} | {r.get('pass2_s') or float('nan'):.2f} | "
+                         f"{r.get('finish_s') or float('nan'):.2f} | {its} | {'' if rmse is None else f'{rmse:.6g}'} |")
         profiled = [r for r in result["rows"] if r.get("stages")]
         gpu_stages = ("host to device", "decode (nvCOMP)", "scatter into block (GPU)", "EM-PCA", "merge", "projection")
         for r in profiled:
