@@ -259,6 +259,8 @@ def main():
     p.add_argument("--sweep-ks", default="8,16,32,64,120,180,240")
     p.add_argument("--threads", type=int, default=16)
     p.add_argument("--gpu-threads", default="2", help="threads per dask-cuda worker to try in the e2e part")
+    p.add_argument("--knob-settings", default=None,
+                   help='the knobs part\'s settings as JSON: [["label", {"oversample": 0, "tol": 0}], ...]')
     p.add_argument("--no-check", dest="check", action="store_false")
     p.add_argument("--out", required=True)
     a = p.parse_args()
@@ -329,10 +331,12 @@ def main():
             ("default, V in one pass", dict(v="one-pass")),
             ("default (again)", dict()),
         ]
+        if a.knob_settings:   # [[label, {option: value}], ...]
+            settings = [("warm-up (default)", dict())] + [tuple(x) for x in json.loads(a.knob_settings)]
         cluster, client, _ = gpu_cluster()
         try:
             for label, options in settings:
-                iters = None if "preset" in options else a.iters
+                iters = None if "preset" in options else options.pop("iters", a.iters)
                 row = run_btfdist(raw, work / "out-knobs.zarr", a.k, iters, client, label, False, a.check, **options)
                 row.update(bytes=result["store"]["bytes"], device=device, part="knobs")
                 result["rows"].append(row)
