@@ -260,7 +260,7 @@ def main():
     p.add_argument("--threads", type=int, default=16)
     p.add_argument("--gpu-threads", default="2", help="threads per dask-cuda worker to try in the e2e part")
     p.add_argument("--knob-settings", default=None,
-                   help='the knobs part\'s settings as JSON: [["label", {"oversample": 0, "tol": 0}], ...]')
+                   help='the knobs part\'s settings: a JSON file or text, [["label", {"oversample": 0}], ...]')
     p.add_argument("--no-check", dest="check", action="store_false")
     p.add_argument("--out", required=True)
     a = p.parse_args()
@@ -332,7 +332,9 @@ def main():
             ("default (again)", dict()),
         ]
         if a.knob_settings:   # [[label, {option: value}], ...]
-            settings = [("warm-up (default)", dict())] + [tuple(x) for x in json.loads(a.knob_settings)]
+            given = Path(a.knob_settings)
+            given = json.loads(given.read_text() if given.exists() else a.knob_settings)
+            settings = [("warm-up (default)", dict())] + [tuple(x) for x in given]
         cluster, client, _ = gpu_cluster()
         try:
             for label, options in settings:
