@@ -324,6 +324,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     opts, cube, row_shape, store, ds, out = (inputs.options, inputs.cube, inputs.row_shape, inputs.store,
                                              inputs.ds, inputs.out)
     crop = inputs.crop
+    if target is not None and opts["v"] == "one-pass":   # v from a config file or BTFDIST_COMPRESS__V
+        raise ValueError("a rank chosen by --target-rmse/--energy is verified in pass 2; V in one pass has none "
+                         "(v is 'one-pass' in the configuration; use v='projection')")
     cluster_opts = resolve("cluster", cluster, config_file=config_file)
     m, ny, nx = cube.shape
     n = ny * nx

@@ -174,6 +174,14 @@ def test_choose_rank_says_when_the_estimate_missed():
     assert choice.report["captured_energy"] == pytest.approx(1 - 1.25 / 14.25)
 
 
+def test_a_target_with_v_in_one_pass_from_the_environment_fails_before_any_work(raw, tmp_path, monkeypatch):
+    _, path = raw
+    monkeypatch.setenv("BTFDIST_COMPRESS__V", "one-pass")
+    with pytest.raises(ValueError, match="verified in pass 2"):
+        btfdist.compress(path, tmp_path / "c.zarr", k=3, target_rmse=0.1, client=object())
+    assert not (tmp_path / "c.zarr").exists()
+
+
 @pytest.mark.parametrize("kwargs, match", [
     (dict(target_rmse=-1.0), "positive"), (dict(target_rmse=float("nan")), "positive"),
     (dict(energy=1.5), r"\(0, 1\]"), (dict(energy=0.9, target_rmse=0.1), "not both"),
