@@ -174,13 +174,14 @@ def test_cli_preset_choices_and_config_defaults_match_the_code():
         DEFAULT_ITERS, DEFAULT_TOL, DEFAULT_OVERSAMPLE, "em", "projection", "tree")
 
 
-def test_the_shipped_sweep_config_defines_every_part():
+@pytest.mark.parametrize("name", ["tradeoff.yaml", "tradeoff-gpu.yaml"])
+def test_the_shipped_sweep_configs_define_every_part(name):
     from btfdist.tradeoff import _settings as settings, default_config_path, load_config
 
-    config = load_config(default_config_path())
+    config = load_config(default_config_path().with_name(name))
     assert {"btf", "spectra", "sweep", "n_blocks"} <= set(config)
-    labels = [s for s in settings(config)]
-    assert any(o.get("v") == "one-pass" for o in labels) and any(o.get("solver") == "randomized" for o in labels)
+    options = settings(config)
+    assert any(o.get("v") == "one-pass" for o in options) and any(o.get("solver") == "randomized" for o in options)
     assert config["sweep"]["peers"]["n_iter"]
 
 

@@ -35,8 +35,15 @@ def run_job(config, *args, cwd, env, timeout=300):
                           cwd=cwd, env={**env, "PYTHONPATH": str(ROOT)}, timeout=timeout)
 
 
+# Sweep definitions of `btfdist bench tradeoff` (section `tradeoff`, not option files), and their test.
+SWEEPS = {
+    "tradeoff.yaml": "test_compress_knobs.py::test_the_shipped_sweep_configs_define_every_part",
+    "tradeoff-gpu.yaml": "test_compress_knobs.py::test_the_shipped_sweep_configs_define_every_part",
+}
+
+
 def test_every_config_file_is_exercised():
-    assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(EXERCISED_BY)
+    assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted({**EXERCISED_BY, **SWEEPS})
 
 
 @pytest.mark.parametrize("name", sorted(EXERCISED_BY))
