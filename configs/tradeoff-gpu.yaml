@@ -5,7 +5,7 @@
 tradeoff:
   n_blocks: 4
   blas_threads: null          # the host's BLAS may use every core (references and peers)
-  repeats: 3
+  repeats: 2
   tf32: true
   btf:
     materials: [brick, grass]
