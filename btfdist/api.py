@@ -19,11 +19,13 @@ import xarray as xr
 
 from . import __version__
 from . import progress as _progress
-from .btf.compressed import (KIND_PCA, WrittenDataError, build_compressed, check_written_v, open_compressed,
-                             validate_compressed, v_norm_tolerance, write_compressed)
+from .btf.compressed import (KIND_PCA, WrittenDataError, build_compressed, check_written_v, kind_of,
+                             open_compressed, validate_compressed, v_norm_tolerance, write_compressed)
+from .btf.localpca import KIND_LOCALPCA
 from .btf.layout import COLUMN_ORDER, ROW_ORDER, open_btf
 from .btf.output import Scratch, check_output
 from .btf.reader import absolute, as_cube, chunk_store_for, open_source
+from .checkpoint import check_before_start, source_fingerprint
 from .config import resolve
 from .graph import build_fit, build_projection, plan_blocks, rotate_store
 from .graph.blocks import EVALUATE_BYTES_PER_VALUE, HOST_COPIES, auto_block_columns
@@ -147,9 +149,14 @@ def check_compress_inputs(source, out=None, *, config_file=None, texels=None, vi
     opts["keep"] = default_keep(k, opts["oversample"]) if opts["keep"] is None else opts["keep"]
     if opts["keep"] < k:
         raise ValueError(f"keep={opts['keep']} must be at least k={k}")
+    if opts["v"] != "projection" or opts["merge"] != "tree":
+        if opts["resume"]:
+            raise ValueError("resume needs V by projection and the tree merge order (only they save checkpoints)")
+        opts["checkpoint"] = False
     if out is not None:
         out = absolute(out)
         check_output(out, [source], overwrite=opts["overwrite"])
+    check_before_start(out, checkpoint=opts["checkpoint"], resume=opts["resume"], overwrite=opts["overwrite"])
     return CompressInputs(ds, source_name, cube, row_shape, store, opts, out, crop)
 
 
@@ -161,7 +168,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
              merge: str | None = None, preset: str | None = None, client=None, cluster: dict | None = None,
              progress: bool = False, config_file=None, target_rmse: float | None = None,
              energy: float | None = None, texels=None, views=None, lights=None, color: str | None = None,
-             chroma_k: int | None = None) -> xr.Dataset:
+             chroma_k: int | None = None, checkpoint: bool | None = None, resume: bool | None = None,
+             method: str = "pca", clusters: int | None = None, cluster_k: int | None = None,
+             cluster_iters: int | None = None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -236,6 +245,18 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         the output is the per-channel kind of :mod:`btfdist.btf.percolor`).
     chroma_k : int, optional
         Components per chroma channel (with ``color``).
+    checkpoint : bool, optional
+        Save each finished block eigenspace and merge node beside ``out`` (``.NAME.checkpoint/``, removed
+        once ``out`` is committed; :mod:`btfdist.checkpoint`). Default from the config (true).
+    resume : bool, optional
+        Continue the run whose checkpoint is beside ``out``: saved blocks and nodes are loaded, not
+        recomputed. Without it, a checkpoint found there stops the run (``overwrite`` discards it).
+    method : {"pca", "localpca"}, default "pca"
+        "localpca": clusters of texels with ``cluster_k`` components each, fitted after the full
+        factorization (:func:`btfdist.localpca.compress_localpca`, which documents the Dataset it returns:
+        the LocalPCA kind of :mod:`btfdist.btf.localpca`).
+    clusters, cluster_k, cluster_iters : int, optional
+        The LocalPCA options: clusters C, components per cluster c, cap on the clustering rounds.
 
     Returns
     -------
@@ -266,6 +287,18 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     >>> if __name__ == "__main__":                                    # doctest: +SKIP
     ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
+    if method != KIND_PCA or clusters is not None or cluster_k is not None or cluster_iters is not None:
+        from .localpca import compress_method
+
+        return compress_method(method, source, out, clusters=clusters, cluster_k=cluster_k,
+                               cluster_iters=cluster_iters, k=k, iters=iters, keep=keep, split_every=split_every,
+                               seed=seed, block_cols=block_cols, dtype=dtype, overwrite=overwrite, backend=backend,
+                               reader=reader, tf32=tf32, tol=tol, oversample=oversample, solver=solver, v=v,
+                               merge=merge, preset=preset, client=client, cluster=cluster, progress=progress,
+                               config_file=config_file, others=dict(target_rmse=target_rmse, energy=energy,
+                                                                    texels=texels, views=views, lights=lights,
+                                                                    color=color, chroma_k=chroma_k,
+                                                                    resume=resume or None, checkpoint=checkpoint))
     if color is not None:
         from .scene import compress_per_channel
 
@@ -285,7 +318,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                          "(use v='projection')")
     given = dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed, block_cols=block_cols,
                  dtype=dtype, overwrite=overwrite, reader=reader, tf32=tf32, tol=tol, oversample=oversample,
-                 solver=solver, v=v, merge=merge, preset=preset)
+                 solver=solver, v=v, merge=merge, preset=preset, resume=resume, checkpoint=checkpoint)
     inputs = check_compress_inputs(source, out, config_file=config_file, texels=texels, views=views,
                                    lights=lights, **given)
     opts, cube, row_shape, store, ds, out = (inputs.options, inputs.cube, inputs.row_shape, inputs.store,
@@ -306,6 +339,18 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         block_cols = opts["block-cols"] or auto_block_columns(
             m, k, compute_dtype.itemsize, res.memory_limit, res.threads, res.gpu_memory, n_columns=n,
             total_threads=res.total_threads, host_available=res.available)
+        ckpt = check_before_start(out, checkpoint=opts["checkpoint"], resume=opts["resume"], overwrite=False)
+        identity = dict(source=inputs.source_name, data=source_fingerprint(source) if ckpt is not None else None,
+                        shape=list(ds["btf"].shape), crop=repr(crop), k=k, iters=opts["iters"], keep=keep,
+                        split_every=opts["split-every"], seed=opts["seed"], dtype=compute_dtype.name,
+                        backend=backend, tf32=bool(opts["tf32"]), tol=opts["tol"], oversample=opts["oversample"],
+                        solver=opts["solver"])
+        resumed = ckpt is not None and ckpt.exists()
+        if resumed:   # the blocks of the run it continues, whatever the workers would choose now
+            block_cols = opts["block-cols"] or ckpt.identity().get("block_cols", block_cols)
+            ckpt.check({**identity, "block_cols": block_cols})
+        elif ckpt is not None:
+            ckpt.start({**identity, "block_cols": block_cols})
         blocks = plan_blocks(cube.chunks[1], cube.chunks[2], block_cols)
         largest = max(b.n_columns for b in blocks)
         res.check_fits(HOST_COPIES * m * largest * compute_dtype.itemsize,
@@ -325,8 +370,14 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         fit = build_fit(cube, blocks, row_shape, k=k, iters=opts["iters"], keep=keep,
                         split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype,
                         store=store, tf32=bool(opts["tf32"]), oversample=opts["oversample"], tol=opts["tol"],
-                        solver=opts["solver"], merge=opts["merge"], coordinates=one_pass)
-        (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block", **run)
+                        solver=opts["solver"], merge=opts["merge"], coordinates=one_pass, checkpoint=ckpt)
+        from dask.utils import key_split
+
+        tasks = [key_split(key) for part in (fit if one_pass else [fit]) for key in dict(part.__dask_graph__())]
+        params["checkpoint"] = {"resumed": resumed, "blocks_loaded": tasks.count("checkpoint-block"),
+                                "merges_loaded": tasks.count("checkpoint-merge")} if ckpt is not None else None
+        (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block",
+                                           **{**run, "n_blocks": tasks.count("empca-block")})
         if one_pass:
             root, kept = root
         params["block_iterations"] = [int(i) for i in root.iterations]
@@ -399,6 +450,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             with dask.config.set({"optimization.fuse.active": False}):
                 write_compressed(result, out, overwrite=opts["overwrite"], inputs=[source],
                                  before_commit=before_commit)
+            if ckpt is not None:   # committed: nothing left to resume
+                ckpt.remove()
         except OSError as exc:
             if exc.errno is None or exc.filename is not None:
                 raise
@@ -490,6 +543,15 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
     store = chunk_store_for(raw, reader or resolve("compress")["reader"])
+    if kind_of(comp) == KIND_LOCALPCA:
+        from .localpca import evaluate_localpca
+
+        if plots is not None:
+            raise ValueError("evaluate --plots reads a full factorization's components; a LocalPCA store has none")
+        cluster_opts = resolve("cluster", cluster)
+        with _client_for(client, cluster_opts) as cl:
+            return evaluate_localpca(ds, comp, store, cl, block_cols=block_cols, progress=progress,
+                                     pause_timeout=cluster_opts["pause-timeout"])
     if "crop" in comp.attrs and store is not None:   # compressed from part of the raw BTF
         from .btf.crop import Crop, CroppedStore
 
@@ -570,7 +632,7 @@ def check_evaluate_inputs(raw, compressed) -> tuple[xr.Dataset, xr.Dataset]:
         from .btf.crop import Crop
 
         ds = Crop.from_attrs(comp.attrs["crop"], ds["btf"].shape).apply(ds)
-    validate_compressed(comp, ds["btf"].shape, kinds=(KIND_PCA,))
+    validate_compressed(comp, ds["btf"].shape, kinds=(KIND_PCA, KIND_LOCALPCA))
     return ds, comp
 
 

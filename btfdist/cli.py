@@ -301,11 +301,23 @@ def _close(client):
 @click.option("--chroma-k", type=click.IntRange(min=1), default=None,
               help="With --color: components per chroma channel [ceil(k/4)].")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
+@click.option("--resume", is_flag=True, default=None,
+              help="Continue an interrupted run from its checkpoint beside OUT: finished blocks are not recomputed.")
+@click.option("--checkpoint/--no-checkpoint", default=None,
+              help="Save finished blocks and merges beside OUT (.OUT.checkpoint/) for --resume [on].")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
+@click.option("--method", type=click.Choice(["pca", "localpca"]), default="pca", show_default=True,
+              help="pca: one factorization of all texels; localpca: after it, --clusters clusters of texels with "
+                   "--cluster-k components each (Mueller et al. 2003).")
+@click.option("--clusters", type=click.IntRange(min=1), default=None, help="LocalPCA: number of clusters C.")
+@click.option("--cluster-k", type=click.IntRange(min=1), default=None,
+              help="LocalPCA: components per cluster c (less than -k).")
+@click.option("--cluster-iters", type=click.IntRange(min=1), default=None,
+              help="LocalPCA: cap on the rounds of k-means and of the local-PCA iteration [20].")
 @cluster_options
 def compress(raw, out, k, preset, iters, tol, oversample, solver, v, keep, merge, block_cols, split_every, seed, dtype,
-             tf32, reader, target_rmse, energy, texels, views, lights, color, chroma_k, overwrite, as_json,
-             config_file, **cluster):
+             tf32, reader, target_rmse, energy, texels, views, lights, color, chroma_k, overwrite, resume, checkpoint,
+             as_json, method, clusters, cluster_k, cluster_iters, config_file, **cluster):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW; one with --v one-pass).
 
     With --config FILE, RAW and OUT may come from the file's job section (job.input, job.output), as
@@ -325,15 +337,28 @@ def compress(raw, out, k, preset, iters, tol, oversample, solver, v, keep, merge
     # The API's own checks of RAW, OUT, the options and the crop, before a cluster starts.
     options = dict(k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every, seed=seed,
                    dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, tol=tol, oversample=oversample,
-                   solver=solver, v=v, merge=merge, preset=preset)
-    check_compress_inputs(raw, out, config_file=config_file, texels=texels, views=views, lights=lights, **options)
+                   solver=solver, v=v, merge=merge, preset=preset, resume=resume, checkpoint=checkpoint)
+    inputs = check_compress_inputs(raw, out, config_file=config_file, texels=texels, views=views, lights=lights,
+                                   **options)
+    from .localpca import check_method_options
+
+    localpca = check_method_options(method, clusters, cluster_k, cluster_iters, inputs,
+                                    others=dict(target_rmse=target_rmse, energy=energy, texels=texels, views=views,
+                                                lights=lights, color=color, chroma_k=chroma_k))
     client, progress = _client(config_file, **cluster)
     try:
         ds = run(raw, out, client=client, progress=progress, config_file=config_file, target_rmse=target_rmse,
                  energy=energy, texels=texels, views=views, lights=lights, color=color, chroma_k=chroma_k,
-                 **options)
+                 **options, **localpca)
     finally:
         _close(client)
+    if localpca:
+        from .localpca import summary_line
+
+        click.echo(json.dumps(dict(out=str(out), **{key: ds.attrs[key] for key in (
+            "parameters", "timings_s", "bytes_read", "error_report", "clustering_rounds")}), indent=2, allow_nan=False)
+                   if as_json else summary_line(out, ds))
+        return
     summary = {"out": str(out), "parameters": ds.attrs["parameters"], "timings_s": ds.attrs["timings_s"],
                "bytes_read": ds.attrs["bytes_read"], "error_report": ds.attrs["error_report"]}
     if color is not None:

@@ -89,6 +89,10 @@ def decode(compressed: xr.Dataset, *, view=None, light=None, channel=None, y=Non
 
     if is_per_channel(compressed):   # per-channel factors (colour decorrelated): the equal joint RGB form
         compressed = as_joint(compressed)
+    from .localpca import decode_localpca, is_localpca
+
+    if is_localpca(compressed):   # per-cluster bases
+        return decode_localpca(compressed, view=view, light=light, channel=channel, y=y, x=x)
     validate_compressed(compressed, kinds=(KIND_PCA,))
     sizes = {d: compressed["U"].sizes[d] for d in ("view", "light", "channel")}
     sizes.update({d: compressed["V"].sizes[d] for d in ("y", "x")})
