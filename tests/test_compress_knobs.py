@@ -10,11 +10,10 @@ import yaml
 from distributed import Client, LocalCluster
 
 import btfdist
-from _helpers import error_lines, run_cli
+from _helpers import error_lines, low_rank_btf, run_cli
 from _reference import orthonormality_error, rounding_factor, sine_angle, tol
 from btfdist.btf.layout import write_btf
 from btfdist.linalg import block_pca
-from test_api import low_rank_btf
 
 
 @pytest.fixture(scope="module")
