@@ -149,7 +149,8 @@ def tracked_keys(collections, prefix: str) -> tuple[list, dict]:
 
 
 class PauseWatch:
-    """Cancels ``futures`` once every worker has been paused (on memory) for ``timeout`` seconds.
+    """Cancels ``futures`` (a list, or a callable that returns one) once every worker has been paused (on
+    memory) for ``timeout`` seconds.
 
     distributed pauses a worker whose process memory passes its ``pause`` threshold and resumes it only when
     the memory goes down: memory that no task owns never does, so without this a pass would wait forever.
@@ -185,7 +186,7 @@ class PauseWatch:
                     f"one at {format_bytes((w.get('metrics') or {}).get('memory', 0))} of its "
                     f"{format_bytes(w.get('memory_limit') or 0)} limit: raise --memory-limit or use smaller blocks "
                     "(--block-cols)")
-                self.client.cancel(self.futures, reason=self.reason)
+                self.client.cancel(self.futures() if callable(self.futures) else self.futures, reason=self.reason)
                 return
 
     def stop(self):
@@ -228,12 +229,11 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
     theirs still runs, so that the caller may remove what they were writing into
     (:func:`btfdist.btf.output.stop_futures`).
     """
+    from dask.delayed import Delayed
     from distributed.comm.core import CommClosedError
 
     from .btf.output import stop_futures
     from .cluster import ClusterError, WorkerMemoryError
-
-    from dask.delayed import Delayed
 
     start = time.perf_counter()
     tracked = []
@@ -244,8 +244,15 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
     # then run every projection twice, once for the stored W and once for R and the error terms).
     everything = client.compute([*collections, *tracked], optimize_graph=False)
     futures, watched = everything[:len(collections)], everything[len(collections):]
-    watch = PauseWatch(client, everything, pause_timeout) if pause_timeout else None
     bar = None
+
+    def live():
+        """The futures not released yet (the scheduler fails an assertion on a cancel of keys no client
+        wants)."""
+        released = getattr(bar, "released", set())
+        return [f for f in everything if f.key not in released]
+
+    watch = PauseWatch(client, live, pause_timeout) if pause_timeout else None
     try:
         if show:
             levels = {}
@@ -257,9 +264,7 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
             bar.watch(watched, results=[f.key for f in futures])
         values = client.gather(futures)
     except BaseException as exc:
-        # Not the released ones: the scheduler fails an assertion on a cancel of keys no client wants.
-        released = getattr(bar, "released", set())
-        stop_futures(client, [f for f in everything if f.key not in released])
+        stop_futures(client, live())
         if isinstance(exc, CancelledError) and watch is not None and watch.reason:
             raise WorkerMemoryError(f"{label}: {watch.reason}") from None
         lost = getattr(exc, "reason", None) == "scheduler-connection-lost" or client.status in ("closing", "closed")

@@ -83,7 +83,8 @@ class _LeakOnFirstBlock(WorkerPlugin):
 
 
 @pytest.mark.timeout(240)
-def test_workers_paused_on_memory_fail_the_run_after_the_timeout(tmp_path, rng):
+@pytest.mark.parametrize("progress", [False, True], ids=["quiet", "with-progress"])
+def test_workers_paused_on_memory_fail_the_run_after_the_timeout(tmp_path, rng, progress):
     _, ds = low_rank_btf(rng)
     raw = write_btf(ds, tmp_path / "raw.zarr", tile=(4, 20))
     with LocalCluster(n_workers=1, threads_per_worker=1, memory_limit="600MiB", processes=True,
@@ -92,9 +93,11 @@ def test_workers_paused_on_memory_fail_the_run_after_the_timeout(tmp_path, rng):
         start = time.monotonic()
         with pytest.raises(WorkerMemoryError, match=r"pass 1: every worker has been paused on memory for 3 s "
                                                     r"\(cluster.pause-timeout\)"):
-            btfdist.compress(raw, tmp_path / "out.zarr", k=3, client=c, cluster={"pause-timeout": 3})
+            btfdist.compress(raw, tmp_path / "out.zarr", k=3, client=c, cluster={"pause-timeout": 3},
+                             progress=progress)
         assert time.monotonic() - start < 120
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["raw.zarr"]
+    # No output; pass 1's checkpoint stays for --resume (btfdist.checkpoint).
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".out.zarr.checkpoint", "raw.zarr"]
 
 
 def test_run_log_routes_and_restores_stderr_handlers(tmp_path):

@@ -52,13 +52,13 @@ def test_cuda_worker_drops_what_dask_cuda_does_not_take():
     assert args == ["tcp://s:1", "--name", "w", "--nthreads", "2"] and dropped == ["--death-timeout"]
 
 
-def _trial_config(tmp_path, name, jobs_dir) -> Path:
+def _trial_config(tmp_path, name, jobs_dir, gpus=2) -> Path:
     """configs/NAME with what this machine needs: 1 job of 2 "GPUs" and 2 cores, small memory, this
     checkout on the workers' PYTHONPATH (the environment lines), this Python, logs in the test folder."""
     config = yaml.safe_load((ROOT / "configs" / name).read_text())
     cluster = config["btfdist"]["cluster"]
     cluster.update(host="127.0.0.1", timeout=30)
-    cluster["jobqueue"].update(jobs=1, **{"gpus-per-job": 2, "cores-per-job": 2, "memory-per-worker": "1GiB",
+    cluster["jobqueue"].update(jobs=1, **{"gpus-per-job": gpus, "cores-per-job": 2, "memory-per-worker": "1GiB",
                                           "environment": [f"export PYTHONPATH={ROOT}", "echo environment ready"],
                                           "python": sys.executable, "log-directory": str(jobs_dir / "logs"),
                                           "wait": 120})
@@ -103,3 +103,23 @@ def test_jobqueue_config_runs_through_stand_in_batch_commands(tmp_path, name, di
     while not _gone(pid) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert _gone(pid), "the cancelled job's processes still run"
+
+
+@pytest.mark.gpu
+@pytest.mark.timeout(400)
+def test_the_generated_gpu_job_runs_dask_cuda_worker(tmp_path):
+    """On a GPU machine the stand-in runs the script as written (STANDIN_KEEP_GPU): `python -m
+    btfdist.cuda_worker` starts dask cuda worker with the options dask-jobqueue wrote, and the compress runs on
+    CuPy."""
+    jobs, logs = tmp_path / "jobs", tmp_path / "tmp"
+    logs.mkdir()
+    config = _trial_config(tmp_path, "slurm-gpu.yaml", jobs, gpus=1)
+    raw = synth(tmp_path / "raw.zarr", size=16)
+    env = env_with(logs, PATH=f"{STANDIN}{os.pathsep}{os.environ['PATH']}", STANDIN_DIR=str(jobs),
+                   STANDIN_KEEP_GPU="1", PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, str(ROOT / "jobs" / "compress.py"), str(config), str(raw),
+                        str(tmp_path / "out.zarr"), "-k", "4", "--json"], capture_output=True, text=True, env=env,
+                       timeout=360)
+    assert r.returncode == 0, r.stderr + "".join(p.read_text() for p in jobs.glob("job-*.log"))
+    assert '"backend": "cupy"' in r.stdout
+    assert "-m btfdist.cuda_worker" in (jobs / "job-0.sh").read_text()      # not swapped
