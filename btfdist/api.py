@@ -29,7 +29,8 @@ from .config import resolve
 from .graph import build_fit, build_projection, plan_blocks, rotate_store
 from .graph.blocks import EVALUATE_BYTES_PER_VALUE, HOST_COPIES, auto_block_columns
 from .graph.compress import build_evaluate
-from .linalg import finish_pca, leading_basis
+from .linalg import default_keep, finish_pca, leading_basis, products
+from .linalg.project import one_pass_projections, r_factor, rotate, stack_r
 from .linalg._validation import check_rank
 
 __all__ = ["compress", "evaluate", "open_btf", "check_compress_inputs", "check_evaluate_inputs"]
@@ -129,7 +130,13 @@ def check_compress_inputs(source, out=None, *, config_file=None, texels=None, vi
     OutputError, FileExistsError
         As :func:`btfdist.btf.output.check_output`.
     """
+    preset = options.pop("preset", None)
+    if preset is not None:
+        from .tradeoff import preset_options
+
+        options = {**preset_options(preset), **{key: value for key, value in options.items() if value is not None}}
     opts = resolve("compress", options, config_file=config_file)
+    opts["preset"] = preset
     ds, source_name = open_source(source)
     store = chunk_store_for(source, opts["reader"])
     from .btf.crop import Crop, apply_crop
@@ -138,9 +145,13 @@ def check_compress_inputs(source, out=None, *, config_file=None, texels=None, vi
     cube, row_shape = as_cube(ds)
     m, ny, nx = cube.shape
     opts["k"] = k = check_rank(opts["k"], m, ny * nx)
-    opts["keep"] = 2 * k if opts["keep"] is None else opts["keep"]
+    opts["keep"] = default_keep(k, opts["oversample"]) if opts["keep"] is None else opts["keep"]
     if opts["keep"] < k:
         raise ValueError(f"keep={opts['keep']} must be at least k={k}")
+    if opts["v"] != "projection" or opts["merge"] != "tree":
+        if opts["resume"]:
+            raise ValueError("resume needs V by projection and the tree merge order (only they save checkpoints)")
+        opts["checkpoint"] = False
     if out is not None:
         out = absolute(out)
         check_output(out, [source], overwrite=opts["overwrite"])
@@ -151,7 +162,9 @@ def check_compress_inputs(source, out=None, *, config_file=None, texels=None, vi
 def compress(source, out=None, *, k: int | None = None, iters: int | None = None, keep: int | None = None,
              split_every: int | None = None, seed: int | None = None, block_cols: int | None = None,
              dtype: str | None = None, overwrite: bool | None = None, backend: str | None = None,
-             reader: str | None = None, tf32: bool | None = None, client=None, cluster: dict | None = None,
+             reader: str | None = None, tf32: bool | None = None, tol: float | None = None,
+             oversample: int | None = None, solver: str | None = None, v: str | None = None,
+             merge: str | None = None, preset: str | None = None, client=None, cluster: dict | None = None,
              progress: bool = False, config_file=None, target_rmse: float | None = None,
              energy: float | None = None, texels=None, views=None, lights=None, color: str | None = None,
              chroma_k: int | None = None, checkpoint: bool | None = None, resume: bool | None = None) -> xr.Dataset:
@@ -168,7 +181,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         2 (:func:`check_written_v`). Without ``out`` the result is computed into memory.
     k, iters, keep, split_every, seed, block_cols : int, optional
         As in ``btfdist.yaml`` (section ``compress``): components (120), EM-PCA iterations per block (15),
-        components each merge keeps (2k), children per merge node (2), the seed (0) and texels per block
+        components each merge keeps (max(2k, k + oversample)), children per merge node (2), the seed (0) and texels per block
         (from the workers' memory). None takes the configured default. Checked against
         :data:`btfdist.config.OPTIONS` (e.g. ``iters >= 1``).
     dtype : {"float32", "float64"}, optional
@@ -184,6 +197,24 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     tf32 : bool, optional
         GPU only: float32 products on TF32 tensor cores (faster, inputs rounded to 10-bit mantissas; the error
         against float32 is in the README). Default from the config (false).
+    tol : float, optional
+        Stopping rule of each block (:func:`btfdist.linalg.block_eigenspace`): stop once its leading-k
+        subspace moves by a principal angle of sine at most ``tol`` between iterations, ``iters`` the cap; 0
+        runs every iteration (configured default 1e-3).
+    oversample : int, optional
+        Extra columns per block: blocks hand ``k + oversample`` components to the merges, the cut to k comes
+        after the root (configured default 20).
+    solver : {"em", "randomized", "exact"}, optional
+        Per-block solver (configured default "em").
+    v : {"projection", "one-pass"}, optional
+        V by a second pass projecting the data on U (default), or in one pass from each block's coordinates
+        kept from pass 1 (half the reads; its error report is then an estimate, flagged as such: measure it
+        with :func:`evaluate`).
+    merge : {"tree", "sequential"}, optional
+        Merge order (configured default "tree").
+    preset : {"fast", "balanced", "exact"}, optional
+        Settings of the knobs from the trade-off sweep (:data:`btfdist.tradeoff.PRESETS`); an option given
+        explicitly wins over its preset value, a preset over the config.
     client : distributed.Client, optional
         Cluster to run on; default the current client, else a new one from ``cluster`` options (section
         ``cluster`` of the config: workers, memory_limit, scheduler, gpu, ...).
@@ -254,14 +285,19 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             source, out, color=color, k=k, chroma_k=chroma_k, overwrite=overwrite, texels=texels, views=views,
             lights=lights, client=client, cluster=cluster, progress=progress, config_file=config_file,
             iters=iters, keep=keep, split_every=split_every, seed=seed, block_cols=block_cols, dtype=dtype,
-            backend=backend, reader=reader, tf32=tf32, target_rmse=target_rmse, energy=energy)
+            backend=backend, reader=reader, tf32=tf32, target_rmse=target_rmse, energy=energy, tol=tol,
+            oversample=oversample, solver=solver, v=v, merge=merge, preset=preset)
     if chroma_k is not None:
         raise ValueError("chroma_k needs a colour decorrelation (color='ycocg' or 'ycbcr'; CLI: --color)")
     from . import scene
 
     target = scene.check_target(target_rmse, energy)
+    if target is not None and v == "one-pass":
+        raise ValueError("a rank chosen by --target-rmse/--energy is verified in pass 2; V in one pass has none "
+                         "(use v='projection')")
     given = dict(k=k, iters=iters, keep=keep, split_every=split_every, seed=seed, block_cols=block_cols,
-                 dtype=dtype, overwrite=overwrite, reader=reader, tf32=tf32, resume=resume, checkpoint=checkpoint)
+                 dtype=dtype, overwrite=overwrite, reader=reader, tf32=tf32, tol=tol, oversample=oversample,
+                 solver=solver, v=v, merge=merge, preset=preset, resume=resume, checkpoint=checkpoint)
     inputs = check_compress_inputs(source, out, config_file=config_file, texels=texels, views=views,
                                    lights=lights, **given)
     opts, cube, row_shape, store, ds, out = (inputs.options, inputs.cube, inputs.row_shape, inputs.store,
@@ -286,7 +322,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         identity = dict(source=inputs.source_name, data=source_fingerprint(source) if ckpt is not None else None,
                         shape=list(ds["btf"].shape), crop=repr(crop), k=k, iters=opts["iters"], keep=keep,
                         split_every=opts["split-every"], seed=opts["seed"], dtype=compute_dtype.name,
-                        backend=backend, tf32=bool(opts["tf32"]))
+                        backend=backend, tf32=bool(opts["tf32"]), tol=opts["tol"], oversample=opts["oversample"],
+                        solver=opts["solver"])
         resumed = ckpt is not None and ckpt.exists()
         if resumed:   # the blocks of the run it continues, whatever the workers would choose now
             block_cols = opts["block-cols"] or ckpt.identity().get("block_cols", block_cols)
@@ -302,14 +339,17 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                       split_every=opts["split-every"], seed=opts["seed"],
                       block_cols=block_cols, n_blocks=len(blocks), largest_block_cols=largest,
                       dtype=compute_dtype.name, backend=backend, reader="chunks" if store is not None else "zarr",
-                      tf32=bool(opts["tf32"]))
+                      tf32=bool(opts["tf32"]), tol=opts["tol"], oversample=opts["oversample"],
+                      solver=opts["solver"], v=opts["v"], merge=opts["merge"], preset=opts["preset"])
+        one_pass = opts["v"] == "one-pass"
         run = dict(n_blocks=len(blocks), block_bytes=block_bytes, show=progress,
                    pause_timeout=cluster_opts["pause-timeout"])
 
         t0 = time.perf_counter()
         fit = build_fit(cube, blocks, row_shape, k=k, iters=opts["iters"], keep=keep,
                         split_every=opts["split-every"], seed=opts["seed"], backend=backend, dtype=compute_dtype,
-                        store=store, tf32=bool(opts["tf32"]), checkpoint=ckpt)
+                        store=store, tf32=bool(opts["tf32"]), oversample=opts["oversample"], tol=opts["tol"],
+                        solver=opts["solver"], merge=opts["merge"], coordinates=one_pass, checkpoint=ckpt)
         from dask.utils import key_split
 
         tasks = [key_split(key) for key in dict(fit.__dask_graph__())]
@@ -317,6 +357,16 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                                 "merges_loaded": tasks.count("checkpoint-merge")} if ckpt is not None else None
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block",
                                            **{**run, "n_blocks": tasks.count("empca-block")})
+        if one_pass:
+            root, kept = root
+        params["block_iterations"] = [int(i) for i in root.iterations]
+        # Block-sized products per block, averaged (as btfdist.linalg.PCAResult.products).
+        params["products"] = (sum(products(i, opts["solver"]) for i in root.iterations) / len(blocks)
+                              + (not one_pass))
+        if one_pass:
+            basis = leading_basis(root, k, opts["seed"])
+            return _finish_one_pass(inputs, blocks, kept, root, basis, compute_dtype, params,
+                                    dict(t_fit=t_fit, t0=t0, backend=backend), source)
         k_project, k_estimate = (k, None) if target is None else scene.projection_rank(root, k, m, n, target)
         basis = leading_basis(root, k_project, opts["seed"])
         # U and the mean are one graph key each (not scattered data): a worker that dies holding the only copy
@@ -389,6 +439,51 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         finally:
             if scratch is not None:  # _progress.compute and write_compressed return once no task writes there
                 scratch.remove()
+    return xr.open_zarr(out, consolidated=False)
+
+
+def _finish_one_pass(inputs, blocks, kept, root, basis, dtype, params, run, source):
+    """V in one pass: each block's W from the coordinates pass 1 kept (no second read), then S and V as after
+    a projection; the error report is the estimate of :func:`btfdist.linalg.project.one_pass_terms`."""
+    ds, (m, ny, nx), out = inputs.ds, inputs.cube.shape, inputs.out
+    t1 = time.perf_counter()
+    projections, terms = one_pass_projections(kept, root.mean, basis)
+    final = finish_pca(root, basis, stack_r([r_factor(w) for w in projections]), dtype,
+                       data_norm=math.sqrt(terms.data_sq))
+    V = np.empty((ny, nx, basis.shape[1]), dtype=dtype)
+    for b, w in zip(blocks, projections):
+        V[b.y, b.x] = rotate(w, final.rotation).reshape(b.y.stop - b.y.start, b.x.stop - b.x.start, -1)
+    report = terms.report()
+    report["computed_in"] = ("estimated in one pass (Pythagoras on the column norms pass 1 kept; "
+                             "`btfdist evaluate` measures it)")
+    attrs = {
+        "title": "btfdist compressed BTF",
+        "btfdist_version": __version__,
+        "parameters": params,
+        "versions": _versions(run["backend"]),
+        "timings_s": {"pass1_fit": run["t_fit"], "one_pass_v": time.perf_counter() - t1},
+        "passes_over_data": 1,
+        "bytes_read": (int(inputs.cube.nbytes) if inputs.crop is None
+                       else inputs.crop.bytes_read(inputs.store, blocks, ds)),
+        **({} if inputs.crop is None else {"crop": inputs.crop.record()}),
+        "source": inputs.source_name,
+        "error_report": report,
+        "raw_attrs": {k_: v_ for k_, v_ in ds.attrs.items() if isinstance(v_, (str, int, float, bool))},
+        "row_order": ROW_ORDER, "column_order": COLUMN_ORDER,
+        "model": "btf = mean + sum_c U[..., c] * S[c] * V[y, x, c]",
+    }
+    result = build_compressed(ds, final.U, final.S, V, root.mean, dtype, attrs)
+    if out is None:
+        result.attrs["timings_s"]["total"] = time.perf_counter() - run["t0"]
+        return result
+    t2 = time.perf_counter()
+    result.attrs["timings_s"]["total"] = None
+
+    def before_commit(path):
+        check_written_v(path, np.asarray(final.S), dtype)
+        _finish_attrs(path, t2, run["t0"])
+
+    write_compressed(result, out, overwrite=inputs.options["overwrite"], inputs=[source], before_commit=before_commit)
     return xr.open_zarr(out, consolidated=False)
 
 

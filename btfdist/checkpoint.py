@@ -154,7 +154,8 @@ class Checkpoint:
         temporary = path.with_name(f"{name}.tmp-{uuid.uuid4().hex}.npz")
         try:
             np.savez(temporary, n=np.asarray(space.n), mean=to_numpy(space.mean), U=to_numpy(space.U),
-                     S=to_numpy(space.S), energy=np.asarray(float(to_numpy(space.energy))))
+                     S=to_numpy(space.S), energy=np.asarray(float(to_numpy(space.energy))),
+                     iterations=np.asarray(space.iterations, dtype=np.int64))
             os.replace(temporary, path)
         except BaseException:   # a full disk: no half file stays behind
             temporary.unlink(missing_ok=True)
@@ -174,7 +175,8 @@ class Checkpoint:
             With NumPy arrays.
         """
         with np.load(self.folder / f"{name}.npz") as f:
-            return Eigenspace(int(f["n"]), f["mean"], f["U"], f["S"], float(f["energy"]))
+            return Eigenspace(int(f["n"]), f["mean"], f["U"], f["S"], float(f["energy"]),
+                              tuple(int(i) for i in f["iterations"]))
 
     def remove(self) -> None:
         """Delete the folder (the output is committed)."""

@@ -7,7 +7,10 @@ import pytest
 
 from btfdist.config import ConfigError, env_options, load_file, resolve
 
-CONFIGS = sorted((Path(__file__).parents[1] / "configs").glob("*.yaml"))
+# Option files for compress/evaluate; sweep definitions (a top-level `tradeoff:` section, read by
+# btfdist.tradeoff) are checked in tests/test_compress_knobs.py.
+CONFIGS = [p for p in sorted((Path(__file__).parents[1] / "configs").glob("*.yaml"))
+           if not p.read_text().lstrip("#\n ").startswith("tradeoff:") and "\ntradeoff:" not in p.read_text()]
 
 
 def test_defaults_are_registered_with_dask():

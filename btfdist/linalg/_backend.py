@@ -48,6 +48,22 @@ def eps(dtype) -> float:
     return float(np.finfo(np.dtype(dtype)).eps)
 
 
+def set_tf32(on: bool) -> None:
+    """Let CuPy's float32 products use the tensor cores' TF32 mode (10-bit mantissa inputs, float32
+    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice.
+
+    Parameters
+    ----------
+    on : bool
+        TF32 on or off.
+    """
+    from cupy._core import _routines_linalg
+
+    # COMPUTE_TYPE_TF32 (7) / COMPUTE_TYPE_DEFAULT (1) of cupy/_core/_routines_linalg.pyx, as CUPY_TF32 sets
+    # them, but per run instead of per process.
+    _routines_linalg.set_compute_type(np.float32, 7 if on else 1)
+
+
 def svd_flip(u, v=None):
     """scikit-learn's sign rule for singular vectors, in the namespace of ``u``: each column of ``u`` gets
     the sign that makes its largest-magnitude entry positive; the same rows of ``v`` (``vt``) flip with it.
