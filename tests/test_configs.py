@@ -35,8 +35,17 @@ def run_job(config, *args, cwd, env, timeout=300):
                           cwd=cwd, env={**env, "PYTHONPATH": str(ROOT)}, timeout=timeout)
 
 
+def _is_job_config(path: Path) -> bool:
+    """A btfdist config (top-level ``btfdist:``), not a benchmark sweep (``tradeoff:``, btfdist/tradeoff.py)."""
+    import yaml
+
+    return set(yaml.safe_load(path.read_text()) or {}) == {"btfdist"}
+
+
 def test_every_config_file_is_exercised():
-    assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(EXERCISED_BY)
+    assert sorted(p.name for p in CONFIGS.glob("*.yaml") if _is_job_config(p)) == sorted(EXERCISED_BY)
+    sweeps = [p for p in CONFIGS.glob("*.yaml") if not _is_job_config(p)]
+    assert {p.name for p in sweeps} <= {"tradeoff.yaml", "tradeoff-gpu.yaml"}, sweeps
 
 
 @pytest.mark.parametrize("name", sorted(EXERCISED_BY))
