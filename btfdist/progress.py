@@ -62,9 +62,14 @@ class PassProgress:
         if not self.live:
             self._line(f"0/{self.n_blocks} {prefix}", "started")
         if self.live:
+            import shutil
+
             from tqdm import tqdm
 
+            # A terminal that reports no size (a pty without one) would get no bar from tqdm at all.
+            size = shutil.get_terminal_size((120, 24))
             self._bar = tqdm(total=self.n_blocks, desc=label, unit="block", file=self.stream, leave=True,
+                             ncols=size.columns, nrows=size.lines,
                              bar_format="{desc} [{bar:30}] {n_fmt}/{total_fmt} " + prefix
                                         + " | {postfix[0]} | {elapsed}, {remaining} left", postfix=["0.00 GB/s"])
 
