@@ -24,7 +24,7 @@ from .btf.compressed import (KIND_PCA, WrittenDataError, build_compressed, check
 from .btf.layout import COLUMN_ORDER, ROW_ORDER, open_btf
 from .btf.output import Scratch, check_output
 from .btf.reader import absolute, as_cube, chunk_store_for, open_source
-from .checkpoint import check_before_start, source_fingerprint
+from .checkpoint import DiscardOnBadInput, check_before_start, source_fingerprint
 from .config import resolve
 from .graph import build_fit, build_projection, plan_blocks, rotate_store
 from .graph.blocks import EVALUATE_BYTES_PER_VALUE, HOST_COPIES, auto_block_columns
@@ -309,7 +309,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     k, keep = opts["k"], opts["keep"]
     compute_dtype = np.dtype(opts["dtype"])
 
-    with _client_for(client, cluster_opts) as cl:
+    guard = DiscardOnBadInput()   # a failure on the input takes back the checkpoint this run made
+    with _client_for(client, cluster_opts) as cl, guard:
         from .cluster import worker_resources
 
         res = worker_resources(cl)
@@ -330,6 +331,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             ckpt.check({**identity, "block_cols": block_cols})
         elif ckpt is not None:
             ckpt.start({**identity, "block_cols": block_cols})
+        guard.watch(ckpt, created=not resumed)
         blocks = plan_blocks(cube.chunks[1], cube.chunks[2], block_cols)
         largest = max(b.n_columns for b in blocks)
         res.check_fits(HOST_COPIES * m * largest * compute_dtype.itemsize,

@@ -306,3 +306,72 @@ def source_fingerprint(source) -> str:
     from dask.base import tokenize
 
     return tokenize(source)
+
+
+def worth_resuming(exc: BaseException) -> bool:
+    """Whether a run that failed with ``exc`` leaves blocks a ``--resume`` can use: it died or was stopped
+    (an interrupt, a lost scheduler or connection, killed or paused workers, a full disk), rather than
+    failing on its input (non-finite values, a damaged chunk: the same blocks would fail again).
+
+    Parameters
+    ----------
+    exc : BaseException
+
+    Returns
+    -------
+    bool
+    """
+    import errno
+    from concurrent.futures import CancelledError
+
+    from distributed.scheduler import KilledWorker
+
+    from .cluster import ClusterError, WorkerMemoryError
+
+    if isinstance(exc, (KeyboardInterrupt, ClusterError, WorkerMemoryError, KilledWorker, CancelledError,
+                        TimeoutError)):
+        return True
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+
+
+class DiscardOnBadInput:
+    """A context manager around a run: a checkpoint the run created is removed again when the run fails on
+    its input (:func:`worth_resuming` is False), and kept for ``--resume`` otherwise.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> ck = Checkpoint(Path(tempfile.mkdtemp()) / ".out.zarr.checkpoint")
+    >>> guard = DiscardOnBadInput()
+    >>> try:
+    ...     with guard:
+    ...         ck.start({})
+    ...         guard.watch(ck, created=True)
+    ...         raise ValueError("block 1 contains NaN")
+    ... except ValueError:
+    ...     pass
+    >>> ck.exists()
+    False
+    """
+
+    def __init__(self):
+        self.checkpoint, self.created = None, False
+
+    def watch(self, checkpoint: "Checkpoint | None", created: bool) -> None:
+        """From now on, guard ``checkpoint``.
+
+        Parameters
+        ----------
+        checkpoint : Checkpoint or None
+        created : bool
+            Whether this run created it (one that a resume continues is never removed here).
+        """
+        self.checkpoint, self.created = checkpoint, created
+
+    def __enter__(self) -> "DiscardOnBadInput":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc is not None and self.checkpoint is not None and self.created and not worth_resuming(exc):
+            self.checkpoint.remove()
+        return False

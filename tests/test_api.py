@@ -96,9 +96,8 @@ def test_failure_in_a_task_leaves_no_output(client, tmp_path, rng):
     raw = write_btf(ds.assign(btf=(ds["btf"].dims, data)), tmp_path / "inf.zarr", tile=(4, 20))
     with pytest.raises(ValueError, match=r"\+Inf at view 1, light 2, channel 0, texel y=13, x=7"):
         btfdist.compress(raw, tmp_path / "out.zarr", k=3, client=client)
-    # No output; pass 1's checkpoint stays (btfdist.checkpoint), for a --resume that the data's fingerprint
-    # refuses once the data is changed.
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".out.zarr.checkpoint", "inf.zarr"]
+    # No output, and no checkpoint: a failure on the input takes back the one the run made (btfdist.checkpoint).
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["inf.zarr"]
 
 
 def _peak_rss():
