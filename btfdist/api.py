@@ -354,7 +354,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                         solver=opts["solver"], merge=opts["merge"], coordinates=one_pass, checkpoint=ckpt)
         from dask.utils import key_split
 
-        tasks = [key_split(key) for key in dict(fit.__dask_graph__())]
+        tasks = [key_split(key) for key in _progress.graph_of([fit])]
         params["checkpoint"] = {"resumed": resumed, "blocks_loaded": tasks.count("checkpoint-block"),
                                 "merges_loaded": tasks.count("checkpoint-merge")} if ckpt is not None else None
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block",

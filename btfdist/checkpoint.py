@@ -150,6 +150,9 @@ class Checkpoint:
         """
         from .linalg._backend import to_numpy
 
+        # A worker whose file system is not this process's makes its own folder: the run then fails where the
+        # output is checked (btfdist.btf.compressed.check_written_v), with the reason.
+        self.folder.mkdir(parents=True, exist_ok=True)
         path = self.folder / f"{name}.npz"
         temporary = path.with_name(f"{name}.tmp-{uuid.uuid4().hex}.npz")
         try:

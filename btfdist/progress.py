@@ -88,8 +88,8 @@ class PassProgress:
             return None
         return self.elapsed / self.done * (self.n_blocks - self.done)
 
-    def block_done(self) -> None:
-        """One per-block task finished."""
+    def block_done(self):
+        """Count one finished per-block task (and draw it)."""
         self.done += 1
         if self._bar is not None:
             self._bar.postfix[0] = f"{self.rate():.2f} GB/s"
@@ -145,12 +145,38 @@ class PassProgress:
 
 
 def tracked_keys(collections, prefix: str) -> tuple[list, dict]:
-    """Keys of the per-block tasks (prefix ``prefix``) and of the tree nodes in the graphs of ``collections``,
-    and that graph."""
+    """Keys of the per-block tasks and of the tree nodes in the graphs of ``collections``, and that graph.
+
+    Parameters
+    ----------
+    collections : list of dask collections
+    prefix : str
+        Task prefix of the per-block tasks.
+
+    Returns
+    -------
+    (list, dict)
+        The keys, and the graph they are in.
+    """
+    graph = graph_of(collections)
+    return [k for k in graph if key_split(k) == prefix or _is_tree_node(key_split(k))], graph
+
+
+def graph_of(collections) -> dict:
+    """The task graph of ``collections`` (dask collections, or tuples and lists of them).
+
+    Parameters
+    ----------
+    collections : list
+
+    Returns
+    -------
+    dict
+        Key to task.
+    """
     import dask
 
-    graph = dask.base.collections_to_expr(list(collections)).__dask_graph__()
-    return [k for k in graph if key_split(k) == prefix or _is_tree_node(key_split(k))], graph
+    return dict(dask.delayed(list(collections)).__dask_graph__())
 
 
 class PauseWatch:

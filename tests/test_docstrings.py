@@ -104,7 +104,6 @@ NOT_YET = {
     "btfdist.progress.PassProgress.node_done": {"PR01"},
     "btfdist.progress.PassProgress.rate": {"RT01"},
     "btfdist.progress.PassProgress.watch": {"PR01"},
-    "btfdist.progress.tracked_keys": {"PR01", "RT01"},
 }
 
 

@@ -15,8 +15,8 @@ from distributed.diagnostics.plugin import WorkerPlugin
 
 import btfdist
 from btfdist.btf.layout import write_btf
-from test_api import low_rank_btf
-from test_cli_cluster import Cluster
+from _helpers import low_rank_btf
+from _processes import Cluster
 
 TESTS = Path(__file__).parent
 

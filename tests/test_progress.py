@@ -16,7 +16,7 @@ import btfdist
 from btfdist import progress
 from btfdist.btf.layout import write_btf
 from btfdist.cluster import dashboard_link
-from test_api import low_rank_btf
+from _helpers import low_rank_btf
 
 
 class Clock:
@@ -113,8 +113,8 @@ def test_dashboard_status_and_task_stream_show_the_prefixes_during_a_run(tmp_pat
 
         def run():
             try:
-                # Many iterations: pass 1 lasts long enough to be watched.
-                btfdist.compress(raw, tmp_path / "out.zarr", k=4, iters=3000, block_cols=80, client=client,
+                # Many iterations, every one run (tol=0): pass 1 lasts long enough to be watched.
+                btfdist.compress(raw, tmp_path / "out.zarr", k=4, iters=3000, tol=0, block_cols=80, client=client,
                                  progress=True)
             except BaseException as exc:   # reported by the assertion below
                 failure.append(exc)
