@@ -62,9 +62,14 @@ class PassProgress:
         if not self.live:
             self._line(f"0/{self.n_blocks} {prefix}", "started")
         if self.live:
+            import shutil
+
             from tqdm import tqdm
 
+            # A terminal that reports no size (a pty without one) would get no bar from tqdm at all.
+            size = shutil.get_terminal_size((120, 24))
             self._bar = tqdm(total=self.n_blocks, desc=label, unit="block", file=self.stream, leave=True,
+                             ncols=size.columns, nrows=size.lines,
                              bar_format="{desc} [{bar:30}] {n_fmt}/{total_fmt} " + prefix
                                         + " | {postfix[0]} | {elapsed}, {remaining} left", postfix=["0.00 GB/s"])
 
@@ -83,8 +88,8 @@ class PassProgress:
             return None
         return self.elapsed / self.done * (self.n_blocks - self.done)
 
-    def block_done(self) -> None:
-        """One per-block task finished."""
+    def block_done(self):
+        """Count one finished per-block task (and draw it)."""
         self.done += 1
         if self._bar is not None:
             self._bar.postfix[0] = f"{self.rate():.2f} GB/s"
@@ -140,16 +145,43 @@ class PassProgress:
 
 
 def tracked_keys(collections, prefix: str) -> tuple[list, dict]:
-    """Keys of the per-block tasks (prefix ``prefix``) and of the tree nodes in the graphs of ``collections``,
-    and that graph."""
-    import dask
+    """Keys of the per-block tasks and of the tree nodes in the graphs of ``collections``, and that graph.
 
-    graph = dask.base.collections_to_expr(list(collections)).__dask_graph__()
+    Parameters
+    ----------
+    collections : list of dask collections
+    prefix : str
+        Task prefix of the per-block tasks.
+
+    Returns
+    -------
+    (list, dict)
+        The keys, and the graph they are in.
+    """
+    graph = graph_of(collections)
     return [k for k in graph if key_split(k) == prefix or _is_tree_node(key_split(k))], graph
 
 
+def graph_of(collections) -> dict:
+    """The task graph of ``collections`` (dask collections, or tuples and lists of them).
+
+    Parameters
+    ----------
+    collections : list
+
+    Returns
+    -------
+    dict
+        Key to task.
+    """
+    import dask
+
+    return dict(dask.delayed(list(collections)).__dask_graph__())
+
+
 class PauseWatch:
-    """Cancels ``futures`` once every worker has been paused (on memory) for ``timeout`` seconds.
+    """Cancels ``futures`` (a list, or a callable that returns one) once every worker has been paused (on
+    memory) for ``timeout`` seconds.
 
     distributed pauses a worker whose process memory passes its ``pause`` threshold and resumes it only when
     the memory goes down: memory that no task owns never does, so without this a pass would wait forever.
@@ -185,7 +217,7 @@ class PauseWatch:
                     f"one at {format_bytes((w.get('metrics') or {}).get('memory', 0))} of its "
                     f"{format_bytes(w.get('memory_limit') or 0)} limit: raise --memory-limit or use smaller blocks "
                     "(--block-cols)")
-                self.client.cancel(self.futures, reason=self.reason)
+                self.client.cancel(self.futures() if callable(self.futures) else self.futures, reason=self.reason)
                 return
 
     def stop(self):
@@ -228,12 +260,11 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
     theirs still runs, so that the caller may remove what they were writing into
     (:func:`btfdist.btf.output.stop_futures`).
     """
+    from dask.delayed import Delayed
     from distributed.comm.core import CommClosedError
 
     from .btf.output import stop_futures
     from .cluster import ClusterError, WorkerMemoryError
-
-    from dask.delayed import Delayed
 
     start = time.perf_counter()
     tracked = []
@@ -244,8 +275,15 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
     # then run every projection twice, once for the stored W and once for R and the error terms).
     everything = client.compute([*collections, *tracked], optimize_graph=False)
     futures, watched = everything[:len(collections)], everything[len(collections):]
-    watch = PauseWatch(client, everything, pause_timeout) if pause_timeout else None
     bar = None
+
+    def live():
+        """The futures not released yet (the scheduler fails an assertion on a cancel of keys no client
+        wants)."""
+        released = getattr(bar, "released", set())
+        return [f for f in everything if f.key not in released]
+
+    watch = PauseWatch(client, live, pause_timeout) if pause_timeout else None
     try:
         if show:
             levels = {}
@@ -257,9 +295,7 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
             bar.watch(watched, results=[f.key for f in futures])
         values = client.gather(futures)
     except BaseException as exc:
-        # Not the released ones: the scheduler fails an assertion on a cancel of keys no client wants.
-        released = getattr(bar, "released", set())
-        stop_futures(client, [f for f in everything if f.key not in released])
+        stop_futures(client, live())
         if isinstance(exc, CancelledError) and watch is not None and watch.reason:
             raise WorkerMemoryError(f"{label}: {watch.reason}") from None
         lost = getattr(exc, "reason", None) == "scheduler-connection-lost" or client.status in ("closing", "closed")
