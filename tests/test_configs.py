@@ -13,7 +13,7 @@ import xarray as xr
 
 from btfdist.cluster import jobqueue_options
 from btfdist.config import ConfigError, load_file
-from test_cli_cluster import Cluster, env_with, synth
+from _helpers import Cluster, env_with, synth
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"

@@ -20,7 +20,7 @@ import yaml
 
 from btfdist.cluster import jobqueue_script
 from btfdist.cuda_worker import known_arguments
-from test_cli_cluster import env_with, synth
+from _helpers import env_with, synth
 
 ROOT = Path(__file__).resolve().parents[1]
 STANDIN = Path(__file__).parent / "standin"

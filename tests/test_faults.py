@@ -15,8 +15,7 @@ from distributed.diagnostics.plugin import WorkerPlugin
 
 import btfdist
 from btfdist.btf.layout import write_btf
-from test_api import low_rank_btf
-from test_cli_cluster import Cluster
+from _helpers import Cluster, low_rank_btf
 
 TESTS = Path(__file__).parent
 

@@ -16,7 +16,7 @@ import btfdist
 from btfdist import progress
 from btfdist.btf.layout import write_btf
 from btfdist.cluster import dashboard_link
-from test_api import low_rank_btf
+from _helpers import low_rank_btf
 
 
 class Clock:

@@ -12,7 +12,7 @@ import pytest
 import xarray as xr
 
 from btfdist.cluster import ClusterError, make_client, security_from
-from test_cli_cluster import Cluster, assert_one_error_line, env_with, synth
+from _helpers import Cluster, assert_one_error_line, env_with, synth
 
 ROOT = Path(__file__).resolve().parents[1]
 
