@@ -4,15 +4,22 @@
 btfdist:
   compress:
     k: 120              # components
-    iters: 15           # EM-PCA iterations per block
-    keep: null          # components kept by each merge; null = 2k
+    iters: 15           # most EM-PCA iterations per block (the cap of the stopping rule)
+    tol: 1.0e-3         # stop a block once its leading-k subspace moves less (sine of the angle); null = all iters
+    oversample: 20      # extra columns per block: blocks hand k + oversample components to the merges
+    solver: em          # per-block solver: em (the seed's), randomized (Halko), exact (dense SVD, small blocks)
+    v: projection       # V by projection (second pass) or one-pass (block coordinates rotated, no second read)
+    keep: null          # components kept by each merge; null = max(2k, k + oversample)
     split-every: 2      # children per node of the merge tree
+    merge: tree         # merge order: tree, or sequential (the seed's)
     seed: 0             # seeds each block's random start with the block index
     block-cols: null    # texel columns per block; null = chosen from worker memory and k
     dtype: float32      # compute dtype of the large products (float32 or float64)
     overwrite: false    # replace an existing output store
     tf32: false         # GPU: float32 products on TF32 tensor cores
     reader: auto        # auto: read chunk files directly where the layout allows (btf/chunks.py); zarr: zarr-python
+    checkpoint: true    # save finished block eigenspaces and merge nodes beside the output (.NAME.checkpoint/)
+    resume: false       # continue from the checkpoint of an interrupted run instead of refusing to start
   cluster:
     workers: null       # LocalCluster worker processes; null = sized to the machine
     threads-per-worker: null

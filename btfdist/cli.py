@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 import warnings
+from pathlib import Path
 
 import click
 
@@ -48,8 +49,9 @@ def _interrupted(err: KeyboardInterrupt):
 
 def _show_warning(message, category, filename, lineno, file=None, line=None, *, default):
     from .btf.output import LeftoverWarning
+    from .scene import TargetWarning
 
-    if issubclass(category, LeftoverWarning):  # a note for the user, not for a developer: one line
+    if issubclass(category, (LeftoverWarning, TargetWarning)):  # a note for the user, not a developer: one line
         click.echo(f"warning: {message}", err=True)
     else:
         default(message, category, filename, lineno, file, line)
@@ -253,9 +255,25 @@ def _close(client):
 @click.argument("out", type=click.Path(file_okay=False), required=False)
 @click.option("-k", "--components", "k", type=click.IntRange(min=1), default=None,
               help="Number of components (default from the config: 120).")
+@click.option("--preset", type=click.Choice(["fast", "balanced", "exact"]), default=None,
+              help="Knob settings from the trade-off sweep (README); explicit options win over them.")
 @click.option("--iters", type=click.IntRange(min=1), default=None,
-              help="EM-PCA iterations per block [15]; at least 1 (0 would keep each block's random start).")
-@click.option("--keep", type=click.IntRange(min=1), default=None, help="Components kept by each merge [2k].")
+              help="Most EM-PCA iterations per block [15]; at least 1 (0 would keep each block's random start).")
+@click.option("--tol", type=float, default=None,
+              help="Stop a block's iterations once its leading-k subspace moves less than this (sine of the "
+                   "largest principal angle between iterates) [1e-3]; 0 runs every iteration.")
+@click.option("--oversample", type=click.IntRange(min=0), default=None,
+              help="Extra columns per block; blocks hand k + oversample components to the merges [20].")
+@click.option("--solver", type=click.Choice(["em", "randomized", "exact"]), default=None,
+              help="Per-block solver: em (the seed's), randomized (Halko, QR-normalized power iterations), "
+                   "exact (dense SVD, small blocks) [em].")
+@click.option("--v", "v", type=click.Choice(["projection", "one-pass"]), default=None,
+              help="V by a second pass projecting the data on U, or in one pass from each block's kept "
+                   "coordinates (half the reads; error report estimated) [projection].")
+@click.option("--keep", type=click.IntRange(min=1), default=None,
+              help="Components kept by each merge [max(2k, k + oversample)].")
+@click.option("--merge", type=click.Choice(["tree", "sequential"]), default=None,
+              help="Merge order: a tree (--split-every children a node) or the seed's sequential chain [tree].")
 @click.option("--block-cols", type=click.IntRange(min=1), default=None,
               help="Texels per block, rounded to whole chunks [from worker memory].")
 @click.option("--split-every", type=click.IntRange(min=2), default=None, help="Children per merge node [2].")
@@ -267,12 +285,32 @@ def _close(client):
 @click.option("--reader", type=click.Choice(["auto", "zarr"]), default=None,
               help="auto: read chunk files directly (threads; pinned memory and nvCOMP on GPUs) where the "
                    "store's layout allows; zarr: through zarr-python [auto].")
+@click.option("--target-rmse", type=click.FloatRange(min=0, min_open=True), default=None, metavar="X",
+              help="Deliver the smallest rank <= k whose ABRDF RMSE is <= X (estimated in pass 1, verified in "
+                   "pass 2; a warning line if it is not met).")
+@click.option("--energy", type=click.FloatRange(min=0, max=1, min_open=True), default=None, metavar="F",
+              help="Deliver the smallest rank <= k that captures the fraction F (e.g. 0.999) of the centred "
+                   "energy.")
+@click.option("--texels", default=None, metavar="Y0:Y1,X0:X1",
+              help="Compress only this texel rectangle (reads only the chunks that overlap it).")
+@click.option("--views", default=None, metavar="LIST",
+              help="Only these views, e.g. 0:10,20 (every chunk holds all directions: saves compute, not reads).")
+@click.option("--lights", default=None, metavar="LIST", help="Only these lights, e.g. 0:40.")
+@click.option("--color", type=click.Choice(["ycocg", "ycbcr"]), default=None,
+              help="Decorrelate the colour first; luma gets k components, each chroma channel --chroma-k.")
+@click.option("--chroma-k", type=click.IntRange(min=1), default=None,
+              help="With --color: components per chroma channel [ceil(k/4)].")
 @click.option("--overwrite", is_flag=True, default=None, help="Replace an existing store at OUT.")
+@click.option("--resume", is_flag=True, default=None,
+              help="Continue an interrupted run from its checkpoint beside OUT: finished blocks are not recomputed.")
+@click.option("--checkpoint/--no-checkpoint", default=None,
+              help="Save finished blocks and merges beside OUT (.OUT.checkpoint/) for --resume [on].")
 @click.option("--json", "as_json", is_flag=True, help="Print the run's summary as JSON.")
 @cluster_options
-def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf32, reader, overwrite, as_json,
-             config_file, **cluster):
-    """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW).
+def compress(raw, out, k, preset, iters, tol, oversample, solver, v, keep, merge, block_cols, split_every, seed, dtype,
+             tf32, reader, target_rmse, energy, texels, views, lights, color, chroma_k, overwrite, resume, checkpoint,
+             as_json, config_file, **cluster):
+    """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW; one with --v one-pass).
 
     With --config FILE, RAW and OUT may come from the file's job section (job.input, job.output), as
     jobs/compress.py runs it.
@@ -281,45 +319,85 @@ def compress(raw, out, k, iters, keep, block_cols, split_every, seed, dtype, tf3
 
     from .api import check_compress_inputs, compress as run
 
+    if target_rmse is not None and energy is not None:
+        raise click.UsageError("give --target-rmse or --energy, not both")
+    if color is not None and (target_rmse is not None or energy is not None):
+        raise click.UsageError("--color takes k and --chroma-k, not --target-rmse / --energy")
+    if chroma_k is not None and color is None:
+        raise click.UsageError("--chroma-k needs --color")
     raw, out = job_paths(raw, out, config_file)
-    # The API's own checks of RAW, OUT and the options, before a cluster starts.
+    # The API's own checks of RAW, OUT, the options and the crop, before a cluster starts.
     options = dict(k=k, iters=iters, keep=keep, block_cols=block_cols, split_every=split_every, seed=seed,
-                   dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite)
-    check_compress_inputs(raw, out, config_file=config_file, **options)
+                   dtype=dtype, tf32=tf32, reader=reader, overwrite=overwrite, tol=tol, oversample=oversample,
+                   solver=solver, v=v, merge=merge, preset=preset, resume=resume, checkpoint=checkpoint)
+    check_compress_inputs(raw, out, config_file=config_file, texels=texels, views=views, lights=lights, **options)
     client, progress = _client(config_file, **cluster)
     try:
-        ds = run(raw, out, client=client, progress=progress, config_file=config_file, **options)
+        ds = run(raw, out, client=client, progress=progress, config_file=config_file, target_rmse=target_rmse,
+                 energy=energy, texels=texels, views=views, lights=lights, color=color, chroma_k=chroma_k,
+                 **options)
     finally:
         _close(client)
     summary = {"out": str(out), "parameters": ds.attrs["parameters"], "timings_s": ds.attrs["timings_s"],
                "bytes_read": ds.attrs["bytes_read"], "error_report": ds.attrs["error_report"]}
+    if color is not None:
+        summary["channel_ranks"] = ds.attrs["channel_ranks"]
+        if as_json:
+            click.echo(json.dumps(summary, indent=2, allow_nan=False))
+        else:
+            ranks = ", ".join(f"{c} {r}" for c, r in summary["channel_ranks"].items())
+            click.echo(f"wrote {out}: {color} with per-channel ranks {ranks}; {ds.attrs['passes_over_data']} passes; "
+                       f"`btfdist evaluate` gives the RGB error")
+        return
+    if "rank_selection" in ds.attrs:
+        summary["rank_selection"] = ds.attrs["rank_selection"]
+        if "warning" in summary["rank_selection"]:   # the run's own warnings went to its log file
+            click.echo(f"warning: {summary['rank_selection']['warning']}", err=True)
     if as_json:
         click.echo(json.dumps(summary, indent=2, allow_nan=False))
         return
     p, e, t = summary["parameters"], summary["error_report"], summary["timings_s"]
     blocks = (f"1 block of {p['largest_block_cols']} texels" if p["n_blocks"] == 1
               else f"{p['n_blocks']} blocks of <= {p['largest_block_cols']} texels")
-    click.echo(f"wrote {out}: k={p['k']}, {blocks}, "
-               f"{p['backend']}; pass 1 {t['pass1_fit']:.1f} s, pass 2 {t['pass2_project']:.1f} s, "
+    delivered = ds.sizes["component"]
+    chosen = f"k={delivered} (chosen by target; at most {p['k']})" if "rank_selection" in summary else f"k={p['k']}"
+    second = (f"pass 2 {t['pass2_project']:.1f} s" if "pass2_project" in t
+              else f"V in one pass {t['one_pass_v']:.1f} s")
+    click.echo(f"wrote {out}: {chosen}, {blocks}, "
+               f"{p['backend']}; iterations per block {_span(p['block_iterations'])}; "
+               f"pass 1 {t['pass1_fit']:.1f} s, {second}, "
                f"total {t['total']:.1f} s; ABRDF RMSE {e['abrdf_rmse']:.4g}, "
                f"relative Frobenius error {e['relative_frobenius_error']:.4g}")
+
+
+def _span(values) -> str:
+    """``3`` or ``3-7``: the range of a list of counts."""
+    lo, hi = min(values), max(values)
+    return str(lo) if lo == hi else f"{lo}-{hi}"
 
 
 @main.command()
 @click.argument("raw", type=click.Path())
 @click.argument("compressed", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--plots", "plots", type=click.Path(file_okay=False), default=None, metavar="DIR",
+              help="Write spectrum, error-against-rank, per-texel and per-direction error PNGs into DIR "
+                   "(and report the ABRDF RMSE of every prefix of the components).")
 @cluster_options
-def evaluate(raw, compressed, as_json, config_file, **cluster):
+def evaluate(raw, compressed, as_json, plots, config_file, **cluster):
     """Error report of COMPRESSED against RAW: ABRDF RMSE, relative Frobenius error, PSNR, captured energy."""
     import json
 
     from .api import check_evaluate_inputs, evaluate as run
 
     check_evaluate_inputs(raw, compressed)
+    if plots is not None:
+        from .btf.plots import check_plot_dir
+
+        check_plot_dir(plots, [raw, compressed])
     client, progress = _client(config_file, **cluster)
     try:
-        report = run(raw, compressed, client=client, progress=progress)
+        report = run(raw, compressed, client=client, progress=progress, plots=plots)
     finally:
         _close(client)
     if as_json:
@@ -329,6 +407,8 @@ def evaluate(raw, compressed, as_json, config_file, **cluster):
                 "n_rows", "n_columns", "n_blocks", "seconds"):
         value = "infinite (exact)" if key == "psnr_db" and report[key] is None else report[key]
         click.echo(f"{key:<26} {value:.6g}" if isinstance(value, float) else f"{key:<26} {value}")
+    for path in report.get("plots", []):
+        click.echo(f"wrote {path}")
 
 
 @main.command()
@@ -430,6 +510,40 @@ def import_dfmf(src, out, orthonormalize, overwrite):
 
     check_output(out, [src], overwrite=overwrite)  # before reading SRC
     click.echo(f"wrote {write_compressed(run(src, orthonormalize=orthonormalize), out, overwrite=overwrite)}")
+
+
+@main.group()
+def bench():
+    """Benchmarks that are features: sweeps whose tables choose the defaults."""
+
+
+@bench.command("tradeoff")
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="YAML sweep definition [configs/tradeoff.yaml of the source tree, else the packaged copy].")
+@click.option("--out", "out_prefix", type=click.Path(dir_okay=False), default="tradeoff", show_default=True,
+              help="Output prefix: writes PREFIX.json, PREFIX.md and PREFIX.png.")
+@click.option("--backend", type=click.Choice(["numpy", "cupy"]), default="numpy", show_default=True,
+              help="Where block_pca runs (cupy: the GPU, float32 and TF32).")
+@click.option("--overwrite", is_flag=True, help="Replace existing output files.")
+def bench_tradeoff(config_file, out_prefix, backend, overwrite):
+    """Sweep the numerical knobs (iterations, tolerance, oversampling, solver, keep, blocks, merge, dtype,
+    V in one pass) against scikit-learn randomized_svd and dask svd_compressed; table, JSON and Pareto plot."""
+    import shlex
+    import sys
+
+    from .tradeoff import default_config_path, load_config, run_sweep
+
+    prefix = Path(out_prefix)
+    existing = [str(prefix.with_suffix(x)) for x in (".json", ".md", ".png") if prefix.with_suffix(x).exists()]
+    if existing and not overwrite:
+        raise click.UsageError(f"{existing[0]} exists; pass --overwrite to replace it")
+    config = load_config(config_file or default_config_path())
+    result = run_sweep(config, prefix, backend=backend, command=" ".join(shlex.quote(a) for a in
+                       ["btfdist", *sys.argv[1:]]), log=lambda line: click.echo(line, err=True))
+    d = result["default_row"]
+    click.echo(f"wrote {prefix}.json, .md, .png: {len(result['summary'])} settings on {len(result['cases'])} cases; "
+               f"default {result['default']}: {d['seconds']:.3f} s, mean excess {d['mean_excess_percent']:.3g} %, "
+               f"Pareto front: {d['pareto']}, within 5 %: {d['within_5_percent']}")
 
 
 if __name__ == "__main__":

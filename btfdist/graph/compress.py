@@ -14,10 +14,11 @@ from dask.base import tokenize
 from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, reconstruct, rotate,
                       stack_r, tree_reduce)
 from ..btf.chunks import ChunkStore
-from ..linalg._backend import is_cupy, namespace, to_numpy
+from ..linalg._backend import is_cupy, namespace, set_tf32, to_numpy
 from ..linalg._validation import first_non_finite
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
+from ..linalg.empca import sum_of_squares
 from .blocks import Block, block_grid
 
 BACKENDS = ("numpy", "cupy")
@@ -39,7 +40,7 @@ def _block_data(cube, store, block: Block):
 def _load(data, block: Block, backend: str, dtype):
     """A block as an (m, s) matrix of ``dtype`` on the backend's device, and whether the task owns it (a
     fresh buffer it may overwrite, not a view of the caller's array)."""
-    if isinstance(data, ChunkStore):
+    if hasattr(data, "read_block"):   # a ChunkStore, or a CroppedStore over one
         matrix = data.read_block(block.y, block.x, device=backend == "cupy")
         return matrix.astype(dtype, copy=False), True
     source = data.reshape(data.shape[0], -1)
@@ -80,30 +81,35 @@ def check_block_finite(data, block: Block, row_shape) -> None:
     )
 
 
-def set_tf32(on: bool) -> None:
-    """Let CuPy's float32 products use the tensor cores' TF32 mode (10-bit mantissa inputs, float32
-    accumulation), or not. Process-wide; set by every GPU task, so a worker follows each run's choice.
-
-    Parameters
-    ----------
-    on : bool
-        TF32 on or off.
-    """
-    from cupy._core import _routines_linalg
-
-    # COMPUTE_TYPE_TF32 (7) / COMPUTE_TYPE_DEFAULT (1) of cupy/_core/_routines_linalg.pyx, as CUPY_TF32 sets
-    # them, but per run instead of per process.
-    _routines_linalg.set_compute_type(np.float32, 7 if on else 1)
-
-
-def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf32=False):
+def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf32=False, oversample=0, tol=None,
+                     solver="em", coordinates=False):
     if backend == "cupy":
         set_tf32(tf32)
     with stage("read block"):
         matrix, owned = _load(data, block, backend, dtype)
     with stage("EM-PCA", device=backend == "cupy"):
         check_block_finite(matrix, block, row_shape)   # on the device: a host pass would cost more than EM-PCA
-        return block_eigenspace(matrix, k, iters, seed, block.index, check_finite=False, overwrite_block=owned)
+        if not coordinates:
+            return block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
+                                    solver=solver, check_finite=False, overwrite_block=owned)
+        # V in one pass: what the end needs of this block, taken while it is in memory (before centring).
+        xp = namespace(matrix)
+        data_sq = float(sum_of_squares(matrix))
+        peak = float(xp.max(xp.abs(matrix)))
+        space, coords = block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
+                                         solver=solver, coordinates=True, check_finite=False, overwrite_block=owned)
+        centred = matrix if owned else matrix - space.mean.astype(matrix.dtype)[:, None]
+        column_sq = xp.concatenate([xp.sum(xp.square(centred[:, j:j + 4096]), axis=0, dtype=xp.float64)
+                                    for j in range(0, centred.shape[1], 4096)])
+        return space, (_to_host(space), to_numpy(coords), to_numpy(column_sq), data_sq, peak)
+
+
+def _space_of(output):
+    return output[0]
+
+
+def _kept_of(output):
+    return output[1]
 
 
 def _merge_task(group, keep):
@@ -113,7 +119,7 @@ def _merge_task(group, keep):
 
 def _to_host(space: Eigenspace) -> Eigenspace:
     return Eigenspace(space.n, to_numpy(space.mean), to_numpy(space.U), to_numpy(space.S),
-                      float(to_numpy(space.energy)))
+                      float(to_numpy(space.energy)), tuple(space.iterations))
 
 
 _NUMBER_WORDS = ("zero one two three four five six seven eight nine ten eleven twelve thirteen fourteen fifteen "
@@ -136,16 +142,39 @@ def level_word(level: int) -> str:
     return _TENS_WORDS[tens - 2] + (f"-{_NUMBER_WORDS[units]}" if units else "")
 
 
-def _named_tree(items, func, prefix: str, token: str, split_every: int, *args):
+def _named_tree(items, func, prefix: str, token: str, split_every: int, *args, checkpoint=None, ranges=None,
+                backend: str = "numpy"):
     """tree_reduce over delayed values with readable, unique task keys ``<prefix>-<level>-<token>-<j>``: the
-    level (in words, 1 above the leaves) is part of the prefix the dashboard shows (``merge-two``)."""
+    level (in words, 1 above the leaves) is part of the prefix the dashboard shows (``merge-two``).
+
+    With a :class:`~btfdist.checkpoint.Checkpoint` (and ``ranges``: the first and last block of each item, by
+    key), every node saves its result as ``node-<first>-<last>``, and a node saved by an earlier run is
+    loaded instead (``checkpoint-merge`` task): its whole subtree is then out of the graph.
+    """
+    from ..checkpoint import load_task, saving
+
     counter = itertools.count()
     levels = {}
+    ranges = dict(ranges or {})
+    saved = set(checkpoint.names()) if checkpoint is not None else set()
 
     def combine(group):
         level = 1 + max(levels.get(getattr(item, "key", None), 0) for item in group)
-        node = dask.delayed(func, pure=True)(list(group), *args,
-                                             dask_key_name=f"{prefix}-{level_word(level)}-{token}-{next(counter)}")
+        j = next(counter)
+        key = f"{prefix}-{level_word(level)}-{token}-{j}"
+        if checkpoint is None:
+            node = dask.delayed(func, pure=True)(list(group), *args, dask_key_name=key)
+        else:
+            covered = [ranges[item.key] for item in group]
+            span = (min(lo for lo, _ in covered), max(hi for _, hi in covered))
+            name = f"node-{span[0]}-{span[1]}"
+            if name in saved:
+                node = dask.delayed(load_task, pure=True)(checkpoint, name, backend,
+                                                          dask_key_name=f"checkpoint-merge-{token}-{j}")
+            else:
+                node = dask.delayed(saving(func, checkpoint, name), pure=True)(list(group), *args,
+                                                                               dask_key_name=key)
+            ranges[node.key] = span
         levels[node.key] = level
         return node
 
@@ -154,11 +183,14 @@ def _named_tree(items, func, prefix: str, token: str, split_every: int, *args):
 
 def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, keep: int | None = None,
               split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32,
-              store: ChunkStore | None = None, tf32: bool = False):
+              store: ChunkStore | None = None, tf32: bool = False, oversample: int = 0, tol: float | None = None,
+              solver: str = "em", merge: str = "tree", coordinates: bool = False, checkpoint=None):
     """Pass 1: one ``empca-block`` task per block and a tree of merges over them (task prefixes
-    ``merge-one``, ``merge-two``, ... by level).
+    ``merge-one``, ``merge-two``, ... by level; ``merge-chain`` in the sequential order).
 
-    Building it computes nothing.
+    With ``checkpoint`` (a :class:`~btfdist.checkpoint.Checkpoint`), every block eigenspace and tree node is
+    saved by its task, and those an earlier run saved are loaded instead of computed. Building it computes
+    nothing.
 
     Parameters
     ----------
@@ -169,9 +201,9 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
     row_shape : tuple of int
         ``(n_view, n_light, n_channel)``, for error messages.
     k : int
-        Components per block.
+        Wanted components per block (each computes ``k + oversample``).
     iters : int, default 15
-        EM-PCA iterations per block.
+        Most EM-PCA iterations per block (the stopping rule's cap).
     keep : int, optional
         Components each merge keeps (default 2k).
     split_every : int, default 2
@@ -187,38 +219,83 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
         through dask (``cube`` then only gives shapes).
     tf32 : bool, default False
         Let the float32 products of CuPy blocks use TF32 tensor cores.
+    oversample : int, default 0
+        Extra columns per block; blocks hand ``k + oversample`` components to the merges.
+    tol : float, optional
+        The stopping rule of :func:`~btfdist.linalg.block_eigenspace` (None or 0: every iteration).
+    solver : {"em", "randomized", "exact"}, default "em"
+        Per-block solver.
+    merge : {"tree", "sequential"}, default "tree"
+        A ``split_every``-ary tree, or the seed's left-to-right chain.
+    coordinates : bool, default False
+        V in one pass: also keep what the end needs of every block (see Returns).
+    checkpoint : btfdist.checkpoint.Checkpoint, optional
+        Where block eigenspaces and tree nodes are saved, and loaded from when an earlier run saved them
+        (the tree merge order and V by projection only: a one-pass run keeps block coordinates in memory).
 
     Returns
     -------
-    dask.delayed.Delayed
-        Of the host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean.
+    dask.delayed.Delayed or (Delayed, Delayed)
+        Of the host :class:`~btfdist.linalg.Eigenspace` of all columns about their mean (its ``iterations``
+        are each block's, in block order). With ``coordinates``, also a delayed list with, per block, its own
+        host eigenspace, its coordinates in it (c x s), its centred columns' squared norms, ``||M_i||_F^2`` and
+        ``max |M_i|``: all that :func:`~btfdist.linalg.project.one_pass_projections` needs, without a
+        second read.
     """
     _check_backend(backend, tf32)
     keep = 2 * k if keep is None else keep
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], k, iters, keep, split_every, seed, backend,
-                     np.dtype(dtype).str, tf32)
-    spaces = [
-        dask.delayed(_eigenspace_task, pure=True)(
+                     np.dtype(dtype).str, tf32, oversample, tol, solver, merge)
+    if checkpoint is not None and (coordinates or merge != "tree"):
+        raise ValueError("checkpoints (--resume) need V by projection and the tree merge order")
+    from ..checkpoint import load_task, saving
+
+    saved = set(checkpoint.names()) if checkpoint is not None else set()
+    spaces = []
+    for b in blocks:
+        name = f"block-{b.index}"
+        if name in saved:   # finished by an earlier run: read back, not recomputed
+            spaces.append(dask.delayed(load_task, pure=True)(checkpoint, name, backend,
+                                                             dask_key_name=f"checkpoint-block-{token}-{b.index}"))
+            continue
+        task = _eigenspace_task if checkpoint is None else saving(_eigenspace_task, checkpoint, name)
+        spaces.append(dask.delayed(task, pure=True)(
             _block_data(cube, store, b), b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype), tf32,
-            dask_key_name=f"empca-block-{token}-{b.index}")
-        for b in blocks
-    ]
-    root = _named_tree(spaces, _merge_task, "merge", token, split_every, keep)
-    return dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
+            oversample, tol, solver, coordinates, dask_key_name=f"empca-block-{token}-{b.index}"))
+    kept = None
+    if coordinates:
+        outputs = spaces
+        spaces = [dask.delayed(_space_of, pure=True)(o, dask_key_name=f"space-{token}-{j}")
+                  for j, o in enumerate(outputs)]
+        kept = dask.delayed(list, pure=True)([dask.delayed(_kept_of, pure=True)(o, dask_key_name=f"kept-{token}-{j}")
+                                              for j, o in enumerate(outputs)], dask_key_name=f"kept-{token}")
+    if merge == "sequential":
+        root = spaces[0]
+        for j, other in enumerate(spaces[1:]):
+            root = dask.delayed(_merge_task, pure=True)([root, other], keep,
+                                                        dask_key_name=f"merge-chain-{token}-{j}")
+    else:
+        ranges = {space.key: (b.index, b.index) for space, b in zip(spaces, blocks)}
+        root = _named_tree(spaces, _merge_task, "merge", token, split_every, keep, checkpoint=checkpoint,
+                           ranges=ranges, backend=backend)
+    root = dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
+    return root if kept is None else (root, kept)
 
 
-def _project_task(data, block, mean, U, backend, dtype, tf32=False):
+def _project_task(data, block, mean, U, backend, dtype, tf32=False, residuals=False):
     if backend == "cupy":
         set_tf32(tf32)
     with stage("read block"):
         m, _ = _load(data, block, backend, dtype)
     xp = namespace(m)
     with stage("projection", device=backend == "cupy"):
-        W, terms = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index)
+        W, terms, resid = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index,
+                                              return_residuals=True)
         R = r_factor(W)
     shape = (block.y.stop - block.y.start, block.x.stop - block.x.start, W.shape[1])
     with stage("W to host"):
-        return to_numpy(W).reshape(shape), to_numpy(R), terms
+        out = to_numpy(W).reshape(shape), to_numpy(R), terms
+        return (*out, to_numpy(resid).reshape(shape[:2])) if residuals else out
 
 
 def _shared(value, name):
@@ -231,7 +308,7 @@ def _shared(value, name):
 
 def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2, backend: str = "numpy",
                      dtype=np.float32, n_components: int | None = None, store: ChunkStore | None = None,
-                     tf32: bool = False):
+                     tf32: bool = False, residuals: bool = False):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
 
     Compute the three results together so each block is read once.
@@ -259,6 +336,8 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
         As in :func:`build_fit`.
     tf32 : bool, default False
         As in :func:`build_fit`.
+    residuals : bool, default False
+        Also return each texel's squared residual (a fourth value).
 
     Returns
     -------
@@ -268,15 +347,20 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
         The R factor of all of W (a tree of small QRs).
     terms : dask.delayed.Delayed
         The summed :class:`~btfdist.linalg.ErrorTerms`.
+    residual_map : dask.delayed.Delayed
+        Only with ``residuals``: a float64 NumPy array (ny, nx) of each texel's squared residual, from which
+        the error of every prefix of the final factors is exact
+        (:func:`btfdist.graph.diagnostics.build_prefix_rmse`).
     """
     k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
     _check_backend(backend, tf32)
-    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str, tf32)
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str, tf32,
+                     residuals)
     mean_d = _shared(mean, f"global-mean-{token}")
     u_d = _shared(U, f"merged-basis-{token}")
     outputs = {
-        b.index: dask.delayed(_project_task, pure=True, nout=3)(
-            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32,
+        b.index: dask.delayed(_project_task, pure=True, nout=4 if residuals else 3)(
+            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32, residuals,
             dask_key_name=f"project-{token}-{b.index}")
         for b in blocks
     }
@@ -289,7 +373,21 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2
     R = _named_tree(rs, stack_r, "r-merge", token, split_every)
     terms = [dask.delayed(itemgetter(2))(outputs[b.index], dask_key_name=f"terms-{token}-{b.index}") for b in blocks]
     total = dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"error-terms-{token}")
-    return W, R, total
+    if not residuals:
+        return W, R, total
+    # Delayed, not a dask array: array graph optimization would fuse copies of the project tasks into it.
+    res = [dask.delayed(itemgetter(3))(outputs[b.index], dask_key_name=f"res-{token}-{b.index}") for b in blocks]
+    shape = (int(cube.shape[1]), int(cube.shape[2]))
+    residual_map = dask.delayed(_residual_map, pure=True)(res, [(b.y, b.x) for b in blocks], shape,
+                                                          dask_key_name=f"residual-map-{token}")
+    return W, R, total, residual_map
+
+
+def _residual_map(tiles, places, shape):
+    out = np.empty(shape, dtype=np.float64)
+    for tile, (ys, xs) in zip(tiles, places):
+        out[ys, xs] = tile
+    return out
 
 
 def rotate_store(W, rotation):
@@ -316,6 +414,7 @@ def rotate_store(W, rotation):
     rotation = np.asarray(rotation)
     if W.numblocks[-1] != 1:
         W = W.rechunk({W.ndim - 1: -1})
+    # The rotation may keep fewer columns than W has (a rank chosen by target keeps a prefix).
     # A name of its own per W and rotation: two runs on one client must not share keys.
     name = f"rotate-v-{tokenize(W, rotation)}"
     layer = {(name, *index): (rotate, (W.name, *index), rotation) for index in np.ndindex(*W.numblocks)}
