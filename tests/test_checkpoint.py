@@ -20,8 +20,7 @@ from btfdist.btf.layout import write_btf
 from btfdist.checkpoint import (Checkpoint, CheckpointError, check_before_start, checkpoint_path,
                                 source_fingerprint)
 from btfdist.linalg.eigenspace import Eigenspace
-from test_api import low_rank_btf
-from test_cli_cluster import BIN, Cluster, assert_one_error_line, env_with
+from _helpers import BIN, Cluster, assert_one_error_line, env_with, low_rank_btf
 
 N_BLOCKS = 6
 ITERS = 3000   # each block takes long enough (~0.5 s) to kill the run between two of them

@@ -14,7 +14,7 @@ from _helpers import error_lines, run_cli
 from _reference import orthonormality_error, rounding_factor, sine_angle, tol
 from btfdist.btf.layout import write_btf
 from btfdist.linalg import block_pca
-from test_api import low_rank_btf
+from _helpers import low_rank_btf
 
 
 @pytest.fixture(scope="module")
