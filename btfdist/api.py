@@ -19,8 +19,9 @@ import xarray as xr
 
 from . import __version__
 from . import progress as _progress
-from .btf.compressed import (KIND_PCA, WrittenDataError, build_compressed, check_written_v, open_compressed,
-                             validate_compressed, v_norm_tolerance, write_compressed)
+from .btf.compressed import (KIND_PCA, WrittenDataError, build_compressed, check_written_v, kind_of,
+                             open_compressed, validate_compressed, v_norm_tolerance, write_compressed)
+from .btf.localpca import KIND_LOCALPCA
 from .btf.layout import COLUMN_ORDER, ROW_ORDER, open_btf
 from .btf.output import Scratch, check_output
 from .btf.reader import absolute, as_cube, chunk_store_for, open_source
@@ -167,7 +168,9 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
              merge: str | None = None, preset: str | None = None, client=None, cluster: dict | None = None,
              progress: bool = False, config_file=None, target_rmse: float | None = None,
              energy: float | None = None, texels=None, views=None, lights=None, color: str | None = None,
-             chroma_k: int | None = None, checkpoint: bool | None = None, resume: bool | None = None) -> xr.Dataset:
+             chroma_k: int | None = None, checkpoint: bool | None = None, resume: bool | None = None,
+             method: str = "pca", clusters: int | None = None, cluster_k: int | None = None,
+             cluster_iters: int | None = None) -> xr.Dataset:
     """Compress a raw BTF: ``btf ~ mean + U diag(S) V^T`` by the block method on a Dask cluster.
 
     Parameters
@@ -248,6 +251,12 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     resume : bool, optional
         Continue the run whose checkpoint is beside ``out``: saved blocks and nodes are loaded, not
         recomputed. Without it, a checkpoint found there stops the run (``overwrite`` discards it).
+    method : {"pca", "localpca"}, default "pca"
+        "localpca": clusters of texels with ``cluster_k`` components each, fitted after the full
+        factorization (:func:`btfdist.localpca.compress_localpca`, which documents the Dataset it returns:
+        the LocalPCA kind of :mod:`btfdist.btf.localpca`).
+    clusters, cluster_k, cluster_iters : int, optional
+        The LocalPCA options: clusters C, components per cluster c, cap on the clustering rounds.
 
     Returns
     -------
@@ -278,6 +287,18 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     >>> if __name__ == "__main__":                                    # doctest: +SKIP
     ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
+    if method != KIND_PCA or clusters is not None or cluster_k is not None or cluster_iters is not None:
+        from .localpca import compress_method
+
+        return compress_method(method, source, out, clusters=clusters, cluster_k=cluster_k,
+                               cluster_iters=cluster_iters, k=k, iters=iters, keep=keep, split_every=split_every,
+                               seed=seed, block_cols=block_cols, dtype=dtype, overwrite=overwrite, backend=backend,
+                               reader=reader, tf32=tf32, tol=tol, oversample=oversample, solver=solver, v=v,
+                               merge=merge, preset=preset, client=client, cluster=cluster, progress=progress,
+                               config_file=config_file, others=dict(target_rmse=target_rmse, energy=energy,
+                                                                    texels=texels, views=views, lights=lights,
+                                                                    color=color, chroma_k=chroma_k,
+                                                                    resume=resume or None, checkpoint=checkpoint))
     if color is not None:
         from .scene import compress_per_channel
 
@@ -352,7 +373,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
                         solver=opts["solver"], merge=opts["merge"], coordinates=one_pass, checkpoint=ckpt)
         from dask.utils import key_split
 
-        tasks = [key_split(key) for key in dict(fit.__dask_graph__())]
+        tasks = [key_split(key) for part in (fit if one_pass else [fit]) for key in dict(part.__dask_graph__())]
         params["checkpoint"] = {"resumed": resumed, "blocks_loaded": tasks.count("checkpoint-block"),
                                 "merges_loaded": tasks.count("checkpoint-merge")} if ckpt is not None else None
         (root,), t_fit = _progress.compute(cl, [fit], label="pass 1", prefix="empca-block",
@@ -522,6 +543,15 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     """
     ds, comp = check_evaluate_inputs(raw, compressed)
     store = chunk_store_for(raw, reader or resolve("compress")["reader"])
+    if kind_of(comp) == KIND_LOCALPCA:
+        from .localpca import evaluate_localpca
+
+        if plots is not None:
+            raise ValueError("evaluate --plots reads a full factorization's components; a LocalPCA store has none")
+        cluster_opts = resolve("cluster", cluster)
+        with _client_for(client, cluster_opts) as cl:
+            return evaluate_localpca(ds, comp, store, cl, block_cols=block_cols, progress=progress,
+                                     pause_timeout=cluster_opts["pause-timeout"])
     if "crop" in comp.attrs and store is not None:   # compressed from part of the raw BTF
         from .btf.crop import Crop, CroppedStore
 
@@ -602,7 +632,7 @@ def check_evaluate_inputs(raw, compressed) -> tuple[xr.Dataset, xr.Dataset]:
         from .btf.crop import Crop
 
         ds = Crop.from_attrs(comp.attrs["crop"], ds["btf"].shape).apply(ds)
-    validate_compressed(comp, ds["btf"].shape, kinds=(KIND_PCA,))
+    validate_compressed(comp, ds["btf"].shape, kinds=(KIND_PCA, KIND_LOCALPCA))
     return ds, comp
 
 
