@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from _processes import BIN, Cluster, assert_one_error_line, env_with, error_lines, run_cli, synth
+from _helpers import BIN, Cluster, assert_one_error_line, env_with, report_lines, run_cli, synth
 from _reference import orthonormality_error, rounding_factor, tol
 from btfdist.btf.layout import make_dataset, write_btf
 

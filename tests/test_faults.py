@@ -15,8 +15,7 @@ from distributed.diagnostics.plugin import WorkerPlugin
 
 import btfdist
 from btfdist.btf.layout import write_btf
-from _helpers import low_rank_btf
-from _processes import Cluster
+from _helpers import Cluster, low_rank_btf
 
 TESTS = Path(__file__).parent
 
