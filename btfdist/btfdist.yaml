@@ -4,8 +4,8 @@
 btfdist:
   compress:
     k: 120              # components
-    iters: 15           # most EM-PCA iterations per block (the cap of the stopping rule)
-    tol: 1.0e-3         # stop a block once its leading-k subspace moves less (sine of the angle); null = all iters
+    iters: 7            # EM-PCA iterations per block (the cap when tol is set)
+    tol: null           # stop a block once its leading-k subspace moves less (sine of the angle); null = all iters
     oversample: 20      # extra columns per block: blocks hand k + oversample components to the merges
     solver: em          # per-block solver: em (the seed's), randomized (Halko), exact (dense SVD, small blocks)
     v: projection       # V by projection (second pass) or one-pass (block coordinates rotated, no second read)

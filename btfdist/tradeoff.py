@@ -35,7 +35,7 @@ __all__ = ["PRESETS", "default_config_path", "device_name", "hdr_log_effect", "h
 PRESETS: dict[str, dict[str, Any]] = {
     "fast": dict(iters=4, tol=0.0, oversample=10, solver="randomized"),
     "balanced": dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE, solver="em"),
-    "exact": dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=30, solver="em"),
+    "exact": dict(iters=15, tol=1e-3, oversample=30, solver="em"),
 }
 
 def preset_options(name: str) -> dict:

@@ -19,9 +19,11 @@ DEFAULT_BLOCK_COLS = 16384
 MERGE_ORDERS = ("tree", "sequential")
 V_MODES = ("projection", "one-pass")
 COMPUTE_DTYPES = ("float32", "float64")
-# Defaults, chosen from the trade-off sweep (benchmarks/results/tradeoff-cpu.md): see the README.
-DEFAULT_ITERS = 15
-DEFAULT_TOL = 1e-3
+# Defaults, chosen from the trade-off sweeps (benchmarks/results/tradeoff-cpu.md and, end to end on a GPU,
+# gpu-knobs-h200.md): 7 oversampled iterations are on both fronts. The stopping rule is off by default: on
+# the GPU its per-iteration check (a small SVD and a device sync) cost more than the iterations it saved.
+DEFAULT_ITERS = 7
+DEFAULT_TOL = None
 DEFAULT_OVERSAMPLE = 20
 
 
