@@ -52,6 +52,13 @@ _ZSTD_MAGIC = 0xFD2FB528
 def default_read_threads() -> int:
     """Reader threads per block task: one per core, at most :data:`MAX_READ_THREADS`.
 
+    Returns
+    -------
+    int
+        ``min(MAX_READ_THREADS, os.cpu_count())``, at least 1.
+
+    Examples
+    --------
     >>> 1 <= default_read_threads() <= MAX_READ_THREADS
     True
     """
@@ -74,7 +81,7 @@ class ChunkRef:
 class ChunkStore:
     """A local Zarr v3 array of shape (view, light, channel, y, x) whose chunk files btfdist reads itself.
 
-    Attributes
+    Parameters
     ----------
     path : str
         The array's directory (absolute).
@@ -139,12 +146,40 @@ class ChunkStore:
         return int(np.prod(self.chunk_shape)) * self.dtype.itemsize
 
     def chunk_path(self, coords) -> str:
-        """File of the chunk at grid position ``coords`` (default chunk key encoding)."""
+        """File of the chunk at grid position ``coords`` (default chunk key encoding).
+
+        Parameters
+        ----------
+        coords : sequence of int
+            The chunk's index along each of the five axes, e.g. ``(0, 0, 0, cy, cx)``.
+
+        Returns
+        -------
+        str
+            ``c<sep>i<sep>j...`` below :attr:`path`; the file need not exist.
+        """
         key = self.separator.join(["c", *map(str, coords)])
         return os.path.join(self.path, *key.split("/"))
 
     def chunk_refs(self, ys: slice, xs: slice) -> list[ChunkRef]:
-        """The chunks that make up the block of texel rows ``ys`` and columns ``xs`` (chunk-aligned)."""
+        """The chunks that make up the block of texel rows ``ys`` and columns ``xs`` (chunk-aligned).
+
+        Parameters
+        ----------
+        ys, xs : slice
+            Texel rows and columns of the block; each starts on a chunk boundary and stops on one or at the
+            array's edge.
+
+        Returns
+        -------
+        list of ChunkRef
+            One per chunk, row-major over the chunk grid, with where its valid part lands in the block.
+
+        Raises
+        ------
+        ValueError
+            If the block is not made of whole chunks.
+        """
         ty, tx = self.chunk_shape[3:]
         ny, nx = self.shape[3:]
         if ys.start % ty or xs.start % tx or (ys.stop % ty and ys.stop != ny) or (xs.stop % tx and xs.stop != nx):
@@ -169,6 +204,11 @@ class ChunkStore:
             Return a CuPy array on the current GPU (read through pinned buffers, decoded there).
         threads : int, optional
             Concurrent chunk reads; default :func:`default_read_threads`.
+
+        Returns
+        -------
+        numpy.ndarray or cupy.ndarray
+            Shape (m, by * bx), m = views x lights x channels, texels row-major; CuPy when ``device``.
 
         Raises
         ------

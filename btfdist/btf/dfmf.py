@@ -103,7 +103,17 @@ _DEFAULT_XML = (
 
 
 class DFMFError(ValueError):
-    """A DFMF file that cannot be read: names the file, the byte offset and the cause."""
+    """A DFMF file that cannot be read: names the file, the byte offset and the cause.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file (kept as ``str`` in :attr:`path`).
+    offset : int
+        Byte offset where reading failed.
+    cause : str
+        What is wrong there.
+    """
 
     def __init__(self, path, offset: int, cause: str):
         self.path = str(path)

@@ -90,11 +90,23 @@ class DirectionSet:
     __hash__ = None  # mutable-looking arrays inside: not hashable on purpose
 
     def vectors(self) -> np.ndarray:
-        """Unit vectors, shape (n, 3)."""
+        """Unit vectors, shape (n, 3).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape (n, 3), float64, (x, y, z) with z the surface normal.
+        """
         return to_vectors(self.theta, self.phi)
 
     def parabolic(self) -> np.ndarray:
-        """Parabolic-map coordinates, shape (n, 2)."""
+        """Parabolic-map coordinates, shape (n, 2).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape (n, 2), float64: :func:`to_parabolic` of the set's angles.
+        """
         return to_parabolic(self.theta, self.phi)
 
 
@@ -103,6 +115,29 @@ def ring_set(thetas, counts, offsets=None, *, name: str = "custom", wrap: bool =
 
     ``phi = offsets[i] + k * 360 / counts[i]`` for ``k = 0 .. counts[i] - 1``; with ``wrap`` the angles are
     wrapped to [-180, 180).
+
+    Parameters
+    ----------
+    thetas : array-like of float
+        Elevation of each ring, degrees (1-D).
+    counts : array-like of int
+        Directions on each ring (positive integers, same length).
+    offsets : array-like of float, optional
+        Azimuth of each ring's first direction, degrees; default 0.
+    name : str
+        Name of the set.
+    wrap : bool
+        Wrap phi to [-180, 180).
+
+    Returns
+    -------
+    DirectionSet
+        ``sum(counts)`` directions, ring by ring.
+
+    Raises
+    ------
+    ValueError
+        If the lists are not 1-D of one length or a count is not a positive integer.
     """
     thetas = np.asarray(thetas, dtype=np.float64)
     counts = np.asarray(counts)
@@ -151,6 +186,11 @@ def direction_set(spec="ubo2003", phi=None, *, name: str = "custom") -> Directio
     name : str
         Name of a custom set.
 
+    Returns
+    -------
+    DirectionSet
+        The shipped set, ``spec`` itself, or a new custom set.
+
     Raises
     ------
     ValueError
@@ -169,7 +209,18 @@ def direction_set(spec="ubo2003", phi=None, *, name: str = "custom") -> Directio
 
 
 def to_vectors(theta, phi) -> np.ndarray:
-    """Unit vectors of shape (..., 3) from angles in degrees."""
+    """Unit vectors of shape (..., 3) from angles in degrees.
+
+    Parameters
+    ----------
+    theta, phi : array-like
+        Elevation from the normal (+z) and azimuth from +x, degrees, of broadcastable shapes.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (..., 3), float64: ``(sin t cos p, sin t sin p, cos t)``.
+    """
     t = np.deg2rad(np.asarray(theta, dtype=np.float64))
     p = np.deg2rad(np.asarray(phi, dtype=np.float64))
     s = np.sin(t)
@@ -180,6 +231,16 @@ def from_vectors(vectors) -> tuple[np.ndarray, np.ndarray]:
     """Angles ``(theta, phi)`` in degrees from vectors of shape (..., 3); phi in [-180, 180].
 
     Vectors need not be unit length. At the pole (x = y = 0) phi is 0.
+
+    Parameters
+    ----------
+    vectors : array-like
+        Shape (..., 3), (x, y, z) with z the surface normal; non-zero.
+
+    Returns
+    -------
+    theta, phi : numpy.ndarray
+        Degrees, shape (...): theta in [0, 180] from +z, phi in [-180, 180] from +x.
     """
     v = np.asarray(vectors, dtype=np.float64)
     r = np.linalg.norm(v, axis=-1)
@@ -189,13 +250,40 @@ def from_vectors(vectors) -> tuple[np.ndarray, np.ndarray]:
 
 
 def to_parabolic(theta, phi) -> np.ndarray:
-    """Parabolic-map coordinates (..., 2) of directions given in degrees: ``(x, y) / (1 + z)``."""
+    """Parabolic-map coordinates (..., 2) of directions given in degrees: ``(x, y) / (1 + z)``.
+
+    Parameters
+    ----------
+    theta, phi : array-like
+        Elevation from the normal and azimuth, degrees, of broadcastable shapes.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (..., 2), float64; inside the unit disc for the upper hemisphere.
+    """
     v = to_vectors(theta, phi)
     return v[..., :2] / (1.0 + v[..., 2:3])
 
 
 def from_parabolic(uv) -> tuple[np.ndarray, np.ndarray]:
-    """Angles ``(theta, phi)`` in degrees from parabolic coordinates (..., 2) inside the unit disc."""
+    """Angles ``(theta, phi)`` in degrees from parabolic coordinates (..., 2) inside the unit disc.
+
+    Parameters
+    ----------
+    uv : array-like
+        Parabolic coordinates, shape (..., 2), with ``|uv| <= 1``.
+
+    Returns
+    -------
+    theta, phi : numpy.ndarray
+        Degrees, shape (...); the inverse of :func:`to_parabolic`.
+
+    Raises
+    ------
+    ValueError
+        If a point lies outside the unit disc.
+    """
     uv = np.asarray(uv, dtype=np.float64)
     r2 = np.sum(uv * uv, axis=-1, keepdims=True)
     if np.any(r2 > 1.0 + 1e-12):

@@ -72,7 +72,18 @@ class _Image:
 
 
 def srgb_to_linear(c):
-    """The exact sRGB EOTF (IEC 61966-2-1) of encoded values ``c`` in [0, 1], in float64."""
+    """The exact sRGB EOTF (IEC 61966-2-1) of encoded values ``c`` in [0, 1], in float64.
+
+    Parameters
+    ----------
+    c : array-like
+        sRGB-encoded values in [0, 1], any shape.
+
+    Returns
+    -------
+    numpy.ndarray
+        Linear values, float64, same shape.
+    """
     c = np.asarray(c, dtype=np.float64)
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 

@@ -29,6 +29,23 @@ MEAN_LEVEL = 0.5
 def spiral_directions(count: int) -> tuple[np.ndarray, np.ndarray]:
     """``count`` directions spread evenly over the hemisphere (a Fibonacci spiral), (theta, phi) in degrees.
 
+    Parameters
+    ----------
+    count : int
+        Number of directions, at least 1.
+
+    Returns
+    -------
+    theta, phi : numpy.ndarray
+        Degrees, shape (count,): theta in [0, 90) with equal-area spacing in cos(theta), phi in [-180, 180).
+
+    Raises
+    ------
+    ValueError
+        If ``count`` < 1.
+
+    Examples
+    --------
     >>> theta, phi = spiral_directions(95)
     >>> theta.shape, bool(theta.min() >= 0 and theta.max() < 90)
     ((95,), True)

@@ -99,7 +99,17 @@ class Material:
 
 @dataclass(frozen=True)
 class Mosaic:
-    """Several materials on a grid of square cells; cell (i, j) holds part ``(i + 2 j) % len(parts)``."""
+    """Several materials on a grid of square cells; cell (i, j) holds part ``(i + 2 j) % len(parts)``.
+
+    Parameters
+    ----------
+    name : str
+        Name of the mosaic.
+    parts : tuple of Material
+        The materials.
+    cells : int
+        Cells along the longer side of the texture (cell edge ``max(ny, nx) // cells`` texels, at least 1).
+    """
 
     name: str
     parts: tuple
@@ -252,6 +262,15 @@ def _region_maps(scene: _Scene, y0: int, y1: int, x0: int, x1: int) -> dict:
 
 def surface_maps(material="brick", size=64, seed: int = 0) -> dict:
     """The surface a synthetic BTF is rendered from, on its whole texel grid (NumPy arrays).
+
+    Parameters
+    ----------
+    material : str or Material or Mosaic
+        As for :func:`synthesize`.
+    size : int or (int, int)
+        Texels along y and x (an int: square).
+    seed : int
+        As for :func:`synthesize`.
 
     Returns
     -------
@@ -499,12 +518,36 @@ def write_synthetic(path, material="brick", size=64, sampling="ubo2003", seed: i
                     compressor: str | None = None, overwrite: bool = False):
     """Render a synthetic BTF straight into a Zarr store, chunk by chunk (flat memory at any size).
 
-    Parameters are those of :func:`synthesize`; ``tile``, ``dtype``, ``compressor`` and ``overwrite`` those of
-    :func:`btfdist.btf.write_btf`.
+    Parameters
+    ----------
+    path : str or path-like
+        Target store directory.
+    material : str or Material or Mosaic
+        As for :func:`synthesize`.
+    size : int or (int, int)
+        Texels along y and x (an int: square).
+    sampling : str or DirectionSet or (views, lights)
+        As for :func:`synthesize`.
+    seed : int
+        As for :func:`synthesize`.
+    noise : float
+        Relative standard deviation of multiplicative sensor noise (0: none).
+    shadows, masking, parallax : bool
+        Mesoscale self-shadowing, masking and parallax.
+    tile : (int, int), optional
+        (y, x) chunk extent, also the render chunks; default :func:`btfdist.btf.choose_tile` for the
+        on-disk dtype.
+    dtype : {None, "float16", "float32", "float64"}
+        On-disk dtype; default float32.
+    compressor : {None, "none", "zstd"}
+        As for :func:`btfdist.btf.write_btf`.
+    overwrite : bool
+        As for :func:`btfdist.btf.write_btf`.
 
     Returns
     -------
     pathlib.Path
+        The written store.
     """
     options = dict(noise=noise, shadows=shadows, masking=masking, parallax=parallax)
     ds = synthesize(material, size, sampling, seed, chunk_texels=tile, **options)
