@@ -162,7 +162,19 @@ def show(raw, out_png, max_texels, exposure):
 
 
 def cluster_options(func):
-    """Options that choose the cluster (shared by every command that runs on one)."""
+    """Options that choose the cluster (shared by every command that runs on one).
+
+    Parameters
+    ----------
+    func : callable
+        A click command function.
+
+    Returns
+    -------
+    callable
+        ``func`` with the options ``--workers``, ``--threads-per-worker``, ``--memory-limit``, ``--scheduler``,
+        ``--scheduler-file``, ``--gpu``, ``--timeout``, ``--config`` and ``--verbose`` added, in that order.
+    """
     options = [
         click.option("--workers", type=click.IntRange(min=1), default=None,
                      help="LocalCluster worker processes (default: sized to the machine)."),
@@ -227,7 +239,27 @@ def _signals_ignored():
 
 
 def job_paths(raw, out, config_file):
-    """RAW and OUT as given, else from the config's ``job`` section; a usage error names what is missing."""
+    """RAW and OUT as given, else from the config's ``job`` section; a usage error names what is missing.
+
+    Parameters
+    ----------
+    raw : str or None
+        The RAW argument (input store); None takes ``job.input``.
+    out : str or None
+        The OUT argument (output store); None takes ``job.output``.
+    config_file : str or None
+        The ``--config`` file.
+
+    Returns
+    -------
+    raw, out : str
+        The input and output paths.
+
+    Raises
+    ------
+    click.UsageError
+        If either is given neither on the command line nor in the config.
+    """
     from .config import resolve
 
     job = resolve("job", {"input": raw, "output": out}, config_file=config_file)

@@ -61,11 +61,25 @@ def _scheduler_address(scheduler: str | None, scheduler_file: str | None) -> str
 
 
 def security_from(tls_ca_file: str | None = None, tls_cert: str | None = None, tls_key: str | None = None):
-    """distributed's :class:`~distributed.security.Security` from the config's TLS files, or None when none is
-    given (then distributed's own ``distributed.comm.tls.*`` settings apply).
+    """distributed's :class:`~distributed.security.Security` from the config's TLS files, or None.
 
     The one certificate and key serve every role this process plays: the client, and the scheduler and
     workers of a cluster it starts.
+
+    Parameters
+    ----------
+    tls_ca_file : str, optional
+        CA certificate file.
+    tls_cert : str, optional
+        Certificate file.
+    tls_key : str, optional
+        Private key file.
+
+    Returns
+    -------
+    distributed.security.Security or None
+        Requiring encryption; None when no file is given (then distributed's own ``distributed.comm.tls.*``
+        settings apply).
 
     Raises
     ------
@@ -140,10 +154,17 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
         TLS files (:func:`security_from`): a ``tls://`` scheduler, or a local or jobqueue cluster that speaks
         TLS.
 
+    Returns
+    -------
+    distributed.Client
+        Connected to the scheduler given, or to a cluster started here (closed by :func:`close_client`).
+
     Raises
     ------
     ClusterError
         No scheduler answered, a scheduler file is missing, or a ``tls://`` address has no TLS settings.
+    ValueError
+        Both ``scheduler`` and ``scheduler_file``, or ``jobqueue`` with either of them.
     RuntimeError
         Called while a spawned worker process imports the main script (no ``if __name__ == "__main__":``).
     """
@@ -216,12 +237,29 @@ CLIENT_KEYS = ("workers", "threads-per-worker", "memory-limit", "scheduler", "sc
 
 
 def client_from_options(options: dict) -> Client:
-    """:func:`make_client` from a resolved ``cluster`` config section (keys as in btfdist.yaml)."""
+    """:func:`make_client` from a resolved ``cluster`` config section (keys as in btfdist.yaml).
+
+    Parameters
+    ----------
+    options : dict
+        The section, keys with dashes (``threads-per-worker``); keys not in ``CLIENT_KEYS`` are ignored.
+
+    Returns
+    -------
+    distributed.Client
+        As :func:`make_client` returns it.
+    """
     return make_client(**{key.replace("-", "_"): options[key] for key in CLIENT_KEYS if key in options})
 
 
 def close_client(client: Client) -> None:
-    """Close ``client`` and the cluster it started, if it started one."""
+    """Close ``client`` and the cluster it started, if it started one.
+
+    Parameters
+    ----------
+    client : distributed.Client
+        The client; its ``cluster`` (if any) is closed even when closing the client fails.
+    """
     cluster = getattr(client, "cluster", None)
     try:
         client.close()
@@ -232,8 +270,20 @@ def close_client(client: Client) -> None:
 
 @contextlib.contextmanager
 def use_client(client: Client | None, options: dict):
-    """``client`` if given, else the current client, else a new one from the resolved ``cluster`` options
-    (closed, with the cluster it started, on exit)."""
+    """Context manager: ``client`` if given, else the current client, else a new one from ``options``.
+
+    Parameters
+    ----------
+    client : distributed.Client or None
+        A client to use as it is.
+    options : dict
+        The resolved ``cluster`` section, for :func:`client_from_options`.
+
+    Yields
+    ------
+    distributed.Client
+        The client; one made here is closed, with the cluster it started, on exit.
+    """
     if client is not None:
         yield client
         return
@@ -280,6 +330,16 @@ CUDA_WORKER_MODULE = "btfdist.cuda_worker"
 def jobqueue_options(spec: dict) -> dict:
     """``cluster.jobqueue`` checked (unknown keys, the system) and completed with :data:`JOBQUEUE_DEFAULTS`.
 
+    Parameters
+    ----------
+    spec : dict
+        The section as given; keys with ``_`` or ``-``.
+
+    Returns
+    -------
+    dict
+        Every key of :data:`JOBQUEUE_DEFAULTS`, with dashes; ``environment`` and ``extra-directives`` as lists.
+
     Raises
     ------
     ConfigError
@@ -314,6 +374,29 @@ def jobqueue_cluster(spec: dict, *, host: str = "127.0.0.1", dashboard_address: 
     ``device-memory-limit``. ``environment`` lines run first in each job (install or activate btfdist with
     its GPU extra there). ``scale``: submit the ``jobs`` at once (False: only build the cluster, e.g. to read
     its ``job_script()``).
+
+    Parameters
+    ----------
+    spec : dict
+        The ``cluster.jobqueue`` section.
+    host : str
+        Interface the scheduler listens on (unless ``interface`` is set in ``spec``).
+    dashboard_address : str, optional
+        ``host:port`` of the dashboard.
+    security : distributed.security.Security, optional
+        TLS for the scheduler and workers (:func:`security_from`).
+    scale : bool
+        Submit the jobs now.
+
+    Returns
+    -------
+    dask_jobqueue.SLURMCluster or dask_jobqueue.PBSCluster
+        The cluster, per ``system``.
+
+    Raises
+    ------
+    ConfigError
+        If ``spec`` is invalid (:func:`jobqueue_options`).
     """
     from dask.utils import format_bytes, parse_bytes
 
@@ -371,9 +454,16 @@ def _gpu_memory():
 
 
 def pause_fraction() -> float:
-    """Share of its memory limit at which distributed stops a worker from running tasks: the ``pause``
-    threshold, else the nanny's ``terminate`` threshold, else the whole limit (this process's Dask config;
-    a LocalCluster's workers share it)."""
+    """Share of its memory limit at which distributed stops a worker from running tasks.
+
+    The ``pause`` threshold, else the nanny's ``terminate`` threshold, else the whole limit (this process's
+    Dask config; a LocalCluster's workers share it).
+
+    Returns
+    -------
+    float
+        A fraction in (0, 1], e.g. 0.8 with distributed's defaults.
+    """
     import dask
 
     for key in ("distributed.worker.memory.pause", "distributed.worker.memory.terminate"):
@@ -387,7 +477,7 @@ def pause_fraction() -> float:
 class WorkerResources:
     """What the workers can give a run, as sizing and the memory check need it.
 
-    Attributes
+    Parameters
     ----------
     memory_limit : int or None
         Smallest memory limit of a worker, bytes (None: no limit).
@@ -418,10 +508,21 @@ class WorkerResources:
     tightest: str
 
     def check_fits(self, task_bytes: float, what: str) -> None:
-        """Raise :class:`WorkerMemoryError` unless ``threads`` tasks of ``task_bytes`` each fit in
-        :attr:`available`, naming the memory limit that would be needed.
+        """Raise unless ``threads`` tasks of ``task_bytes`` each fit in :attr:`available`.
 
-        ``what`` describes one task's block for the message (its texels and rows).
+        Passes when :attr:`available` is None (no memory limit).
+
+        Parameters
+        ----------
+        task_bytes : float
+            Worker memory one task needs, bytes.
+        what : str
+            Describes one task's block for the message (its texels and rows).
+
+        Raises
+        ------
+        WorkerMemoryError
+            If they do not fit; the message names the memory limit that would be needed.
         """
         from dask.utils import format_bytes
 
@@ -438,8 +539,20 @@ class WorkerResources:
 
 
 def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
-    """:class:`WorkerResources` of the client's cluster now (waits up to ``wait`` seconds for a first worker:
-    a LocalCluster's worker may be restarting).
+    """:class:`WorkerResources` of the client's cluster now.
+
+    Parameters
+    ----------
+    client : distributed.Client
+        A connected client.
+    wait : float
+        Seconds to wait for a first worker (a LocalCluster's worker may be restarting).
+
+    Returns
+    -------
+    WorkerResources
+        From the scheduler's worker info; GPU memory asked of the workers unless the tightest one is past its
+        pause threshold.
 
     Raises
     ------
@@ -477,7 +590,18 @@ def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
 
 
 def dashboard_link(client: Client) -> str | None:
-    """The dashboard URL, if the scheduler serves one (a scheduler started with ``--no-dashboard`` has none)."""
+    """The dashboard URL, if the scheduler serves one (a scheduler started with ``--no-dashboard`` has none).
+
+    Parameters
+    ----------
+    client : distributed.Client
+        A connected client.
+
+    Returns
+    -------
+    str or None
+        ``client.dashboard_link``, or None without a dashboard service or when the scheduler cannot be asked.
+    """
     try:
         if "dashboard" not in client.scheduler_info(n_workers=0).get("services", {}):
             return None
@@ -547,6 +671,13 @@ class RunLog:
     Use as a context manager around the run; :meth:`attach` also sends the standard error of a LocalCluster's
     worker processes to the file. On a clean exit the file is removed; after a failure it is kept, and
     :meth:`hint` names it.
+
+    Parameters
+    ----------
+    verbose : bool
+        Leave the records on standard error (no file).
+    folder : str or path-like, optional
+        Folder of the log file; default ``LOG_FOLDER``, else the system temporary folder.
     """
 
     def __init__(self, verbose: bool = False, folder=None):
@@ -578,8 +709,16 @@ class RunLog:
         return self
 
     def attach(self, client: Client) -> None:
-        """Send the standard error of the client's local worker processes to the file (no effect on a
-        cluster this process did not start, or on batch jobs: their workers log where they were started)."""
+        """Send the standard error of the client's local worker processes to the file.
+
+        No effect with ``verbose``, on a cluster this process did not start, or on batch jobs: their workers
+        log where they were started.
+
+        Parameters
+        ----------
+        client : distributed.Client
+            The run's client; only a LocalCluster's (or LocalCUDACluster's) workers are redirected.
+        """
         # Only a LocalCluster's (a LocalCUDACluster is one): batch jobs' workers run on other nodes and keep
         # their output in the jobs' logs.
         if self.path is not None and isinstance(getattr(client, "cluster", None), LocalCluster):
@@ -602,19 +741,41 @@ class RunLog:
                 self.path.unlink()
 
     def has_records(self) -> bool:
-        """Whether the file exists and holds anything."""
+        """Whether the file exists and holds anything.
+
+        Returns
+        -------
+        bool
+            False with ``verbose`` (no file) or when the file is missing or empty.
+        """
         try:
             return self.path is not None and self.path.stat().st_size > 0
         except OSError:
             return False
 
     def hint(self) -> str:
-        """`` (log: PATH)`` when the file holds the failure's records, else ``""``."""
+        """`` (log: PATH)`` when the file holds the failure's records, else ``""``.
+
+        Returns
+        -------
+        str
+            The suffix for a failure's one-line message.
+        """
         return f" (log: {self.path})" if self.has_records() else ""
 
 
 def jobqueue_script(config_file) -> str:
     """The job script that the ``cluster.jobqueue`` section of ``config_file`` submits (nothing is submitted).
+
+    Parameters
+    ----------
+    config_file : str or path-like
+        A YAML config file.
+
+    Returns
+    -------
+    str
+        The batch script of one job.
 
     Raises
     ------

@@ -36,18 +36,6 @@ CHECKED = {
 # Items that do not pass yet, with the codes they fail (see the module docstring). Dataclasses and
 # exceptions document their fields under Attributes or in the summary; numpydoc wants a Parameters section.
 NOT_YET = {
-    "btfdist.cli.cluster_options": {"PR01", "RT01"},
-    "btfdist.cluster.RunLog": {"PR01"},
-    "btfdist.cluster.RunLog.attach": {"PR01"},
-    "btfdist.cluster.RunLog.has_records": {"RT01"},
-    "btfdist.cluster.RunLog.hint": {"RT01"},
-    "btfdist.cluster.WorkerResources": {"PR01"},
-    "btfdist.cluster.WorkerResources.check_fits": {"PR01"},
-    "btfdist.cluster.client_from_options": {"PR01", "RT01"},
-    "btfdist.cluster.dashboard_link": {"PR01", "RT01"},
-    "btfdist.cluster.make_client": {"RT01"},
-    "btfdist.cluster.pause_fraction": {"RT01"},
-    "btfdist.cluster.worker_resources": {"PR01", "RT01"},
     "btfdist.config.Option": {"PR01"},
     "btfdist.config.Option.describe": {"RT01"},
     "btfdist.config.load_file": {"PR01", "RT01"},
@@ -71,13 +59,6 @@ NOT_YET = {
     "btfdist.profiling.stage": {"PR01", "YD01"},
     "btfdist.progress.PauseWatch": {"PR01"},
     # added by i12's merge (issue 12); theirs to document:
-    "btfdist.cli.job_paths": {"PR01", "RT01"},
-    "btfdist.cluster.close_client": {"PR01"},
-    "btfdist.cluster.jobqueue_cluster": {"PR01", "RT01"},
-    "btfdist.cluster.jobqueue_options": {"PR01", "RT01"},
-    "btfdist.cluster.jobqueue_script": {"PR01", "RT01"},
-    "btfdist.cluster.security_from": {"PR01", "RT01"},
-    "btfdist.cluster.use_client": {"PR01", "YD01"},
     "btfdist.cuda_worker.known_arguments": {"PR01", "RT01"},
     "btfdist.cuda_worker.main": {"PR01"},
     "btfdist.graph.compress.level_word": {"PR01", "RT01"},
