@@ -63,18 +63,23 @@ def _below_one(value) -> str | None:
 class Option:
     """What one key accepts.
 
-    Attributes
+    Parameters
     ----------
-    kind : {int, float, bool, str, "size"}
+    kind : {int, float, bool, str, dict, "size"}
         The value's type; ``float`` also takes an integer, ``"size"`` a memory size (str or int bytes).
     nullable : bool
         Whether ``null`` (None) is allowed.
     minimum : number, optional
         Smallest allowed value (excluded when ``exclusive``).
+    exclusive : bool
+        Whether ``minimum`` itself is excluded.
     choices : tuple of str
         The allowed strings, when there are only a few.
     why : str
         Said after a range error: why the bound is there.
+    check : callable, optional
+        Further check of a value of the right kind: returns None when it is fine, else what the value must
+        be (for the message).
     """
 
     kind: Any
@@ -86,7 +91,14 @@ class Option:
     check: Callable[[Any], str | None] | None = None
 
     def describe(self) -> str:
-        """The accepted values in words, for messages (``"int or null"``)."""
+        """The accepted values in words, for messages (``"int or null"``).
+
+        Returns
+        -------
+        str
+            The kind's name (``"a size like 4GiB or auto"`` for sizes, ``"a mapping"`` for dicts), with
+            ``" or null"`` when nullable.
+        """
         if self.kind == "size":
             names = ["a size like 4GiB", "auto"]
         elif self.kind is dict:
@@ -227,7 +239,23 @@ def validate(options: dict, source: str) -> dict:
 
 
 def load_file(path) -> dict:
-    """Read and validate a YAML config file (with or without the top-level ``btfdist:`` key)."""
+    """Read and validate a YAML config file (with or without the top-level ``btfdist:`` key).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+
+    Returns
+    -------
+    dict
+        Its sections, normalized by :func:`validate` (empty for an empty file).
+
+    Raises
+    ------
+    ConfigError
+        If the file does not exist, is not valid YAML or holds an invalid option.
+    """
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
@@ -311,8 +339,27 @@ def env_options(environ=None) -> dict:
 def resolve(section: str, overrides: dict | None = None, config_file=None) -> dict[str, Any]:
     """Options of one section: defaults < dask.config < config file < environment < explicit overrides.
 
-    ``overrides`` entries that are None are ignored (an unset CLI option). Every layer is checked against
-    :data:`OPTIONS`, the merged result too (a value set through ``dask.config.set`` included).
+    Every layer is checked against :data:`OPTIONS`, the merged result too (a value set through
+    ``dask.config.set`` included).
+
+    Parameters
+    ----------
+    section : str
+        The section, e.g. ``"compress"``, ``"cluster"`` or ``"job"``.
+    overrides : dict, optional
+        Explicit values (keys with ``_`` or ``-``); entries that are None are ignored (an unset CLI option).
+    config_file : str or path-like, optional
+        A YAML config file (:func:`load_file`).
+
+    Returns
+    -------
+    dict
+        Every key of the section, spelled with ``-``, with its resolved value.
+
+    Raises
+    ------
+    ConfigError
+        If a layer or the merged result holds an invalid option.
     """
     options = dict(dask.config.get(f"btfdist.{section}"))
     layers = []

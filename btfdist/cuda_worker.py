@@ -15,6 +15,23 @@ def known_arguments(argv: list[str], known: set[str]) -> tuple[list[str], list[s
     dask-jobqueue writes options for ``dask worker`` (``--death-timeout``, ...) that ``dask cuda worker``
     may not have; it would take them for preload arguments and stop.
 
+    Parameters
+    ----------
+    argv : list of str
+        Command-line arguments; an option not in ``known`` drops its following value too, unless written
+        ``--name=value`` or followed by another option.
+    known : set of str
+        Option names the command has (``--nthreads``).
+
+    Returns
+    -------
+    kept : list of str
+        ``argv`` without the unknown options.
+    dropped : list of str
+        Names of the unknown options, in order.
+
+    Examples
+    --------
     >>> known_arguments(["tcp://s:1", "--nthreads", "2", "--death-timeout", "60", "--x=1"], {"--nthreads"})
     (['tcp://s:1', '--nthreads', '2'], ['--death-timeout', '--x'])
     """
@@ -33,7 +50,18 @@ def known_arguments(argv: list[str], known: set[str]) -> tuple[list[str], list[s
 
 
 def main(argv=None) -> None:
-    """Run ``dask cuda worker`` with ``argv`` (default: this process's arguments)."""
+    """Run ``dask cuda worker`` with ``argv``, dropping options it does not have (:func:`known_arguments`).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments after the program name; default ``sys.argv[1:]``.
+
+    Raises
+    ------
+    SystemExit
+        If dask-cuda is not installed, or when the worker exits.
+    """
     try:
         from dask_cuda.cli import cuda
     except ImportError:

@@ -10,7 +10,34 @@ def run_demo(workdir="btfdist-demo", *, material: str = "brick", size: int = 32,
              k: int = 16, workers: int | None = None, seed: int = 0, echo=print) -> dict:
     """Run the whole pipeline once on built-in synthetic data and return (and print) a short summary.
 
-    Writes ``raw.zarr`` and ``compressed.zarr`` under ``workdir`` (replacing earlier demo stores there).
+    Writes ``raw.zarr`` and ``compressed.zarr`` under ``workdir`` (replacing earlier demo stores there), on a
+    LocalCluster started for the run and closed after it.
+
+    Parameters
+    ----------
+    workdir : str or path-like
+        Folder of the two stores (created if missing).
+    material : str
+        Synthetic material (:data:`btfdist.btf.synth.MATERIALS`).
+    size : int
+        Texels along each side of the square texture.
+    sampling : str
+        Direction sampling, ``"ubo2003"`` or ``"ubo2014"``.
+    k : int
+        Components kept.
+    workers : int, optional
+        LocalCluster workers; default sized to the machine.
+    seed : int
+        Seed of the synthetic data.
+    echo : callable
+        Called with each line of the summary (and the dashboard link).
+
+    Returns
+    -------
+    dict
+        ``material``, ``sampling``, ``matrix`` ("m x n"), ``raw_mb`` (float32 MB), ``k``, ``synth_s`` and
+        ``compress_s`` (seconds), ``abrdf_rmse``, ``relative_frobenius_error``, ``psnr_db`` (None when
+        exact), ``compression_ratio`` (raw values over stored values), ``raw`` and ``compressed`` (paths).
     """
     from .api import compress, evaluate
     from .btf.synth import write_synthetic

@@ -104,7 +104,25 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
         self.random_state = random_state
 
     def fit(self, X, y=None):
-        """Fit the model on ``X`` of shape (n_samples, n_features). ``y`` is ignored."""
+        """Fit the model on ``X`` of shape (n_samples, n_features).
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            Training data, float32 or float64 (other dtypes are converted to float64).
+        y : None
+            Ignored.
+
+        Returns
+        -------
+        BlockPCA
+            The fitted estimator.
+
+        Raises
+        ------
+        ValueError
+            If ``n_components`` exceeds ``min(n_samples, n_features)`` or a parameter is invalid.
+        """
         self._fit(X)
         return self
 
@@ -154,13 +172,40 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
         return result
 
     def transform(self, X):
-        """Project ``X`` on the components: ``(X - mean_) @ components_.T``."""
+        """Project ``X`` on the components: ``(X - mean_) @ components_.T``.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            Data with the features the model was fitted on.
+
+        Returns
+        -------
+        numpy.ndarray of shape (n_samples, n_components_)
+            The component scores.
+        """
         check_is_fitted(self)
         X = validate_data(self, X, dtype=[np.float64, np.float32], reset=False)
         return (X - self.mean_) @ self.components_.T
 
     def inverse_transform(self, X):
-        """Map component scores back to feature space: ``X @ components_ + mean_``."""
+        """Map component scores back to feature space: ``X @ components_ + mean_``.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_components)
+            Component scores, e.g. from :meth:`transform`.
+
+        Returns
+        -------
+        numpy.ndarray of shape (n_samples, n_features)
+            The reconstruction.
+
+        Raises
+        ------
+        ValueError
+            If ``X`` does not have ``n_components_`` columns.
+        """
         check_is_fitted(self)
         X = check_array(X, dtype=[np.float64, np.float32])
         if X.shape[1] != self.n_components_:

@@ -21,13 +21,25 @@ _LOCK = threading.Lock()
 
 
 def enable(on: bool = True) -> None:
-    """Switch stage timing on or off in this process."""
+    """Switch stage timing on or off in this process.
+
+    Parameters
+    ----------
+    on : bool
+        On (True) or off.
+    """
     global _ENABLED
     _ENABLED = bool(on)
 
 
 def enabled() -> bool:
-    """Whether stage timing is on in this process."""
+    """Whether stage timing is on in this process.
+
+    Returns
+    -------
+    bool
+        As last set by :func:`enable`.
+    """
     return _ENABLED
 
 
@@ -40,7 +52,21 @@ def _sync(device: bool) -> None:
 
 @contextlib.contextmanager
 def stage(name: str, *, device: bool = False):
-    """Charge the wall time of the ``with`` body to ``name`` (GPU synchronized around it when ``device``)."""
+    """Charge the wall time of the ``with`` body to ``name`` (GPU synchronized around it when ``device``).
+
+    Does nothing while timing is off (:func:`enable`).
+
+    Parameters
+    ----------
+    name : str
+        The stage.
+    device : bool
+        Synchronize the current GPU before and after, so its queued work is charged too.
+
+    Yields
+    ------
+    None
+    """
     if not _ENABLED:
         yield
         return
@@ -56,7 +82,18 @@ def stage(name: str, *, device: bool = False):
 
 
 def snapshot(reset: bool = False) -> dict[str, dict[str, float]]:
-    """``{stage: {"seconds": s, "count": n}}`` of this process (and clear it with ``reset``)."""
+    """``{stage: {"seconds": s, "count": n}}`` of this process (and clear it with ``reset``).
+
+    Parameters
+    ----------
+    reset : bool
+        Clear the totals after reading them.
+
+    Returns
+    -------
+    dict
+        Per stage name, its total wall time in seconds and the number of timed ``with`` bodies.
+    """
     with _LOCK:
         out = {k: {"seconds": _TOTALS[k], "count": _COUNTS[k]} for k in _TOTALS}
         if reset:

@@ -79,11 +79,23 @@ class PassProgress:
         return self.clock() - self.start
 
     def rate(self) -> float:
-        """GB/s of data read by the finished blocks, over the whole time so far."""
+        """GB/s of data read by the finished blocks, over the whole time so far.
+
+        Returns
+        -------
+        float
+            ``done * block_bytes / elapsed`` in 1e9 bytes per second.
+        """
         return self.done * self.block_bytes / max(self.elapsed, 1e-9) / 1e9
 
     def eta(self) -> float | None:
-        """Seconds left at the rate so far (None before the first block)."""
+        """Seconds left at the rate so far (None before the first block).
+
+        Returns
+        -------
+        float or None
+            ``elapsed / done * (n_blocks - done)``.
+        """
         if not self.done:
             return None
         return self.elapsed / self.done * (self.n_blocks - self.done)
@@ -101,7 +113,13 @@ class PassProgress:
                    f"{'?' if eta is None else format_time(eta)} left")
 
     def node_done(self, prefix: str) -> None:
-        """One node of the tree level ``prefix`` finished; the level's line comes once all its nodes did."""
+        """One node of the tree level ``prefix`` finished; the level's line comes once all its nodes did.
+
+        Parameters
+        ----------
+        prefix : str
+            The level's task prefix (its key name, as :func:`dask.utils.key_split` gives it).
+        """
         self.nodes_done[prefix] = self.nodes_done.get(prefix, 0) + 1
         total = self.levels.get(prefix, self.nodes_done[prefix])
         if self.nodes_done[prefix] == total:
@@ -122,11 +140,18 @@ class PassProgress:
             self._bar = None
 
     def watch(self, futures, results=()) -> None:
-        """Count ``futures`` (of per-block tasks and tree nodes) as they finish; returns once all are done,
-        erred or cancelled (erred ones are not counted: the pass's own results raise their error).
+        """Count ``futures`` (of per-block tasks and tree nodes) as they finish.
 
-        Each is released once counted, so that a block's result lives no longer than its merge needs it,
-        except the keys in ``results`` (the pass's own results, e.g. the root of pass 2's R tree).
+        Returns once all are done, erred or cancelled (erred ones are not counted: the pass's own results
+        raise their error). Each is released once counted, so that a block's result lives no longer than its
+        merge needs it, except the keys in ``results``; :attr:`released` holds the released keys.
+
+        Parameters
+        ----------
+        futures : iterable of distributed.Future
+            The pass's per-block tasks and tree nodes.
+        results : iterable of key
+            Keys not to release: the pass's own results, e.g. the root of pass 2's R tree.
         """
         from distributed import as_completed
 
@@ -180,12 +205,23 @@ def graph_of(collections) -> dict:
 
 
 class PauseWatch:
-    """Cancels ``futures`` (a list, or a callable that returns one) once every worker has been paused (on
-    memory) for ``timeout`` seconds.
+    """Cancels ``futures`` once every worker has been paused (on memory) for ``timeout`` seconds.
 
     distributed pauses a worker whose process memory passes its ``pause`` threshold and resumes it only when
     the memory goes down: memory that no task owns never does, so without this a pass would wait forever.
-    Polls the scheduler from a daemon thread; :attr:`reason` says what happened once it cancelled.
+    Polls the scheduler from a daemon thread, started on construction; :attr:`reason` says what happened
+    once it cancelled.
+
+    Parameters
+    ----------
+    client : distributed.Client
+        The pass's client.
+    futures : list of distributed.Future or callable
+        The futures to cancel, or a callable that returns them at that time.
+    timeout : float
+        Seconds every worker must have been paused.
+    interval : float, optional
+        Seconds between polls; default ``min(2, timeout / 4)``.
     """
 
     def __init__(self, client, futures, timeout: float, interval: float | None = None):

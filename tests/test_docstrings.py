@@ -36,36 +36,7 @@ CHECKED = {
 # Items that do not pass yet, with the codes they fail (see the module docstring). Dataclasses and
 # exceptions document their fields under Attributes or in the summary; numpydoc wants a Parameters section.
 NOT_YET = {
-    "btfdist.config.Option": {"PR01"},
-    "btfdist.config.Option.describe": {"RT01"},
-    "btfdist.config.load_file": {"PR01", "RT01"},
-    "btfdist.config.resolve": {"PR01", "RT01"},
-    "btfdist.demo.run_demo": {"PR01", "RT01"},
-    "btfdist.estimator.BlockPCA.fit": {"PR01", "RT01"},
-    "btfdist.estimator.BlockPCA.inverse_transform": {"PR01", "RT01"},
-    "btfdist.estimator.BlockPCA.transform": {"PR01", "RT01"},
-    "btfdist.linalg.block_pca.PCAResult": {"PR01"},
-    "btfdist.linalg.block_pca.column_blocks": {"PR01", "RT01"},
-    "btfdist.linalg.block_pca.leading_basis": {"PR01", "RT01"},
-    "btfdist.linalg.block_pca.reduce_eigenspaces": {"PR01", "RT01"},
-    "btfdist.linalg.eigenspace.Eigenspace": {"PR01"},
-    "btfdist.linalg.empca.left_singular": {"PR01", "RT01"},
-    "btfdist.linalg.empca.orthonormal_basis": {"PR01", "RT01"},
-    "btfdist.linalg.empca.random_start": {"PR01", "RT01"},
-    "btfdist.linalg.empca.sum_of_squares": {"PR01", "RT01"},
-    "btfdist.profiling.enable": {"PR01"},
-    "btfdist.profiling.enabled": {"RT01"},
-    "btfdist.profiling.snapshot": {"PR01", "RT01"},
-    "btfdist.profiling.stage": {"PR01", "YD01"},
-    "btfdist.progress.PauseWatch": {"PR01"},
     # added by i12's merge (issue 12); theirs to document:
-    "btfdist.cuda_worker.known_arguments": {"PR01", "RT01"},
-    "btfdist.cuda_worker.main": {"PR01"},
-    "btfdist.graph.compress.level_word": {"PR01", "RT01"},
-    "btfdist.progress.PassProgress.eta": {"RT01"},
-    "btfdist.progress.PassProgress.node_done": {"PR01"},
-    "btfdist.progress.PassProgress.rate": {"RT01"},
-    "btfdist.progress.PassProgress.watch": {"PR01"},
 }
 
 

@@ -128,9 +128,28 @@ _TENS_WORDS = "twenty thirty forty fifty sixty seventy eighty ninety".split()
 
 
 def level_word(level: int) -> str:
-    """A tree level spelled in words, so that it survives in a task's prefix (dask's ``key_split`` drops a
-    key's words from the first one with a digit: ``merge-2-...`` would show as ``merge``).
+    """A tree level spelled in words, so that it survives in a task's prefix.
 
+    dask's ``key_split`` drops a key's words from the first one with a digit: ``merge-2-...`` would show as
+    ``merge``.
+
+    Parameters
+    ----------
+    level : int
+        The level, 0 to 99.
+
+    Returns
+    -------
+    str
+        Lower-case English words, hyphenated above twenty.
+
+    Raises
+    ------
+    ValueError
+        For a level of 100 or more.
+
+    Examples
+    --------
     >>> level_word(1), level_word(21)
     ('one', 'twenty-one')
     """

@@ -105,11 +105,18 @@ def check_options(k: int, m: int, n: int, *, iters=DEFAULT_ITERS, tol=DEFAULT_TO
 class PCAResult:
     """``M ~ mean + U diag(S) V^T``.
 
-    Attributes
+    All four arrays are in the compute dtype and on the input's device.
+
+    Parameters
     ----------
-    mean : (m,)    U : (m, k)    S : (k,)    V : (n, k)
-        In the compute dtype and on the input's device. U and V have orthonormal columns (V's columns for
-        S = 0 are zero), S is descending, signs are deterministic (each U column's largest entry is positive).
+    mean : array of shape (m,)
+        Mean of the columns of M.
+    U : array of shape (m, k)
+        Orthonormal columns; signs are deterministic (each column's largest entry is positive).
+    S : array of shape (k,)
+        Singular values, descending.
+    V : array of shape (n, k)
+        Orthonormal columns (those for S = 0 are zero).
     energy : float
         ``||M - mean||_F^2``, so ``sum(S**2) / energy`` is the captured energy.
     iterations : tuple of int
@@ -139,6 +146,32 @@ def column_blocks(n: int, n_blocks: int | None = None, block_cols: int | None = 
 
     With ``n_blocks`` the widths differ by at most one; with ``block_cols`` all blocks but the last have that
     width. With neither, blocks are :data:`DEFAULT_BLOCK_COLS` wide.
+
+    Parameters
+    ----------
+    n : int
+        Number of columns.
+    n_blocks : int, optional
+        Number of blocks, in [1, n].
+    block_cols : int, optional
+        Width of each block (positive).
+
+    Returns
+    -------
+    list of (int, int)
+        ``(start, stop)`` pairs covering ``range(n)`` in order.
+
+    Raises
+    ------
+    ValueError
+        If both are given, or either is out of range.
+
+    Examples
+    --------
+    >>> column_blocks(10, n_blocks=3)
+    [(0, 3), (3, 7), (7, 10)]
+    >>> column_blocks(10, block_cols=4)
+    [(0, 4), (4, 8), (8, 10)]
     """
     if n_blocks is not None and block_cols is not None:
         raise ValueError("give n_blocks or block_cols, not both")
@@ -155,7 +188,29 @@ def column_blocks(n: int, n_blocks: int | None = None, block_cols: int | None = 
 
 
 def reduce_eigenspaces(spaces, keep: int, merge: str = "tree", split_every: int = 2) -> Eigenspace:
-    """Reduce block eigenspaces to one, by a ``split_every``-ary tree or sequentially (the seed's order)."""
+    """Reduce block eigenspaces to one, by a ``split_every``-ary tree or sequentially (the seed's order).
+
+    Parameters
+    ----------
+    spaces : sequence of Eigenspace
+        The block eigenspaces, in block order.
+    keep : int
+        Components each merge keeps.
+    merge : {"tree", "sequential"}
+        The reduction order.
+    split_every : int
+        Children per tree node.
+
+    Returns
+    -------
+    Eigenspace
+        Of all the blocks' columns.
+
+    Raises
+    ------
+    ValueError
+        For an unknown ``merge``.
+    """
     if merge not in MERGE_ORDERS:
         raise ValueError(f"merge must be one of {MERGE_ORDERS}, got {merge!r}")
     combine = partial(merge_all, keep=keep)
@@ -165,14 +220,29 @@ def reduce_eigenspaces(spaces, keep: int, merge: str = "tree", split_every: int 
 
 
 def leading_basis(space: Eigenspace, k: int, seed: int = 0):
-    """The first ``k`` columns of a merged eigenspace's U, completed with orthonormal columns if it has
-    fewer (possible only when the data has fewer than k independent directions).
+    """The first ``k`` columns of a merged eigenspace's U, completed with orthonormal columns if it has fewer.
+
+    Fewer is possible only when the data has fewer than k independent directions.
 
     The completion comes from a Householder QR of ``[U, G]`` with ``G`` a seeded Gaussian draw: Q is
     orthogonal to rounding however ill-conditioned the draw is, and its first columns span U, so the new
     columns are orthogonal to U to rounding. (Projecting U out of ``G`` and then orthonormalizing it would
     multiply the remaining overlap by the condition number of the projected draw, which is unbounded in
     distribution when the completion is square, i.e. when ``k = m``.)
+
+    Parameters
+    ----------
+    space : Eigenspace
+        The merged eigenspace.
+    k : int
+        Columns wanted (at most m).
+    seed : int
+        Seeds the Gaussian draw of the completion.
+
+    Returns
+    -------
+    array of shape (m, k)
+        Orthonormal columns, on ``space.U``'s device; ``space.U[:, :k]`` itself when it has k columns.
     """
     xp = namespace(space.U)
     u = space.U[:, :k]

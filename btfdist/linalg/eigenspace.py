@@ -10,7 +10,7 @@ from typing import Any
 class Eigenspace:
     """A truncated eigenspace of a set of columns, taken about their own mean.
 
-    Attributes
+    Parameters
     ----------
     n : int
         Number of columns it summarises.

@@ -16,6 +16,22 @@ def random_start(m: int, k: int, seed: int, block_index: int, xp=np):
     Seeded from ``SeedSequence([seed, block_index])``, so a rerun, a retry or another worker of the same
     backend starts from the same matrix. CuPy draws on the device (a host draw of m x k normals costs more
     than an EM iteration there), so NumPy and CuPy starts differ; both converge to the same subspace.
+
+    Parameters
+    ----------
+    m, k : int
+        Shape of the start.
+    seed : int
+        The run's seed.
+    block_index : int
+        The block's index.
+    xp : module
+        ``numpy`` or ``cupy``.
+
+    Returns
+    -------
+    array of shape (m, k)
+        Standard normal draws, float64.
     """
     sequence = np.random.SeedSequence([int(seed), int(block_index)])
     if xp is np:
@@ -25,14 +41,39 @@ def random_start(m: int, k: int, seed: int, block_index: int, xp=np):
 
 
 def sum_of_squares(a, width: int = 4096):
-    """||a||_F^2 in float64, a slab of columns at a time so the temporary stays small."""
+    """||a||_F^2 in float64, a slab of columns at a time so the temporary stays small.
+
+    Parameters
+    ----------
+    a : array of shape (m, n)
+        NumPy or CuPy.
+    width : int
+        Columns per slab.
+
+    Returns
+    -------
+    float or 0-d array
+        The sum of squares, float64 (a 0-d array of ``a``'s namespace; 0 for no columns).
+    """
     xp = namespace(a)
     return sum(xp.sum(xp.square(a[:, j:j + width]), dtype=xp.float64) for j in range(0, a.shape[1], width))
 
 
 def orthonormal_basis(a):
-    """Orthonormal basis (Householder QR, float64) of the columns of a tall ``a``; never NaN, even for a
-    rank-deficient or zero ``a`` (the extra columns are then arbitrary but orthonormal)."""
+    """Orthonormal basis (Householder QR, float64) of the columns of a tall ``a``.
+
+    Never NaN, even for a rank-deficient or zero ``a`` (the extra columns are then arbitrary but orthonormal).
+
+    Parameters
+    ----------
+    a : array of shape (m, c)
+        A tall matrix, m >= c (NumPy or CuPy).
+
+    Returns
+    -------
+    array of shape (m, c)
+        Q of the reduced QR, float64.
+    """
     xp = namespace(a)
     q, _ = xp.linalg.qr(a.astype(xp.float64, copy=False))
     return q
@@ -43,6 +84,18 @@ def left_singular(p):
 
     Through the R factor of ``p.T`` so the SVD is of a small c x c matrix and small singular values keep their
     relative accuracy (a Gram matrix p p^T would square the condition number).
+
+    Parameters
+    ----------
+    p : array of shape (c, s)
+        A wide matrix, c <= s (NumPy or CuPy).
+
+    Returns
+    -------
+    u : array of shape (c, c)
+        Left singular vectors, float64.
+    s : array of shape (c,)
+        Singular values, descending, float64.
     """
     xp = namespace(p)
     r = xp.linalg.qr(p.T.astype(xp.float64), mode="r")
