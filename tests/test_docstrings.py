@@ -33,11 +33,10 @@ CHECKED = {
     "RT01": "no Returns section", "YD01": "no Yields section",
 }
 
-# Items that do not pass yet, with the codes they fail (see the module docstring). Dataclasses and
-# exceptions document their fields under Attributes or in the summary; numpydoc wants a Parameters section.
-NOT_YET = {
-    # added by i12's merge (issue 12); theirs to document:
-}
+# Items that do not pass yet, with the codes they fail (see the module docstring); empty since issue 13.
+# Dataclasses and exceptions document their fields (their __init__ parameters) under Parameters, which is
+# what numpydoc checks. Add an entry only as a stopgap, with the codes it fails.
+NOT_YET: dict[str, set[str]] = {}
 
 
 def _modules():
