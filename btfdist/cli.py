@@ -252,8 +252,10 @@ def job_paths(raw, out, config_file):
 
     Returns
     -------
-    raw, out : str
-        The input and output paths.
+    raw : str
+        The input store's path.
+    out : str
+        The output store's path.
 
     Raises
     ------

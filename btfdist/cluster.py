@@ -664,9 +664,10 @@ LOG_FOLDER: str | None = None
 
 
 class RunLog:
-    """Where the log records of a command-line run go: a file (``btfdist-<time>-<pid>.log`` in the system
-    temporary folder), so that the terminal shows one line per failure; with ``verbose`` they stay on
-    standard error.
+    """Where the log records of a command-line run go.
+
+    A file (``btfdist-<time>-<pid>.log`` in the system temporary folder), so that the terminal shows one line
+    per failure; with ``verbose`` they stay on standard error.
 
     Use as a context manager around the run; :meth:`attach` also sends the standard error of a LocalCluster's
     worker processes to the file. On a clean exit the file is removed; after a failure it is kept, and

@@ -239,8 +239,10 @@ def from_vectors(vectors) -> tuple[np.ndarray, np.ndarray]:
 
     Returns
     -------
-    theta, phi : numpy.ndarray
-        Degrees, shape (...): theta in [0, 180] from +z, phi in [-180, 180] from +x.
+    theta : numpy.ndarray
+        Elevation from +z, degrees in [0, 180], shape (...).
+    phi : numpy.ndarray
+        Azimuth from +x, degrees in [-180, 180], shape (...).
     """
     v = np.asarray(vectors, dtype=np.float64)
     r = np.linalg.norm(v, axis=-1)
@@ -276,8 +278,10 @@ def from_parabolic(uv) -> tuple[np.ndarray, np.ndarray]:
 
     Returns
     -------
-    theta, phi : numpy.ndarray
-        Degrees, shape (...); the inverse of :func:`to_parabolic`.
+    theta : numpy.ndarray
+        Elevation from +z, degrees, shape (...).
+    phi : numpy.ndarray
+        Azimuth from +x, degrees, shape (...); with theta the inverse of :func:`to_parabolic`.
 
     Raises
     ------

@@ -36,8 +36,10 @@ def spiral_directions(count: int) -> tuple[np.ndarray, np.ndarray]:
 
     Returns
     -------
-    theta, phi : numpy.ndarray
-        Degrees, shape (count,): theta in [0, 90) with equal-area spacing in cos(theta), phi in [-180, 180).
+    theta : numpy.ndarray
+        Elevation, degrees in [0, 90), shape (count,); equal-area spacing in cos(theta).
+    phi : numpy.ndarray
+        Azimuth, degrees in [-180, 180), shape (count,).
 
     Raises
     ------
