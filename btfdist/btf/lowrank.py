@@ -29,6 +29,25 @@ MEAN_LEVEL = 0.5
 def spiral_directions(count: int) -> tuple[np.ndarray, np.ndarray]:
     """``count`` directions spread evenly over the hemisphere (a Fibonacci spiral), (theta, phi) in degrees.
 
+    Parameters
+    ----------
+    count : int
+        Number of directions, at least 1.
+
+    Returns
+    -------
+    theta : numpy.ndarray
+        Elevation, degrees in [0, 90), shape (count,); equal-area spacing in cos(theta).
+    phi : numpy.ndarray
+        Azimuth, degrees in [-180, 180), shape (count,).
+
+    Raises
+    ------
+    ValueError
+        If ``count`` < 1.
+
+    Examples
+    --------
     >>> theta, phi = spiral_directions(95)
     >>> theta.shape, bool(theta.min() >= 0 and theta.max() < 90)
     ((95,), True)
