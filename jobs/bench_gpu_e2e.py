@@ -251,7 +251,7 @@ def main():
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--directions", type=int, default=95)
     p.add_argument("-k", type=int, default=120)
-    p.add_argument("--iters", type=int, default=15)
+    p.add_argument("--iters", type=int, default=None, help="default: the compress default")
     p.add_argument("--workdir", default="/tmp/btfdist-gpu-e2e")
     p.add_argument("--parts", default="e2e,peers")
     p.add_argument("--layout-size", type=int, default=160)

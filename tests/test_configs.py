@@ -32,7 +32,7 @@ EXERCISED_BY = {
 
 def run_job(config, *args, cwd, env, timeout=300):
     return subprocess.run([sys.executable, str(JOB), str(config), *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, env={**env, "PYTHONPATH": str(ROOT)}, timeout=timeout)
+                          cwd=cwd, env={**env, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}, timeout=timeout)
 
 
 # Sweep definitions of `btfdist bench tradeoff` (section `tradeoff`, not option files), and their test.

@@ -59,7 +59,7 @@ def _trial_config(tmp_path, name, jobs_dir, gpus=2) -> Path:
     cluster = config["btfdist"]["cluster"]
     cluster.update(host="127.0.0.1", timeout=30)
     cluster["jobqueue"].update(jobs=1, **{"gpus-per-job": gpus, "cores-per-job": 2, "memory-per-worker": "1GiB",
-                                          "environment": [f"export PYTHONPATH={ROOT}", "echo environment ready"],
+                                          "environment": [f"export PYTHONPATH={ROOT}:${{PYTHONPATH:-}}", "echo environment ready"],
                                           "python": sys.executable, "log-directory": str(jobs_dir / "logs"),
                                           "wait": 120})
     path = tmp_path / name
@@ -84,7 +84,7 @@ def test_jobqueue_config_runs_through_stand_in_batch_commands(tmp_path, name, di
     config = _trial_config(tmp_path, name, jobs)
     raw = synth(tmp_path / "raw.zarr")
     env = env_with(logs, PATH=f"{STANDIN}{os.pathsep}{os.environ['PATH']}", STANDIN_DIR=str(jobs),
-                   PYTHONPATH=str(ROOT))
+                   PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     r = subprocess.run([sys.executable, str(ROOT / "jobs" / "compress.py"), str(config), str(raw),
                         str(tmp_path / "out.zarr"), "-k", "3", "--json"], capture_output=True, text=True, env=env,
                        timeout=360)
@@ -116,7 +116,7 @@ def test_the_generated_gpu_job_runs_dask_cuda_worker(tmp_path):
     config = _trial_config(tmp_path, "slurm-gpu.yaml", jobs, gpus=1)
     raw = synth(tmp_path / "raw.zarr", size=16)
     env = env_with(logs, PATH=f"{STANDIN}{os.pathsep}{os.environ['PATH']}", STANDIN_DIR=str(jobs),
-                   STANDIN_KEEP_GPU="1", PYTHONPATH=str(ROOT))
+                   STANDIN_KEEP_GPU="1", PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     r = subprocess.run([sys.executable, str(ROOT / "jobs" / "compress.py"), str(config), str(raw),
                         str(tmp_path / "out.zarr"), "-k", "4", "--json"], capture_output=True, text=True, env=env,
                        timeout=360)

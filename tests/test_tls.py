@@ -4,6 +4,7 @@ files and scheduler file pointed at this test's by BTFDIST_* variables); a Local
 same settings."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -44,7 +45,7 @@ def test_compress_over_tls_with_real_processes(tmp_path, certs):
         address = json.loads(cluster.file.read_text())["address"]
         assert address.startswith("tls://127.0.0.1:")
         raw = synth(client / "raw.zarr")
-        env = env_with(logs, PYTHONPATH=str(ROOT), BTFDIST_CLUSTER__SCHEDULER_FILE=str(cluster.file),
+        env = env_with(logs, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), BTFDIST_CLUSTER__SCHEDULER_FILE=str(cluster.file),
                        BTFDIST_CLUSTER__TLS_CA_FILE=str(certs["ca"]), BTFDIST_CLUSTER__TLS_CERT=str(certs["cert"]),
                        BTFDIST_CLUSTER__TLS_KEY=str(certs["key"]))
         r = subprocess.run([sys.executable, str(ROOT / "jobs" / "compress.py"), str(ROOT / "configs" / "tls.yaml"),
