@@ -471,7 +471,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
 def _finish_one_pass(inputs, blocks, kept, root, basis, dtype, params, run, source):
     """V in one pass: each block's W from the coordinates pass 1 kept (no second read), then S and V as after
     a projection; the error report is the estimate of :func:`btfdist.linalg.project.one_pass_terms`."""
-    ds, (m, ny, nx), out = inputs.ds, inputs.cube.shape, inputs.out
+    ds, (_, ny, nx), out = inputs.ds, inputs.cube.shape, inputs.out
     t1 = time.perf_counter()
     projections, terms = one_pass_projections(kept, root.mean, basis)
     final = finish_pca(root, basis, stack_r([r_factor(w) for w in projections]), dtype,

@@ -26,7 +26,7 @@ import yaml
 
 from .linalg import (DEFAULT_ITERS, DEFAULT_OVERSAMPLE, DEFAULT_TOL, abrdf_rmse_columns, block_pca,
                      largest_principal_angle)
-from .linalg._backend import namespace, to_numpy
+from .linalg._backend import to_numpy
 
 __all__ = ["PRESETS", "default_config_path", "device_name", "hdr_log_effect", "hdr_matrix", "load_config",
            "preset_options", "rerender", "run_sweep"]

@@ -7,11 +7,9 @@ Nothing is submitted: read the script (the #SBATCH / #PBS directives, the enviro
 """
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from btfdist.cluster import jobqueue_script  # noqa: E402
+from btfdist.cluster import jobqueue_script
 
 if __name__ == "__main__":
     if len(sys.argv) != 2 or sys.argv[1] in ("-h", "--help"):

@@ -8,11 +8,8 @@ batch job or a cron entry can call.
 """
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from btfdist.cli import main  # noqa: E402
+from btfdist.cli import main   # btfdist installed (deploy/install-env.sh) or on PYTHONPATH
 
 
 def run(argv: list[str]) -> None:

@@ -11,9 +11,8 @@ import re
 import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-sys.path.insert(0, ROOT)
 
-from btfdist.tradeoff import device_name, load_config, run_sweep  # noqa: E402
+from btfdist.tradeoff import device_name, load_config, run_sweep
 
 
 def main():

@@ -18,7 +18,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import dask
 import dask.array as da
 import numpy as np
 import xarray as xr

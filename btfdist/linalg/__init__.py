@@ -3,7 +3,8 @@
 from .block_pca import (DEFAULT_ITERS, DEFAULT_OVERSAMPLE, DEFAULT_TOL, PCAResult, block_pca, check_options,
                         column_blocks, default_keep, leading_basis, reduce_eigenspaces)
 from .eigenspace import Eigenspace
-from .empca import SOLVERS, block_eigenspace, products, subspace_sine
+from ._validation import SOLVERS
+from .empca import block_eigenspace, products, subspace_sine
 from .merge import merge, merge_all, tree_reduce
 from .metrics import (ErrorTerms, abrdf_rmse, abrdf_rmse_columns, captured_energy, error_terms, largest_principal_angle,
                       reconstruct, relative_frobenius_error)

@@ -6,7 +6,7 @@ import numpy as np
 
 from ._backend import namespace
 from ._validation import check_finite as _check_finite
-from ._validation import SOLVERS, check_iters, check_matrix, check_oversample, check_solver, check_tol
+from ._validation import check_iters, check_matrix, check_oversample, check_solver, check_tol
 from .eigenspace import Eigenspace
 
 
