@@ -153,6 +153,8 @@ def check_compress_inputs(source, out=None, *, config_file=None, texels=None, vi
         if opts["resume"]:
             raise ValueError("resume needs V by projection and the tree merge order (only they save checkpoints)")
         opts["checkpoint"] = False
+    if opts["resume"] and (out is None or not opts["checkpoint"]):
+        raise ValueError("resume needs an output and checkpoints on (it continues the checkpoint beside the output)")
     if out is not None:
         out = absolute(out)
         check_output(out, [source], overwrite=opts["overwrite"])
@@ -183,7 +185,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
         absolute like ``source``. Before the rename, V is read back in this process and checked against pass
         2 (:func:`check_written_v`). Without ``out`` the result is computed into memory.
     k, iters, keep, split_every, seed, block_cols : int, optional
-        As in ``btfdist.yaml`` (section ``compress``): components (120), EM-PCA iterations per block (15),
+        As in ``btfdist.yaml`` (section ``compress``): components (120), EM-PCA iterations per block (7),
         components each merge keeps (max(2k, k + oversample)), children per merge node (2), the seed (0) and texels per block
         (from the workers' memory). None takes the configured default. Checked against
         :data:`btfdist.config.OPTIONS` (e.g. ``iters >= 1``).
@@ -203,7 +205,7 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     tol : float, optional
         Stopping rule of each block (:func:`btfdist.linalg.block_eigenspace`): stop once its leading-k
         subspace moves by a principal angle of sine at most ``tol`` between iterations, ``iters`` the cap; 0
-        runs every iteration (configured default 1e-3).
+        runs every iteration (configured default: none, every iteration).
     oversample : int, optional
         Extra columns per block: blocks hand ``k + oversample`` components to the merges, the cut to k comes
         after the root (configured default 20).
@@ -302,6 +304,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
     if color is not None:
         from .scene import compress_per_channel
 
+        if resume:
+            raise ValueError("resume is not an option of a colour decorrelation (it keeps no checkpoints)")
         return compress_per_channel(
             source, out, color=color, k=k, chroma_k=chroma_k, overwrite=overwrite, texels=texels, views=views,
             lights=lights, client=client, cluster=cluster, progress=progress, config_file=config_file,

@@ -235,7 +235,7 @@ def load_task(checkpoint: Checkpoint, name: str, backend: str = "numpy") -> Eige
         import cupy
 
         return Eigenspace(space.n, cupy.asarray(space.mean), cupy.asarray(space.U), cupy.asarray(space.S),
-                          space.energy)
+                          space.energy, space.iterations)
     return space
 
 

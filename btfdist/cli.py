@@ -292,10 +292,11 @@ def _close(client):
 @click.option("--preset", type=click.Choice(["fast", "balanced", "exact"]), default=None,
               help="Knob settings from the trade-off sweep (README); explicit options win over them.")
 @click.option("--iters", type=click.IntRange(min=1), default=None,
-              help="Most EM-PCA iterations per block [15]; at least 1 (0 would keep each block's random start).")
+              help="EM-PCA iterations per block, the cap when --tol is given [7]; at least 1 (0 would keep each "
+                   "block's random start).")
 @click.option("--tol", type=float, default=None,
               help="Stop a block's iterations once its leading-k subspace moves less than this (sine of the "
-                   "largest principal angle between iterates) [1e-3]; 0 runs every iteration.")
+                   "largest principal angle between iterates) [off: every iteration]; 0 runs every iteration.")
 @click.option("--oversample", type=click.IntRange(min=0), default=None,
               help="Extra columns per block; blocks hand k + oversample components to the merges [20].")
 @click.option("--solver", type=click.Choice(["em", "randomized", "exact"]), default=None,

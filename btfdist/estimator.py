@@ -24,9 +24,9 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
     ----------
     n_components : int, default=None
         Number of components; None keeps ``min(n_samples, n_features)``.
-    iters : int, default=15
+    iters : int, default=7
         Most EM-PCA iterations per block, at least 1 (0 would leave each block's random start as its basis).
-    tol : float or None, default=1e-3
+    tol : float or None, default=None
         Stop a block's iterations once its leading subspace moves by less (sine of the largest principal angle
         between successive iterates); None or 0 runs every iteration.
     oversample : int, default=20

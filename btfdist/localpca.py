@@ -299,10 +299,10 @@ def compress_localpca(source, out=None, *, clusters: int, cluster_k: int, cluste
         "versions": full.attrs["versions"],
         "timings_s": {"full_factorization": t_full, "clustering": t_cluster, "pass3_cluster_fit": t_fit,
                       "pass4_cluster_project": t_proj, "total": time.perf_counter() - t0},
-        "passes_over_data": 4,
+        "passes_over_data": int(full.attrs["passes_over_data"]) + 2,   # the full factorization's, then passes 3, 4
         "passes_over_coordinates": int(sum(rounds)),
         "clustering_rounds": {"kmeans": int(rounds[0]), "local_pca": int(rounds[1]), "converged": bool(converged)},
-        "bytes_read": int(4 * cube.nbytes),
+        "bytes_read": int(full.attrs["bytes_read"]) + int(2 * cube.nbytes),
         "stored_floats": int(floats),
         "equal_storage_k": int(equal_storage_rank(m, n, C, c)),
         "full_factorization": {"k": k, "error_report": full.attrs["error_report"],

@@ -34,7 +34,8 @@ __all__ = ["PRESETS", "default_config_path", "device_name", "hdr_log_effect", "h
 # What `btfdist compress --preset` means (chosen from benchmarks/results/tradeoff-cpu.md; see the README).
 PRESETS: dict[str, dict[str, Any]] = {
     "fast": dict(iters=4, tol=0.0, oversample=10, solver="randomized"),
-    "balanced": dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE, solver="em"),
+    # tol 0.0, not None: None would read as "not given" and let a configured tol through.
+    "balanced": dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL or 0.0, oversample=DEFAULT_OVERSAMPLE, solver="em"),
     "exact": dict(iters=15, tol=1e-3, oversample=30, solver="em"),
 }
 

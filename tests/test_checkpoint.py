@@ -182,3 +182,45 @@ def test_a_run_whose_scheduler_died_resumes_on_a_new_cluster(setup):
         assert not ck.folder.exists()
     finally:
         second.close()
+
+
+def test_a_checkpoint_keeps_each_blocks_iterations(tmp_path):
+    """Saved and loaded eigenspaces keep the iterations their blocks ran (the attrs and the products count
+    come from them after a resume), on the host and on a GPU backend."""
+    from btfdist.checkpoint import load_task
+    from btfdist.linalg import Eigenspace
+
+    ck = Checkpoint(tmp_path / ".out.zarr.checkpoint")
+    ck.start({"k": 1})
+    rng = np.random.default_rng(0)
+    space = Eigenspace(5, rng.standard_normal(4), np.linalg.qr(rng.standard_normal((4, 2)))[0],
+                       np.array([2.0, 1.0]), 9.0, (7, 3, 7))
+    ck.save("node-0-2", space)
+    assert load_task(ck, "node-0-2").iterations == (7, 3, 7)
+
+
+@pytest.mark.gpu
+def test_a_checkpoint_loaded_on_a_gpu_keeps_the_iterations(tmp_path):
+    pytest.importorskip("cupy")
+    from btfdist.checkpoint import load_task
+    from btfdist.linalg import Eigenspace
+
+    ck = Checkpoint(tmp_path / ".out.zarr.checkpoint")
+    ck.start({"k": 1})
+    ck.save("block-0", Eigenspace(3, np.zeros(4), np.eye(4)[:, :2], np.array([2.0, 1.0]), 5.0, (4,)))
+    assert load_task(ck, "block-0", "cupy").iterations == (4,)
+
+
+@pytest.mark.parametrize("options, message", [
+    (dict(checkpoint=False), "resume needs an output and checkpoints on"),
+    (dict(out=None), "resume needs an output and checkpoints on"),
+    (dict(v="one-pass"), "resume needs V by projection"),
+    (dict(color="ycocg"), "resume is not an option of a colour decorrelation"),
+])
+def test_resume_without_checkpoints_is_refused_not_ignored(setup, options, message):
+    """--resume where no checkpoint can be used is an error before any work, not a silent full run."""
+    tmp_path, _, raw = setup
+    out = options.pop("out", tmp_path / "out.zarr")
+    with pytest.raises(ValueError, match=message):
+        btfdist.compress(raw, out, k=4, resume=True, **options)
+    assert out is None or not out.exists()

@@ -160,6 +160,20 @@ def test_presets_fill_what_is_not_given_and_explicit_options_win(client, raw_sto
         btfdist.compress(raw, k=4, client=client, preset="quick")
 
 
+@pytest.mark.parametrize("preset", ["fast", "balanced", "exact"])
+def test_a_preset_wins_over_the_configured_knobs(raw_store, monkeypatch, preset):
+    """Every knob of a preset is applied even where the config or the environment sets another value (a
+    preset value of None would read as "not given" and let the configured one through)."""
+    from btfdist.api import check_compress_inputs
+    from btfdist.tradeoff import PRESETS
+
+    _, raw = raw_store
+    for key, value in dict(TOL="0.05", ITERS="2", OVERSAMPLE="1", SOLVER="exact").items():
+        monkeypatch.setenv(f"BTFDIST_COMPRESS__{key}", value)
+    options = check_compress_inputs(raw, None, k=4, preset=preset).options
+    assert {key: options[key] for key in PRESETS[preset]} == PRESETS[preset]
+
+
 def test_cli_preset_choices_and_config_defaults_match_the_code():
     from btfdist.cli import compress
     from btfdist.config import resolve
