@@ -349,7 +349,8 @@ def compress(source, out=None, *, k: int | None = None, iters: int | None = None
             total_threads=res.total_threads, host_available=res.available)
         ckpt = check_before_start(out, checkpoint=opts["checkpoint"], resume=opts["resume"], overwrite=False)
         identity = dict(source=inputs.source_name, data=source_fingerprint(source) if ckpt is not None else None,
-                        shape=list(ds["btf"].shape), crop=repr(crop), k=k, iters=opts["iters"], keep=keep,
+                        shape=list(ds["btf"].shape), crop=None if crop is None else crop.record(),  # exact, not a repr
+                        k=k, iters=opts["iters"], keep=keep,
                         split_every=opts["split-every"], seed=opts["seed"], dtype=compute_dtype.name,
                         backend=backend, tf32=bool(opts["tf32"]), tol=opts["tol"], oversample=opts["oversample"],
                         solver=opts["solver"])
