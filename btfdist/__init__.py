@@ -13,7 +13,7 @@ def __getattr__(name):
 
         return BlockPCA
     if name == "open_btf":  # xarray and dask load only when the data model is used
-        from .btf.layout import open_btf
+        from .io.stores import open_btf
 
         return open_btf
     if name in ("compress", "evaluate"):

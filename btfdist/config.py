@@ -1,17 +1,19 @@
-"""btfdist's options through dask.config: package defaults, YAML files and BTFDIST_* variables.
+"""btfdist's options: the one table of every key (:data:`OPTIONS`), and its layers through dask.config.
 
-The package YAML is registered with ``dask.config.update_defaults`` at import; values are read at call time
-(``dask.config.get("btfdist.compress.k")``), so ``dask.config.set`` and files loaded later take effect.
+:data:`OPTIONS` declares, for each key of each section (``compress``, ``cluster``, ``job``), its type, range,
+choices, default and help text. Everything else derives from it: the package defaults registered with
+``dask.config.update_defaults`` at import (``dask.config.get("btfdist.compress.k")``), the checks of every
+layer (:func:`validate`), the command-line options (:mod:`btfdist.cli.options`), the keyword arguments of
+:func:`btfdist.compress` and the constraints of :class:`btfdist.BlockPCA`. The numerical defaults come from
+:mod:`btfdist.linalg.defaults`, where the method's kernels take theirs.
 
-Every value, whether it comes from a file, the environment or an explicit argument, is checked against one
-table, :data:`OPTIONS` (type, range, choices), by :func:`validate`.
-
-Environment variables ``BTFDIST_<SECTION>__<KEY>`` are collected by ``donfig.config_obj.collect_env`` (the
-library behind ``dask.config``, already a dependency of zarr), at call time, and then checked against
-:data:`OPTIONS` like every other layer, so a misspelt key is an error, not an ignored option. One step stays
-here: collect_env types values with ``ast.literal_eval`` whatever the key (``yes`` stays a string, ``1``
-becomes an int even for a boolean key), so :func:`env_options` re-reads each value by its key's type:
-``yes/no/true/false/1/0`` are booleans only for boolean keys, ``null``/``none`` is None only where allowed.
+Values are read at call time, so ``dask.config.set`` and files loaded later take effect. Environment
+variables ``BTFDIST_<SECTION>__<KEY>`` are collected by ``donfig.config_obj.collect_env`` (the library behind
+``dask.config``, already a dependency of zarr), at call time, and then checked against :data:`OPTIONS` like
+every other layer, so a misspelt key is an error, not an ignored option. One step stays here: collect_env
+types values with ``ast.literal_eval`` whatever the key (``yes`` stays a string, ``1`` becomes an int even
+for a boolean key), so :func:`env_options` re-reads each value by its key's type: ``yes/no/true/false/1/0``
+are booleans only for boolean keys, ``null``/``none`` is None only where allowed.
 """
 
 from __future__ import annotations
@@ -26,19 +28,12 @@ from typing import Any, Callable
 import dask.config
 import yaml
 
+from .errors import ConfigError
+from .linalg import defaults as numerics
 from .linalg._validation import ITERS_REASON
+from .model.percolor import COLOR_MODELS
 
-DEFAULTS_PATH = Path(__file__).with_name("btfdist.yaml")
 ENV_PREFIX = "BTFDIST_"
-
-with open(DEFAULTS_PATH) as _f:
-    DEFAULTS: dict = yaml.safe_load(_f)
-dask.config.update_defaults(DEFAULTS)
-
-
-
-class ConfigError(ValueError):
-    """A configuration file or variable that btfdist cannot use."""
 
 
 def _memory_limit(value) -> str | None:
@@ -54,25 +49,26 @@ def _memory_limit(value) -> str | None:
     return None if nbytes > 0 else "a positive size"
 
 
-def _below_one(value) -> str | None:
-    """None if a stopping tolerance (the sine of a principal angle) is below 1, else why not."""
-    return None if value < 1 else "below 1 (it is the sine of a principal angle)"
-
-
 @dataclass(frozen=True)
 class Option:
-    """What one key accepts.
+    """What one key accepts, its default and what it does.
 
     Parameters
     ----------
-    kind : {int, float, bool, str, dict, "size"}
-        The value's type; ``float`` also takes an integer, ``"size"`` a memory size (str or int bytes).
+    kind : {int, float, bool, str, dict, "size", "selection"}
+        The value's type; ``float`` also takes an integer, ``"size"`` a memory size (str or int bytes),
+        ``"selection"`` indices of an axis (a text like ``"0:10,20"``, a slice, an int or a list of ints;
+        checked against the axis when the data is opened).
     nullable : bool
         Whether ``null`` (None) is allowed.
     minimum : number, optional
         Smallest allowed value (excluded when ``exclusive``).
     exclusive : bool
         Whether ``minimum`` itself is excluded.
+    maximum : number, optional
+        Largest allowed value (excluded when ``maximum_exclusive``).
+    maximum_exclusive : bool
+        Whether ``maximum`` itself is excluded.
     choices : tuple of str
         The allowed strings, when there are only a few.
     why : str
@@ -80,15 +76,23 @@ class Option:
     check : callable, optional
         Further check of a value of the right kind: returns None when it is fine, else what the value must
         be (for the message).
+    default : object
+        The package default (what ``dask.config.get`` returns when no layer sets the key).
+    help : str
+        One sentence for ``--help``, the docs and docstrings.
     """
 
     kind: Any
     nullable: bool = False
     minimum: float | None = None
     exclusive: bool = False
+    maximum: float | None = None
+    maximum_exclusive: bool = False
     choices: tuple = ()
     why: str = ""
     check: Callable[[Any], str | None] | None = None
+    default: Any = None
+    help: str = ""
 
     def describe(self) -> str:
         """The accepted values in words, for messages (``"int or null"``).
@@ -103,57 +107,153 @@ class Option:
             names = ["a size like 4GiB", "auto"]
         elif self.kind is dict:
             names = ["a mapping"]
+        elif self.kind == "selection":
+            names = ["indices like 0:10,20"]
         else:
             names = [self.kind.__name__]
         return " or ".join(names + (["null"] if self.nullable else []))
 
 
-# The one table of what every key accepts (keys as in btfdist.yaml).
+_SEED_WHY = "seeds of NumPy's SeedSequence are non-negative"
+
+# The one table of what every key accepts (keys spelled with dashes).
 OPTIONS: dict[str, dict[str, Option]] = {
     "compress": {
-        "k": Option(int, minimum=1),
-        "iters": Option(int, minimum=1, why=ITERS_REASON),
-        "tol": Option(float, nullable=True, minimum=0, check=_below_one),
-        "oversample": Option(int, minimum=0),
-        "solver": Option(str, choices=("em", "randomized", "exact")),
-        "v": Option(str, choices=("projection", "one-pass")),
-        "keep": Option(int, nullable=True, minimum=1),
-        "split-every": Option(int, minimum=2),
-        "merge": Option(str, choices=("tree", "sequential")),
-        "seed": Option(int, minimum=0, why="seeds of NumPy's SeedSequence are non-negative"),
-        "block-cols": Option(int, nullable=True, minimum=1),
-        "dtype": Option(str, choices=("float32", "float64")),
-        "overwrite": Option(bool),
-        "tf32": Option(bool),
-        "reader": Option(str, choices=("auto", "zarr")),
-        "checkpoint": Option(bool),
-        "resume": Option(bool),
+        "k": Option(int, minimum=1, default=120, help="Number of components."),
+        "method": Option(str, default="pca",
+                         help="pca: one factorization of all texels; localpca: after it, clusters of texels with "
+                              "cluster-k components each (Mueller et al. 2003); per-channel: chosen by color."),
+        "preset": Option(str, nullable=True,
+                         help="Knob settings from the trade-off sweep (fast, balanced, exact); options given "
+                              "explicitly win over them, they win over the config and the environment."),
+        "iters": Option(int, minimum=1, why=ITERS_REASON, default=numerics.ITERS,
+                        help="EM-PCA iterations per block, the cap when tol is given; at least 1 (0 would keep "
+                             "each block's random start)."),
+        "tol": Option(float, nullable=True, minimum=0, maximum=1, maximum_exclusive=True, default=numerics.TOL,
+                      why="it is the sine of a principal angle",
+                      help="Stop a block's iterations once its leading-k subspace moves less than this (sine of "
+                           "the largest principal angle between iterates); null: every iteration (also 0)."),
+        "oversample": Option(int, minimum=0, default=numerics.OVERSAMPLE,
+                             help="Extra columns per block; blocks hand k + oversample components to the merges."),
+        "solver": Option(str, choices=numerics.SOLVERS, default=numerics.SOLVER,
+                         help="Per-block solver: em (the seed's), randomized (Halko, QR-normalized power "
+                              "iterations), exact (dense SVD, small blocks)."),
+        "v": Option(str, choices=numerics.V_MODES, default=numerics.V,
+                    help="V by a second pass projecting the data on U, or in one pass from each block's kept "
+                         "coordinates (half the reads; error report estimated)."),
+        "keep": Option(int, nullable=True, minimum=1,
+                       help="Components kept by each merge; null: max(2k, k + oversample)."),
+        "split-every": Option(int, minimum=2, default=numerics.SPLIT_EVERY, help="Children per merge node."),
+        "merge": Option(str, choices=numerics.MERGE_ORDERS, default=numerics.MERGE,
+                        help="Merge order: a tree (split-every children a node) or the seed's sequential chain."),
+        "seed": Option(int, minimum=0, why=_SEED_WHY, default=numerics.SEED,
+                       help="Seed of the EM-PCA starts (each block's is drawn from it and the block index)."),
+        "block-cols": Option(int, nullable=True, minimum=1,
+                             help="Texels per block, rounded to whole chunks; null: from the workers' memory."),
+        "dtype": Option(str, choices=numerics.COMPUTE_DTYPES, default=numerics.DTYPE,
+                        help="Dtype of the large products."),
+        "backend": Option(str, nullable=True, choices=("numpy", "cupy"),
+                          help="Array library of the blocks; null: CuPy on GPU workers, else NumPy."),
+        "tf32": Option(bool, default=False,
+                       help="GPU: float32 products on TF32 tensor cores (faster; error measured in the README)."),
+        "reader": Option(str, choices=("auto", "zarr"), default="auto",
+                         help="auto: read chunk files directly (threads; pinned memory and nvCOMP on GPUs) where "
+                              "the store's layout allows; zarr: through zarr-python."),
+        "target-rmse": Option(float, nullable=True, minimum=0, exclusive=True, why="an ABRDF RMSE to reach is positive",
+                              help="Deliver the smallest rank <= k whose ABRDF RMSE is at most this (estimated in "
+                                   "pass 1, verified in pass 2; a warning if it is not met)."),
+        "energy": Option(float, nullable=True, minimum=0, exclusive=True, maximum=1, why="a fraction in (0, 1], e.g. 0.999",
+                         help="Deliver the smallest rank <= k that captures this fraction (e.g. 0.999) of the "
+                              "centred energy."),
+        "texels": Option("selection", nullable=True,
+                         help="Compress only this texel rectangle Y0:Y1,X0:X1 (reads only the chunks that "
+                              "overlap it)."),
+        "views": Option("selection", nullable=True,
+                        help="Only these views, e.g. 0:10,20 (every chunk holds all directions: saves compute, "
+                             "not reads)."),
+        "lights": Option("selection", nullable=True, help="Only these lights, e.g. 0:40."),
+        "color": Option(str, nullable=True, choices=tuple(COLOR_MODELS),
+                        help="Decorrelate the colour first (the per-channel method); luma gets k components, "
+                             "each chroma channel chroma-k."),
+        "chroma-k": Option(int, nullable=True, minimum=1,
+                           help="With color: components per chroma channel; null: ceil(k / 4)."),
+        "clusters": Option(int, nullable=True, minimum=1, help="LocalPCA: number of clusters C."),
+        "cluster-k": Option(int, nullable=True, minimum=1, help="LocalPCA: components per cluster c (less than k)."),
+        "cluster-iters": Option(int, nullable=True, minimum=1, why=ITERS_REASON,
+                                help=f"LocalPCA: cap on the rounds of k-means and of the local-PCA iteration; "
+                                     f"null: {numerics.CLUSTER_ITERS}."),
+        "cluster-keep": Option(int, nullable=True, minimum=1,
+                               help="LocalPCA: components each block's cluster eigenspace hands to the merges; "
+                                    "null: 2 cluster-k."),
+        "overwrite": Option(bool, default=False, help="Replace an existing output that btfdist wrote."),
+        "checkpoint": Option(bool, default=True,
+                             help="Save finished blocks and merges beside the output (.OUT.checkpoint/) for resume."),
+        "resume": Option(bool, default=False,
+                         help="Continue an interrupted run from its checkpoint beside the output: finished "
+                              "blocks are not recomputed."),
     },
     "cluster": {
-        "workers": Option(int, nullable=True, minimum=1),
-        "threads-per-worker": Option(int, nullable=True, minimum=1),
-        "memory-limit": Option("size", nullable=True, check=_memory_limit),
-        "scheduler": Option(str, nullable=True),
-        "scheduler-file": Option(str, nullable=True),
-        "gpu": Option(bool),
-        "timeout": Option(float, minimum=0, exclusive=True),
-        "progress": Option(bool),
-        "host": Option(str),
-        "dashboard-address": Option(str, nullable=True),
-        "pause-timeout": Option(float, minimum=0, exclusive=True),
-        # Batch-system workers (dask-jobqueue); keys checked by btfdist.cluster.jobqueue_cluster.
-        "jobqueue": Option(dict, nullable=True),
-        # TLS (tls:// addresses): distributed's security settings, as files.
-        "tls-ca-file": Option(str, nullable=True),
-        "tls-cert": Option(str, nullable=True),
-        "tls-key": Option(str, nullable=True),
+        "workers": Option(int, nullable=True, minimum=1,
+                          help="LocalCluster worker processes; null: sized to the machine."),
+        "threads-per-worker": Option(int, nullable=True, minimum=1, help="Threads per LocalCluster worker."),
+        "memory-limit": Option("size", nullable=True, check=_memory_limit, default="auto",
+                               help="Memory limit per LocalCluster worker, e.g. 4GiB; auto: the machine's memory "
+                                    "over the workers."),
+        "scheduler": Option(str, nullable=True,
+                            help="Address of a running scheduler to use, e.g. tcp://10.0.0.5:8786."),
+        "scheduler-file": Option(str, nullable=True, help="Scheduler file of a running scheduler to use."),
+        "gpu": Option(bool, default=False,
+                      help="LocalCUDACluster: one worker per GPU, CuPy blocks (needs btfdist[gpu])."),
+        "timeout": Option(float, minimum=0, exclusive=True, default=10.0,
+                          help="Seconds to wait for a scheduler before failing."),
+        "progress": Option(bool, default=True, help="Text progress bars on stderr."),
+        "host": Option(str, default="127.0.0.1",
+                       help="Interface a LocalCluster's scheduler and workers listen on; 0.0.0.0: every "
+                            "interface."),
+        "dashboard-address": Option(str, nullable=True,
+                                    help="host:port of a LocalCluster's dashboard; null: a free port on host."),
+        "pause-timeout": Option(float, minimum=0, exclusive=True, default=300.0,
+                                help="Seconds every worker may stay paused (out of memory) before the run fails."),
+        "jobqueue": Option(dict, nullable=True,
+                           help="Batch-system workers through dask-jobqueue: a mapping (system: slurm or pbs, "
+                                "jobs, gpus-per-job, ...; deploy/README.md)."),
+        "tls-ca-file": Option(str, nullable=True,
+                              help="TLS: CA certificate (PEM) that signed the scheduler's and workers' certificates."),
+        "tls-cert": Option(str, nullable=True, help="TLS: this client's certificate (PEM)."),
+        "tls-key": Option(str, nullable=True, help="TLS: this client's private key (PEM)."),
     },
     # What a job (jobs/compress.py, `btfdist compress --config FILE`) compresses.
     "job": {
-        "input": Option(str, nullable=True),
-        "output": Option(str, nullable=True),
+        "input": Option(str, nullable=True,
+                        help="Raw BTF store a job compresses (`btfdist compress --config FILE` without RAW)."),
+        "output": Option(str, nullable=True, help="Compressed store it writes."),
     },
 }
+
+#: The package defaults, ``{"btfdist": {section: {key: default}}}``, as dask.config holds them.
+DEFAULTS: dict = {"btfdist": {section: {key: option.default for key, option in keys.items()}
+                              for section, keys in OPTIONS.items()}}
+dask.config.update_defaults(DEFAULTS)
+
+
+def default(section: str, key: str):
+    """The package default of one key.
+
+    Parameters
+    ----------
+    section, key : str
+        As in :data:`OPTIONS` (key spelled with dashes or underscores).
+
+    Returns
+    -------
+    object
+
+    Examples
+    --------
+    >>> default("compress", "split_every")
+    2
+    """
+    return OPTIONS[section][key.replace("_", "-")].default
 
 
 def _check_value(option: Option, value, where: str):
@@ -175,6 +275,8 @@ def _check_value(option: Option, value, where: str):
             raise ConfigError(f"{where} must be a finite number, got {value!r}")
     elif kind is dict:
         ok = isinstance(value, dict)
+    elif kind == "selection":
+        ok = isinstance(value, (str, slice, list, tuple, numbers.Integral)) and not isinstance(value, bool)
     elif kind == "size":
         ok = (isinstance(value, str) or isinstance(value, numbers.Integral)) and not isinstance(value, bool)
         value = int(value) if ok and not isinstance(value, str) else value
@@ -184,9 +286,12 @@ def _check_value(option: Option, value, where: str):
         raise ConfigError(f"{where} must be {option.describe()}, got {value!r}")
     if option.choices and value not in option.choices:
         raise ConfigError(f"{where} must be one of {', '.join(option.choices)}, got {value!r}")
+    why = f" ({option.why})" if option.why else ""
     if option.minimum is not None and (value <= option.minimum if option.exclusive else value < option.minimum):
         bound = f"greater than {option.minimum:g}" if option.exclusive else f"at least {option.minimum:g}"
-        why = f" ({option.why})" if option.why else ""
+        raise ConfigError(f"{where} must be {bound}, got {value!r}{why}")
+    if option.maximum is not None and (value >= option.maximum if option.maximum_exclusive else value > option.maximum):
+        bound = f"below {option.maximum:g}" if option.maximum_exclusive else f"at most {option.maximum:g}"
         raise ConfigError(f"{where} must be {bound}, got {value!r}{why}")
     if option.check is not None:
         problem = option.check(value)
@@ -219,7 +324,7 @@ def validate(options: dict, source: str) -> dict:
     >>> validate({"cluster": {"workers": 0}}, "example")
     Traceback (most recent call last):
     ...
-    btfdist.config.ConfigError: example: cluster.workers must be at least 1, got 0
+    btfdist.errors.ConfigError: example: cluster.workers must be at least 1, got 0
     """
     if not isinstance(options, dict):
         raise ConfigError(f"{source}: expected a mapping of sections (compress, cluster, job), got {type(options).__name__}")

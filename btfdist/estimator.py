@@ -10,7 +10,25 @@ from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_array, check_is_fitted, validate_data
 
-from .linalg import DEFAULT_ITERS, DEFAULT_OVERSAMPLE, DEFAULT_TOL, block_pca
+from .config import OPTIONS
+from .linalg import block_pca, defaults
+
+
+def _compress(name: str):
+    return OPTIONS["compress"][name.replace("_", "-")]
+
+
+def _constraints(name: str) -> list:
+    """scikit-learn's parameter constraints for a key of the ``compress`` options (the one table)."""
+    option = _compress(name)
+    if option.choices:
+        allowed = [StrOptions(set(option.choices))]
+    else:
+        ends = (not option.exclusive, option.maximum is not None and not option.maximum_exclusive)
+        closed = {(True, True): "both", (True, False): "left", (False, True): "right", (False, False): "neither"}
+        kind = numbers.Integral if option.kind is int else numbers.Real
+        allowed = [Interval(kind, option.minimum, option.maximum, closed=closed[ends])]
+    return allowed + ([None] if option.nullable else [])
 
 
 class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator):
@@ -72,23 +90,17 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
 
     _parameter_constraints: dict = {
         "n_components": [Interval(numbers.Integral, 1, None, closed="left"), None],
-        "iters": [Interval(numbers.Integral, 1, None, closed="left")],
-        "tol": [Interval(numbers.Real, 0, 1, closed="left"), None],
-        "oversample": [Interval(numbers.Integral, 0, None, closed="left")],
-        "solver": [StrOptions({"em", "randomized", "exact"})],
-        "v": [StrOptions({"projection", "one-pass"})],
-        "dtype": [StrOptions({"float32", "float64"}), None],
+        **{name: _constraints(name) for name in ("iters", "tol", "oversample", "solver", "v", "dtype", "keep",
+                                                 "merge", "split_every")},
+        "dtype": [StrOptions(set(_compress("dtype").choices)), None],   # None: the data's dtype
         "n_blocks": [Interval(numbers.Integral, 1, None, closed="left"), None],
         "block_size": [Interval(numbers.Integral, 1, None, closed="left"), None],
-        "keep": [Interval(numbers.Integral, 1, None, closed="left"), None],
-        "merge": [StrOptions({"tree", "sequential"})],
-        "split_every": [Interval(numbers.Integral, 2, None, closed="left")],
         "random_state": ["random_state"],
     }
 
-    def __init__(self, n_components=None, *, iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE,
-                 solver="em", v="projection", dtype=None, n_blocks=None, block_size=None, keep=None,
-                 merge="tree", split_every=2, random_state=None):
+    def __init__(self, n_components=None, *, iters=defaults.ITERS, tol=defaults.TOL, oversample=defaults.OVERSAMPLE,
+                 solver=defaults.SOLVER, v=defaults.V, dtype=None, n_blocks=None, block_size=None, keep=None,
+                 merge=defaults.MERGE, split_every=defaults.SPLIT_EVERY, random_state=None):
         self.n_components = n_components
         self.iters = iters
         self.tol = tol

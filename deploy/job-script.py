@@ -3,13 +3,13 @@
     python deploy/job-script.py configs/slurm-gpu.yaml
 
 Nothing is submitted: read the script (the #SBATCH / #PBS directives, the environment lines, the
-``python -m btfdist.cuda_worker`` line with its memory limits) before the first real job.
+``python -m btfdist.runtime.cuda_worker`` line with its memory limits) before the first real job.
 """
 
 import sys
 
 
-from btfdist.cluster import jobqueue_script
+from btfdist.runtime.jobqueue import jobqueue_script
 
 if __name__ == "__main__":
     if len(sys.argv) != 2 or sys.argv[1] in ("-h", "--help"):

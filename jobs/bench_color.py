@@ -36,8 +36,8 @@ def main():
     from distributed import Client, LocalCluster
 
     import btfdist
-    from btfdist.btf.percolor import storage_values
-    from btfdist.btf.synth import write_synthetic
+    from btfdist.model.percolor import storage_values
+    from btfdist.synth.materials import write_synthetic
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp, \

@@ -10,7 +10,7 @@ import tempfile
 
 
 from benchlib.distributed import run, write
-from btfdist.btf.synth import write_synthetic
+from btfdist.synth.materials import write_synthetic
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "results")
 

@@ -24,7 +24,7 @@ def main():
     from distributed import Client, LocalCluster
 
     from btfdist.api import compress
-    from btfdist.btf.synth import write_synthetic
+    from btfdist.synth.materials import write_synthetic
 
     os.makedirs(a.workdir, exist_ok=True)
     raw = os.path.join(a.workdir, f"brick-{a.size}-{a.sampling}.zarr")

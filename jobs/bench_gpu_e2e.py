@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 
-from btfdist.btf.chunks import ChunkStore
-from btfdist.btf.lowrank import write_lowrank
+from btfdist.io.chunks import ChunkStore
+from btfdist.synth.lowrank import write_lowrank
 
 GB = 1e9
 
@@ -123,7 +123,8 @@ def run_svd_compressed(raw, k, threads, check=True):
     import dask
     import dask.array as da
 
-    from btfdist.btf.layout import as_matrix, open_btf
+    from btfdist.model.layout import as_matrix
+    from btfdist.io.stores import open_btf
 
     M = as_matrix(open_btf(raw))
     M = M.map_blocks(cupy.asarray, dtype=M.dtype, meta=cupy.empty((0, 0), dtype=M.dtype))

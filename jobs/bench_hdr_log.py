@@ -1,5 +1,5 @@
 """HDR data (1e-6 .. 1e6) compressed as it is or as log(x + 1e-5), the mapping Bonn's tools use: the error in
-linear radiance for each k (btfdist.tradeoff.hdr_log_effect).
+linear radiance for each k (btfdist.bench.tradeoff.hdr_log_effect).
 
     python jobs/bench_hdr_log.py [--m 600 --n 4000 --ks 2,4,8,16] [--out benchmarks/results/hdr-log-cpu]
 """
@@ -8,7 +8,8 @@ import argparse
 import json
 import os
 
-from btfdist.tradeoff import device_name, hdr_log_effect, hdr_matrix
+from btfdist.bench.hdr import hdr_log_effect, hdr_matrix
+from btfdist.bench.tradeoff import device_name
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 

@@ -66,8 +66,9 @@ def main():
     load_start = os.getloadavg()
 
     import btfdist
-    from btfdist.btf import as_matrix, open_btf
-    from btfdist.btf.synth import MATERIALS, Mosaic, write_synthetic
+    from btfdist.model.layout import as_matrix
+    from btfdist.io.stores import open_btf
+    from btfdist.synth.materials import MATERIALS, Mosaic, write_synthetic
     from btfdist.linalg.localpca import equal_storage_rank, stored_floats
     from sklearn.metrics import adjusted_rand_score
 
@@ -79,7 +80,7 @@ def main():
         raw = os.path.join(tmp, "raw.zarr")
         sampling = a.sampling
         if sampling == "rings19":
-            from btfdist.btf import ring_set
+            from btfdist.model.directions import ring_set
 
             sampling = ring_set([0, 30, 60], [1, 6, 12], name="rings19")
         write_synthetic(raw, material, a.size, sampling, 0, noise=0.01)

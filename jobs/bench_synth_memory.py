@@ -32,7 +32,7 @@ def child(args) -> None:
     """Write one store and print a JSON line with timings and memory."""
     import psutil
 
-    from btfdist.btf.synth import synthesize, write_synthetic
+    from btfdist.synth.materials import synthesize, write_synthetic
 
     rss_before = psutil.Process().memory_info().rss
     start = time.perf_counter()
@@ -105,7 +105,7 @@ def main() -> None:
         child(args)
         return
 
-    from btfdist.btf.directions import direction_set
+    from btfdist.model.directions import direction_set
 
     n = len(direction_set(args.sampling))
     column = n * n * 3 * 4  # bytes per texel, float32 RGB

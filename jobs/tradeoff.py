@@ -12,7 +12,7 @@ import sys
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 
-from btfdist.tradeoff import device_name, load_config, run_sweep
+from btfdist.bench.tradeoff import device_name, load_config, run_sweep
 
 
 def main():

@@ -31,7 +31,7 @@ from matplotlib.figure import Figure
 
 import btfdist
 from btfdist.btf import write_synthetic
-from btfdist.btf.percolor import storage_values
+from btfdist.model.percolor import storage_values
 
 SIZE = int(os.environ.get("WORKED_EXAMPLE_SIZE", 16))   # texels per side
 SAMPLING = "ubo2003"                                       # 81 views x 81 lights

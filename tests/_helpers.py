@@ -67,7 +67,7 @@ def error_lines(stderr: str) -> list[str]:
 
 def raw_dataset(rng, shape=(3, 4, 3, 8, 6)):
     """A small raw BTF Dataset of uniform noise, directions spread over the hemisphere."""
-    from btfdist.btf.layout import make_dataset
+    from btfdist.model.layout import make_dataset
 
     nv, nl = shape[:2]
     data = rng.uniform(0.1, 1.0, shape).astype(np.float32)
@@ -89,7 +89,7 @@ def low_rank_btf(rng, shape=LOW_RANK_SHAPE, spectrum=np.logspace(1, -1, 6)):
         The raw BTF of ``M``.
     """
     from _reference import matrix_with_spectrum
-    from btfdist.btf.layout import make_dataset
+    from btfdist.model.layout import make_dataset
 
     nv, nl, nc, ny, nx = shape
     M, *_ = matrix_with_spectrum(rng, nv * nl * nc, ny * nx, spectrum, mean=rng.uniform(1, 2, nv * nl * nc),

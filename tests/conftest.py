@@ -55,13 +55,13 @@ def xp(request):
 
 @pytest.fixture(autouse=True)
 def _run_logs_in_a_test_folder(tmp_path_factory, monkeypatch):
-    """CLI runs that fail keep their log file (btfdist.cluster.RunLog): keep those out of the system's
+    """CLI runs that fail keep their log file (btfdist.runtime.runlog.RunLog): keep those out of the system's
     temporary folder, for runs in this process (LOG_FOLDER) and in subprocesses (TMPDIR)."""
-    import btfdist.cluster
+    import btfdist.runtime.runlog
 
     logs = tmp_path_factory.getbasetemp() / "run-logs"
     logs.mkdir(exist_ok=True)
-    monkeypatch.setattr(btfdist.cluster, "LOG_FOLDER", str(logs))
+    monkeypatch.setattr(btfdist.runtime.runlog, "LOG_FOLDER", str(logs))
     monkeypatch.setenv("TMPDIR", str(logs))
 
 

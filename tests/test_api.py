@@ -13,7 +13,8 @@ from distributed import Client, LocalCluster
 import btfdist
 from _helpers import LOW_RANK_SHAPE, low_rank_btf, tree_hash
 from _reference import orthonormality_error, rounding_factor, sine_angle, tol
-from btfdist.btf.layout import make_dataset, write_btf
+from btfdist.model.layout import make_dataset
+from btfdist.io.stores import write_btf
 from btfdist.linalg import abrdf_rmse, block_pca, reconstruct
 
 SHAPE = LOW_RANK_SHAPE   # view, light, channel, y, x: m = 60, n = 480
@@ -96,7 +97,7 @@ def test_failure_in_a_task_leaves_no_output(client, tmp_path, rng):
     raw = write_btf(ds.assign(btf=(ds["btf"].dims, data)), tmp_path / "inf.zarr", tile=(4, 20))
     with pytest.raises(ValueError, match=r"\+Inf at view 1, light 2, channel 0, texel y=13, x=7"):
         btfdist.compress(raw, tmp_path / "out.zarr", k=3, client=client)
-    # No output, and no checkpoint: a failure on the input takes back the one the run made (btfdist.checkpoint).
+    # No output, and no checkpoint: a failure on the input takes back the one the run made (btfdist.runtime.checkpoint).
     assert sorted(p.name for p in tmp_path.iterdir()) == ["inf.zarr"]
 
 
@@ -190,13 +191,14 @@ def test_a_store_opened_by_a_relative_path_reads_from_another_directory(raw_stor
     with dask.config.set(scheduler="threads"):
         values = ds["btf"].values
     np.testing.assert_array_equal(values.reshape(M.shape), M)
-    from btfdist.btf.layout import absolute
+    from btfdist.io.stores import absolute
 
     assert absolute(os.path.relpath(raw, elsewhere)) == raw
 
 
 def test_written_v_is_checked_against_pass_2(client, raw_store, tmp_path):
-    from btfdist.btf.compressed import WrittenDataError, check_written_v, v_norm_tolerance
+    from btfdist.errors import WrittenDataError
+    from btfdist.io.compressed import check_written_v, v_norm_tolerance
 
     M, raw = raw_store
     out = tmp_path / "c.zarr"
@@ -212,3 +214,47 @@ def test_written_v_is_checked_against_pass_2(client, raw_store, tmp_path):
     with pytest.raises(WrittenDataError, match=r"V as read back from .*c.zarr does not match pass 2: component 0 "
                                                r"has squared norm .*, expected 1"):
         check_written_v(out, S, np.float32)
+
+
+# --------------------------------------------------------------------------------------------------------
+# a Client already current (notebooks): errors raised inside the run reach the caller as they are
+
+
+def _clients_in_this_process():
+    from distributed.client import _global_clients
+
+    return sorted(id(c) for c in _global_clients.values() if c.status == "running")
+
+
+def test_an_error_inside_compress_with_a_current_client_is_raised_as_it_is(client, tmp_path, rng):
+    """With a Client current and no ``client=``, a ValueError raised inside the run (NaN in the data, seen by
+    a block task) reaches the caller unchanged; no second cluster is started (the bug: the lookup of the
+    current client swallowed it and `generator didn't stop after throw()` came out instead)."""
+    _, ds = low_rank_btf(rng)
+    ds["btf"][1, 2, 0, 3, 4] = np.nan
+    raw = write_btf(ds, tmp_path / "nan.zarr", tile=(4, 20))
+    with client.as_current():
+        before = _clients_in_this_process()
+        with pytest.raises(ValueError, match=r"1 non-finite value\(s\); the first is NaN at view 1, light 2"):
+            btfdist.compress(raw, tmp_path / "c.zarr", k=3, block_cols=160)
+        assert _clients_in_this_process() == before, "compress started a cluster of its own"
+        # the same client still serves the next call
+        out = btfdist.compress(ds.where(np.isfinite(ds["btf"]), 0.5), k=3, block_cols=160)
+    assert out.sizes["component"] == 3
+    assert not (tmp_path / "c.zarr").exists()
+
+
+def test_an_error_inside_evaluate_with_a_current_client_is_raised_as_it_is(client, raw_store, tmp_path):
+    """evaluate the same way: a WorkerMemoryError (a ValueError) found once the client is in use, here on
+    a worker whose process alone uses more than its 20 MiB limit."""
+    from btfdist.errors import WorkerMemoryError
+
+    _, raw = raw_store
+    out = btfdist.compress(raw, tmp_path / "c.zarr", k=3, client=client, block_cols=160)
+    with LocalCluster(n_workers=1, threads_per_worker=1, memory_limit="20MiB", dashboard_address=None) as small, \
+            Client(small) as current:
+        before = _clients_in_this_process()
+        with pytest.raises(WorkerMemoryError, match="evaluate block"):
+            btfdist.evaluate(raw, out)
+        assert _clients_in_this_process() == before, "evaluate started a cluster of its own"
+        assert current.status == "running"

@@ -16,7 +16,8 @@ import zarr
 from _helpers import tree_hash
 from click.testing import CliRunner
 
-from btfdist.btf.layout import make_dataset, write_btf
+from btfdist.model.layout import make_dataset
+from btfdist.io.stores import write_btf
 from btfdist.cli import main
 
 SHAPE = (3, 4, 3, 8, 6)
@@ -54,7 +55,7 @@ def _compressed(tmp, rng):
 
 
 def _dfmf(tmp, rng):
-    from btfdist.btf.dfmf import export_dfmf
+    from btfdist.io.dfmf import export_dfmf
 
     return export_dfmf(xr.open_zarr(_compressed(tmp, rng), consolidated=False), tmp / "c.dfmf")
 

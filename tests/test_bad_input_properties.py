@@ -9,9 +9,13 @@ import xarray as xr
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from btfdist.btf.dfmf import DFMFError, export_dfmf, import_dfmf
-from btfdist.btf.layout import BTFFormatError, make_dataset, open_btf, write_btf
-from btfdist.config import ConfigError, validate
+from btfdist.errors import DFMFError
+from btfdist.io.dfmf import export_dfmf, import_dfmf
+from btfdist.errors import BTFFormatError
+from btfdist.model.layout import make_dataset
+from btfdist.io.stores import open_btf, write_btf
+from btfdist.errors import ConfigError
+from btfdist.config import validate
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
@@ -113,7 +117,7 @@ def test_config_validation_accepts_or_names_the_key(options):
 def test_index_range_parsing(text):
     import click
 
-    from btfdist.cli import _range
+    from btfdist.cli.data import _range
 
     try:
         value = _range(text)

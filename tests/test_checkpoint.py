@@ -16,9 +16,9 @@ from dask.utils import key_split
 from distributed import Client, get_task_stream
 
 import btfdist
-from btfdist.btf.layout import write_btf
-from btfdist.checkpoint import (Checkpoint, CheckpointError, check_before_start, checkpoint_path,
-                                source_fingerprint)
+from btfdist.io.stores import write_btf
+from btfdist.runtime.checkpoint import Checkpoint, check_before_start, checkpoint_path, source_fingerprint
+from btfdist.errors import CheckpointError
 from btfdist.linalg.eigenspace import Eigenspace
 from _helpers import BIN, Cluster, assert_one_error_line, env_with, low_rank_btf
 
@@ -187,7 +187,7 @@ def test_a_run_whose_scheduler_died_resumes_on_a_new_cluster(setup):
 def test_a_checkpoint_keeps_each_blocks_iterations(tmp_path):
     """Saved and loaded eigenspaces keep the iterations their blocks ran (the attrs and the products count
     come from them after a resume), on the host and on a GPU backend."""
-    from btfdist.checkpoint import load_task
+
     from btfdist.linalg import Eigenspace
 
     ck = Checkpoint(tmp_path / ".out.zarr.checkpoint")
@@ -196,19 +196,19 @@ def test_a_checkpoint_keeps_each_blocks_iterations(tmp_path):
     space = Eigenspace(5, rng.standard_normal(4), np.linalg.qr(rng.standard_normal((4, 2)))[0],
                        np.array([2.0, 1.0]), 9.0, (7, 3, 7))
     ck.save("node-0-2", space)
-    assert load_task(ck, "node-0-2").iterations == (7, 3, 7)
+    assert ck.load_on("node-0-2").iterations == (7, 3, 7)
 
 
 @pytest.mark.gpu
 def test_a_checkpoint_loaded_on_a_gpu_keeps_the_iterations(tmp_path):
     pytest.importorskip("cupy")
-    from btfdist.checkpoint import load_task
+
     from btfdist.linalg import Eigenspace
 
     ck = Checkpoint(tmp_path / ".out.zarr.checkpoint")
     ck.start({"k": 1})
     ck.save("block-0", Eigenspace(3, np.zeros(4), np.eye(4)[:, :2], np.array([2.0, 1.0]), 5.0, (4,)))
-    assert load_task(ck, "block-0", "cupy").iterations == (4,)
+    assert ck.load_on("block-0", "cupy").iterations == (4,)
 
 
 @pytest.mark.parametrize("options, message", [

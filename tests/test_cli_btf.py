@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from btfdist.btf import open_btf
+from btfdist.io.stores import open_btf
 from btfdist.cli import main
 
 
@@ -47,7 +47,7 @@ def test_help(run, args):
 
 
 def test_material_choices_match_the_library():
-    from btfdist.btf.synth import MATERIALS
+    from btfdist.synth.materials import MATERIALS
 
     option = next(p for p in main.commands["synth"].params if p.name == "material")
     assert list(option.type.choices) == list(MATERIALS)

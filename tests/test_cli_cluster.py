@@ -17,7 +17,8 @@ import xarray as xr
 
 from _helpers import BIN, Cluster, assert_one_error_line, env_with, report_lines, run_cli, synth
 from _reference import orthonormality_error, rounding_factor, tol
-from btfdist.btf.layout import make_dataset, write_btf
+from btfdist.model.layout import make_dataset
+from btfdist.io.stores import write_btf
 
 LINUX_PROC = pytest.mark.skipif(not Path("/proc/self/cwd").exists(), reason="needs /proc/self/cwd (Linux)")
 
@@ -189,7 +190,7 @@ def test_a_tls_scheduler_without_a_security_config_is_one_line(tmp_path, dirs, t
         tls_env = env_with(logs, DASK_DISTRIBUTED__COMM__TLS__CA_FILE=str(cert),
                            DASK_DISTRIBUTED__COMM__TLS__CLIENT__CERT=str(cert),
                            DASK_DISTRIBUTED__COMM__TLS__CLIENT__KEY=str(key))
-        probe = ("from btfdist.cluster import make_client\n"
+        probe = ("from btfdist.runtime.client import make_client\n"
                  f"c = make_client(scheduler_file={str(tls.file)!r})\n"
                  "print(c.scheduler.address)\nc.close()\n")
         p = subprocess.run([sys.executable, "-c", probe], env=tls_env, capture_output=True, text=True, timeout=120)

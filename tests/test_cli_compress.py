@@ -12,7 +12,7 @@ import pytest
 import xarray as xr
 from click.testing import CliRunner
 
-from btfdist.btf.layout import write_btf
+from btfdist.io.stores import write_btf
 from btfdist.cli import main
 from _helpers import LOW_RANK_SHAPE, low_rank_btf, run_cli, tree_hash
 

@@ -1,4 +1,4 @@
-"""btfdist.cluster on real LocalClusters: the dashboard, where the cluster listens, the memory check, the
+"""btfdist.runtime.client on real LocalClusters: the dashboard, where the cluster listens, the memory check, the
 watch on paused workers, and where a command-line run's logs go."""
 
 import logging
@@ -15,8 +15,11 @@ from distributed import Client, LocalCluster
 from distributed.diagnostics.plugin import WorkerPlugin
 
 import btfdist
-from btfdist.btf.layout import write_btf
-from btfdist.cluster import RunLog, WorkerMemoryError, WorkerResources, dashboard_link, make_client
+from btfdist.io.stores import write_btf
+from btfdist.runtime.runlog import RunLog
+from btfdist.errors import WorkerMemoryError
+from btfdist.runtime.resources import WorkerResources
+from btfdist.runtime.client import dashboard_link, make_client
 from _helpers import low_rank_btf
 
 
@@ -96,7 +99,7 @@ def test_workers_paused_on_memory_fail_the_run_after_the_timeout(tmp_path, rng, 
             btfdist.compress(raw, tmp_path / "out.zarr", k=3, client=c, cluster={"pause-timeout": 3},
                              progress=progress)
         assert time.monotonic() - start < 120
-    # No output; pass 1's checkpoint stays for --resume (btfdist.checkpoint).
+    # No output; pass 1's checkpoint stays for --resume (btfdist.runtime.checkpoint).
     assert sorted(p.name for p in tmp_path.iterdir()) == [".out.zarr.checkpoint", "raw.zarr"]
 
 

@@ -12,7 +12,7 @@ from distributed import Client, LocalCluster
 import btfdist
 from _helpers import error_lines, low_rank_btf, run_cli
 from _reference import orthonormality_error, rounding_factor, sine_angle, tol
-from btfdist.btf.layout import write_btf
+from btfdist.io.stores import write_btf
 from btfdist.linalg import block_pca
 
 
@@ -149,7 +149,7 @@ def test_bench_tradeoff_writes_table_json_and_plot(tmp_path):
 
 
 def test_presets_fill_what_is_not_given_and_explicit_options_win(client, raw_store):
-    from btfdist.tradeoff import PRESETS
+    from btfdist.options import PRESETS
 
     _, raw = raw_store
     fast = btfdist.compress(raw, k=4, client=client, block_cols=160, preset="fast", oversample=3)
@@ -165,20 +165,20 @@ def test_a_preset_wins_over_the_configured_knobs(raw_store, monkeypatch, preset)
     """Every knob of a preset is applied even where the config or the environment sets another value (a
     preset value of None would read as "not given" and let the configured one through)."""
     from btfdist.api import check_compress_inputs
-    from btfdist.tradeoff import PRESETS
+    from btfdist.options import PRESETS
 
     _, raw = raw_store
     for key, value in dict(TOL="0.05", ITERS="2", OVERSAMPLE="1", SOLVER="exact").items():
         monkeypatch.setenv(f"BTFDIST_COMPRESS__{key}", value)
     options = check_compress_inputs(raw, None, k=4, preset=preset).options
-    assert {key: options[key] for key in PRESETS[preset]} == PRESETS[preset]
+    assert {key: getattr(options, key) for key in PRESETS[preset]} == PRESETS[preset]
 
 
 def test_cli_preset_choices_and_config_defaults_match_the_code():
-    from btfdist.cli import compress
+    from btfdist.cli.compress import compress
     from btfdist.config import resolve
     from btfdist.linalg import DEFAULT_ITERS, DEFAULT_OVERSAMPLE, DEFAULT_TOL
-    from btfdist.tradeoff import PRESETS
+    from btfdist.options import PRESETS
 
     choices = next(o for o in compress.params if o.name == "preset").type.choices
     assert list(choices) == list(PRESETS)
@@ -189,7 +189,7 @@ def test_cli_preset_choices_and_config_defaults_match_the_code():
 
 @pytest.mark.parametrize("name", ["tradeoff.yaml", "tradeoff-gpu.yaml"])
 def test_the_shipped_sweep_configs_define_every_part(name):
-    from btfdist.tradeoff import _settings as settings, default_config_path, load_config
+    from btfdist.bench.tradeoff import _settings as settings, default_config_path, load_config
 
     config = load_config(default_config_path().with_name(name))
     assert {"btf", "spectra", "sweep", "n_blocks"} <= set(config)
@@ -202,6 +202,6 @@ def test_examples_in_the_knobs_docstrings_hold():
     import doctest
     import importlib
 
-    for module in map(importlib.import_module, ("btfdist.linalg.block_pca", "btfdist.tradeoff")):
+    for module in map(importlib.import_module, ("btfdist.linalg.block_pca", "btfdist.bench.tradeoff")):
         result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
         assert result.attempted > 0 and result.failed == 0, module.__name__

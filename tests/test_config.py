@@ -5,10 +5,11 @@ from pathlib import Path
 import dask
 import pytest
 
-from btfdist.config import ConfigError, env_options, load_file, resolve
+from btfdist.errors import ConfigError
+from btfdist.config import env_options, load_file, resolve
 
 # Option files for compress/evaluate; sweep definitions (a top-level `tradeoff:` section, read by
-# btfdist.tradeoff) are checked in tests/test_compress_knobs.py.
+# btfdist.bench.tradeoff) are checked in tests/test_compress_knobs.py.
 CONFIGS = [p for p in sorted((Path(__file__).parents[1] / "configs").glob("*.yaml"))
            if not p.read_text().lstrip("#\n ").startswith("tradeoff:") and "\ntradeoff:" not in p.read_text()]
 
@@ -130,7 +131,8 @@ def test_numpy_integers_are_integers():
 
 
 def test_make_client_checks_its_arguments_before_starting_anything():
-    from btfdist.cluster import ClusterError, make_client
+    from btfdist.errors import ClusterError
+    from btfdist.runtime.client import make_client
 
     with pytest.raises(ConfigError, match="make_client: cluster.workers must be at least 1, got 0"):
         make_client(workers=0)

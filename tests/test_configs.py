@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 import xarray as xr
 
-from btfdist.cluster import jobqueue_options
-from btfdist.config import ConfigError, load_file
+from btfdist.runtime.jobqueue import jobqueue_options
+from btfdist.errors import ConfigError
+from btfdist.config import load_file
 from _helpers import Cluster, env_with, synth
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -3,7 +3,7 @@ configs/, checked for their GPU directives, then submitted to stand-in sbatch/qs
 (tests/standin/, first on PATH) that start each script as a local process and cancel it, so that the script's
 own worker command joins the scheduler and a small compress finishes.
 
-There is no GPU here: the stand-in swaps the job's `python -m btfdist.cuda_worker` (dask cuda worker, one
+There is no GPU here: the stand-in swaps the job's `python -m btfdist.runtime.cuda_worker` (dask cuda worker, one
 worker per GPU) for `python -m distributed.cli.dask_worker --nworkers <GPUs>` and drops --device-memory-limit
 (tests/standin/sbatch says so); everything else in the script runs as written."""
 
@@ -18,8 +18,8 @@ import pytest
 import xarray as xr
 import yaml
 
-from btfdist.cluster import jobqueue_script
-from btfdist.cuda_worker import known_arguments
+from btfdist.runtime.jobqueue import jobqueue_script
+from btfdist.runtime.cuda_worker import known_arguments
 from _helpers import env_with, synth
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,11 +37,11 @@ def test_job_scripts_ask_for_gpus_and_start_one_cuda_worker(name, directives):
     for pattern in directives:
         assert re.search(pattern, script, re.M), (pattern, script)
     assert "source ~/btfdist-env/bin/activate" in script.splitlines()     # the environment, before the worker
-    worker = [line for line in script.splitlines() if "-m btfdist.cuda_worker" in line]
+    worker = [line for line in script.splitlines() if "-m btfdist.runtime.cuda_worker" in line]
     assert len(worker) == 1, script                                       # one dask cuda worker per job
     # 4 workers (one per GPU) of 2 threads, 60 GiB host memory and 70 GiB device memory each; click keeps the
     # last --nthreads / --memory-limit, which are these.
-    assert worker[0].startswith("python -m btfdist.cuda_worker tcp://")
+    assert worker[0].startswith("python -m btfdist.runtime.cuda_worker tcp://")
     assert worker[0].endswith("--nthreads 2 --memory-limit 60.00GiB --device-memory-limit 70.00GiB")
     assert str(Path("~/btfdist-logs").expanduser()) in script           # batch systems do not expand ~
 
@@ -91,7 +91,7 @@ def test_jobqueue_config_runs_through_stand_in_batch_commands(tmp_path, name, di
     assert r.returncode == 0, r.stderr + "".join(p.read_text() for p in jobs.glob("job-*.log"))
     assert xr.open_zarr(tmp_path / "out.zarr", consolidated=False)["S"].size == 3
     submitted = (jobs / "job-0.submitted.sh").read_text()
-    assert directive in submitted.splitlines() and "-m btfdist.cuda_worker" in submitted
+    assert directive in submitted.splitlines() and "-m btfdist.runtime.cuda_worker" in submitted
     log = (jobs / "job-0.log").read_text()
     assert "environment ready" in log and log.count("Registered to") == 2, log   # 2 workers ("GPUs") joined
     # The client closed the cluster: dask-jobqueue cancelled the job, and its processes ended.
@@ -109,7 +109,7 @@ def test_jobqueue_config_runs_through_stand_in_batch_commands(tmp_path, name, di
 @pytest.mark.timeout(400)
 def test_the_generated_gpu_job_runs_dask_cuda_worker(tmp_path):
     """On a GPU machine the stand-in runs the script as written (STANDIN_KEEP_GPU): `python -m
-    btfdist.cuda_worker` starts dask cuda worker with the options dask-jobqueue wrote, and the compress runs on
+    btfdist.runtime.cuda_worker` starts dask cuda worker with the options dask-jobqueue wrote, and the compress runs on
     CuPy."""
     jobs, logs = tmp_path / "jobs", tmp_path / "tmp"
     logs.mkdir()
@@ -122,4 +122,4 @@ def test_the_generated_gpu_job_runs_dask_cuda_worker(tmp_path):
                        timeout=360)
     assert r.returncode == 0, r.stderr + "".join(p.read_text() for p in jobs.glob("job-*.log"))
     assert '"backend": "cupy"' in r.stdout
-    assert "-m btfdist.cuda_worker" in (jobs / "job-0.sh").read_text()      # not swapped
+    assert "-m btfdist.runtime.cuda_worker" in (jobs / "job-0.sh").read_text()      # not swapped

@@ -72,12 +72,12 @@ ITEMS = public_items()
 
 def test_the_walk_finds_the_public_api():
     """The walk is not empty and reaches every layer (a change to it that found nothing would pass)."""
-    for expected in ("btfdist.api.compress", "btfdist.linalg.project.finish_pca", "btfdist.btf.compressed.open_compressed",
-                     "btfdist.btf.output.write_store", "btfdist.graph.blocks.auto_block_columns",
+    for expected in ("btfdist.api.compress", "btfdist.linalg.project.finish_pca", "btfdist.io.compressed.open_compressed",
+                     "btfdist.io.output.write_store", "btfdist.graph.blocks.auto_block_columns",
                      "btfdist.estimator.BlockPCA.fit"):
         assert expected in ITEMS
     assert len(ITEMS) > 100
-    assert not [name for name in ITEMS if ".bench." in name]   # benchmarks live in jobs/, not the package
+    assert not [name for name in ITEMS if "benchlib" in name]   # benchmark scripts live in jobs/, not the package
     stale = sorted(set(NOT_YET) - set(ITEMS))
     assert not stale, f"NOT_YET names items that no longer exist: {stale}"
 

@@ -6,7 +6,7 @@ from sklearn.decomposition import PCA
 from sklearn.utils.estimator_checks import check_estimator
 
 from _reference import matrix_with_spectrum, rounding_factor, tol
-from btfdist import BlockPCA
+from btfdist.estimator import BlockPCA
 
 
 def test_check_estimator_passes_in_full():

@@ -14,7 +14,7 @@ from distributed import Client
 from distributed.diagnostics.plugin import WorkerPlugin
 
 import btfdist
-from btfdist.btf.layout import write_btf
+from btfdist.io.stores import write_btf
 from _helpers import Cluster, low_rank_btf
 
 TESTS = Path(__file__).parent

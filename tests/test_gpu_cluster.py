@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from _reference import rounding_factor, sine_angle, tol
-from btfdist.btf.layout import write_btf
+from btfdist.io.stores import write_btf
 from btfdist.linalg import block_pca
 from _helpers import low_rank_btf
 

@@ -10,9 +10,12 @@ from sklearn.metrics import adjusted_rand_score
 
 from _helpers import error_lines, hidden_siblings, run_cli, tree_hash
 import btfdist
-from btfdist.btf import as_matrix, open_btf, ring_set, write_synthetic
-from btfdist.btf.decode import decode
-from btfdist.btf.synth import Material, Mosaic
+from btfdist.model.layout import as_matrix
+from btfdist.io.stores import open_btf
+from btfdist.model.directions import ring_set
+from btfdist.synth.materials import write_synthetic
+from btfdist.model.decode import decode
+from btfdist.synth.materials import Material, Mosaic
 from btfdist.linalg.localpca import equal_storage_rank
 
 SIZE = 16
@@ -130,7 +133,7 @@ def test_a_cluster_too_small_after_clustering_writes_nothing(tmp_path, client, r
     (["--clusters", "257", "--cluster-k", "1"], "clusters=257 is more than the 256 texels"),
     (["--clusters", "100", "--cluster-k", "2"], "cluster_k=2 is larger than a cluster can hold"),
     (["--clusters", "3", "--cluster-k", "8"], "cluster_k=8 must be less than k=8"),
-    (["--clusters", "3"], "--method localpca needs --clusters and --cluster-k"),
+    (["--clusters", "3"], "method 'localpca' needs clusters and cluster_k (CLI: --clusters C --cluster-k c)"),
 ])
 def test_bad_options_are_one_line_errors_and_leave_nothing(raw, tmp_path, options, message):
     out = tmp_path / "out.zarr"

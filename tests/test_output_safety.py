@@ -28,8 +28,9 @@ import zarr
 from _helpers import (BIN, all_hidden, compressed_dataset, error_lines, hidden_siblings, raw_dataset, run_cli,
                       tree_hash)
 
-from btfdist.btf.compressed import write_compressed
-from btfdist.btf.layout import make_dataset, open_btf, write_btf
+from btfdist.io.compressed import write_compressed
+from btfdist.model.layout import make_dataset
+from btfdist.io.stores import open_btf, write_btf
 
 
 def _raw(folder: Path, rng, name="raw.zarr") -> Path:
@@ -43,7 +44,7 @@ def _compressed(folder: Path, rng, name="c.zarr") -> Path:
 
 
 def _dfmf(folder: Path, rng, name="c.btf") -> Path:
-    from btfdist.btf.dfmf import export_dfmf
+    from btfdist.io.dfmf import export_dfmf
 
     return export_dfmf(compressed_dataset(rng), folder / name)
 
@@ -238,14 +239,14 @@ def _api_write_btf(tmp, rng):
 
 
 def _api_rechunk(tmp, rng):
-    from btfdist.btf.rechunk import rechunk_to_columns
+    from btfdist.io.rechunk import rechunk_to_columns
 
     raw = _raw(tmp, rng)
     return lambda: rechunk_to_columns(raw, raw, overwrite=True), r"it is the input .*raw.zarr"
 
 
 def _api_export_dfmf(tmp, rng):
-    from btfdist.btf.dfmf import export_dfmf
+    from btfdist.io.dfmf import export_dfmf
 
     comp = _compressed(tmp, rng)
     return lambda: export_dfmf(xr.open_zarr(comp, consolidated=False), comp / "U" / "x.btf"), \
@@ -253,7 +254,8 @@ def _api_export_dfmf(tmp, rng):
 
 
 def _api_write_decoded(tmp, rng):
-    from btfdist.btf.decode import decode, write_decoded
+    from btfdist.model.decode import decode
+    from btfdist.viz.decoded import write_decoded
 
     comp = _compressed(tmp, rng)
     return lambda: write_decoded(decode(xr.open_zarr(comp, consolidated=False)), comp / "x.npy"), \
@@ -261,7 +263,7 @@ def _api_write_decoded(tmp, rng):
 
 
 def _api_import_images(tmp, rng):
-    from btfdist.btf.images import import_images
+    from btfdist.io.images import import_images
 
     src = _images(tmp / "images", rng)
     archive = tmp / "images.zip"
@@ -272,7 +274,7 @@ def _api_import_images(tmp, rng):
 
 
 def _api_import_dfmf(tmp, rng):
-    from btfdist.btf.dfmf import import_dfmf
+    from btfdist.io.dfmf import import_dfmf
 
     src = _dfmf(tmp, rng)
     return lambda: write_compressed(import_dfmf(src), src, overwrite=True), r"it is the input .*c.btf"
@@ -283,7 +285,7 @@ API_CASES = {name[len("_api_"):]: fn for name, fn in sorted(globals().items()) i
 
 @pytest.mark.parametrize("case", sorted(API_CASES))
 def test_python_callers_are_protected(case, tmp_path, rng):
-    from btfdist.btf.output import OutputError
+    from btfdist.errors import OutputError
 
     call, message = API_CASES[case](tmp_path, rng)
     before = _snapshot(tmp_path)
@@ -359,7 +361,7 @@ def test_interrupt_in_pass_2_cleans_up(long_raw, tmp_path, how, exit_code, line)
     assert proc.returncode == exit_code, stderr
     assert stderr.strip().splitlines()[-1] == line and error_lines(stderr) == [line], stderr
     assert "Traceback" not in stderr  # neither the CLI nor its workers died mid-write
-    # No output, no .out.zarr.scratch-* / .partial-*; pass 1's checkpoint stays for --resume (btfdist.checkpoint).
+    # No output, no .out.zarr.scratch-* / .partial-*; pass 1's checkpoint stays for --resume (btfdist.runtime.checkpoint).
     assert os.listdir(tmp_path) == [".out.zarr.checkpoint"]
     assert (tmp_path / ".out.zarr.checkpoint" / "run.json").is_file()
     assert tree_hash(long_raw) == before
@@ -391,7 +393,7 @@ def test_the_run_after_a_sigkill_removes_its_leftovers(long_raw, tmp_path):
 _KILL_BETWEEN_RENAMES = """
 import os, signal, sys
 from pathlib import Path
-from btfdist.btf.synth import write_synthetic
+from btfdist.synth.materials import write_synthetic
 
 out = Path(sys.argv[1])
 real_rename = os.rename
@@ -520,7 +522,7 @@ def test_a_failed_pass_returns_only_once_its_tasks_stopped(tmp_path):
     import dask
     from distributed import Client, LocalCluster
 
-    from btfdist import progress
+    from btfdist.runtime import progress
 
     late = tmp_path / "late.txt"
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0") as cluster, \
@@ -542,7 +544,8 @@ def _temporary(out: Path, kind: str, **writer) -> Path:
 
 
 def test_clean_leftovers_removes_only_what_dead_writers_of_this_host_left(tmp_path):
-    from btfdist.btf.output import LeftoverWarning, clean_leftovers
+    from btfdist.errors import LeftoverWarning
+    from btfdist.io.output import clean_leftovers
 
     out = tmp_path / "out.zarr"
     out.mkdir()

@@ -1,4 +1,4 @@
-"""Watching a run: btfdist.progress on its own (a fake clock, a text stream, a terminal bar) and on a real
+"""Watching a run: btfdist.runtime.progress on its own (a fake clock, a text stream, a terminal bar) and on a real
 LocalCluster, and the dashboard's status page and task stream fetched over HTTP while a compress runs."""
 
 import io
@@ -13,9 +13,9 @@ import pytest
 from distributed import Client, LocalCluster
 
 import btfdist
-from btfdist import progress
-from btfdist.btf.layout import write_btf
-from btfdist.cluster import dashboard_link
+from btfdist.runtime import progress
+from btfdist.io.stores import write_btf
+from btfdist.runtime.client import dashboard_link
 from _helpers import low_rank_btf
 
 

@@ -12,7 +12,8 @@ from distributed import Client, LocalCluster
 
 import btfdist
 from _reference import matrix_with_spectrum, rounding_factor, tol
-from btfdist.btf.layout import make_dataset, write_btf
+from btfdist.model.layout import make_dataset
+from btfdist.io.stores import write_btf
 
 SHAPE = (4, 5, 3, 16, 12)   # view, light, channel, y, x: m = 60, n = 192
 SPECTRUM = 2.0 ** -np.arange(12) * 10   # gaps of 2: every rank's error is well separated from the next
@@ -88,7 +89,7 @@ def test_evaluate_plots_and_prefix_errors(client, raw, tmp_path):
 def test_evaluate_plots_refuses_an_input_before_work(client, raw, tmp_path):
     M, path = raw
     btfdist.compress(path, tmp_path / "c.zarr", k=2, client=client)
-    with pytest.raises(btfdist.btf.output.OutputError, match="inside the input"):
+    with pytest.raises(btfdist.errors.OutputError, match="inside the input"):
         btfdist.evaluate(path, tmp_path / "c.zarr", client=client, plots=path / "plots")
     assert not (path / "plots").exists()
     (tmp_path / "file").write_text("x")
@@ -149,7 +150,7 @@ def test_energy_target(client, raw, tmp_path):
 def test_target_not_met_warns_and_records_by_how_much(client, raw, tmp_path):
     M, path = raw
     exact, _ = exact_rank_errors(M)
-    with pytest.warns(btfdist.scene.TargetWarning, match="not met"):
+    with pytest.warns(btfdist.errors.TargetWarning, match="not met"):
         out = btfdist.compress(path, None, k=3, target_rmse=exact[6], client=client, dtype="float64")
     sel = out.attrs["rank_selection"]
     assert not sel["met"] and sel["k"] == 3 and sel["k_estimate"] is None
@@ -159,7 +160,7 @@ def test_target_not_met_warns_and_records_by_how_much(client, raw, tmp_path):
 
 def test_choose_rank_says_when_the_estimate_missed():
     from btfdist.linalg.metrics import ErrorTerms
-    from btfdist.scene import Target, choose_rank
+    from btfdist.pipeline.targets import Target, choose_rank
 
     # One column of 4 rows, components 3, 2, 1 and a residual of 0.5^2: prefix residuals 14.25, 5.25, 1.25, 0.25.
     S = np.array([3.0, 2.0, 1.0])
@@ -183,7 +184,7 @@ def test_a_target_with_v_in_one_pass_from_the_environment_fails_before_any_work(
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(target_rmse=-1.0), "positive"), (dict(target_rmse=float("nan")), "positive"),
+    (dict(target_rmse=-1.0), "positive"), (dict(target_rmse=float("nan")), "finite"),
     (dict(energy=1.5), r"\(0, 1\]"), (dict(energy=0.9, target_rmse=0.1), "not both"),
 ])
 def test_bad_targets_fail_before_any_work(raw, tmp_path, kwargs, match):
@@ -218,7 +219,7 @@ def thread_client():
 
 
 def counting_reads(monkeypatch):
-    from btfdist.btf.chunks import ChunkStore
+    from btfdist.io.chunks import ChunkStore
 
     reads = []
     original = ChunkStore._read_file
@@ -252,7 +253,7 @@ def test_crop_reads_only_the_chunks_it_needs(thread_client, tiled_raw, tmp_path,
 
 
 def test_cropped_model_reproduces_the_crop_and_evaluate_and_decode_follow_it(client, tiled_raw, tmp_path):
-    from btfdist.btf.decode import decode
+    from btfdist.model.decode import decode
 
     raw5, path = tiled_raw
     views, lights = [0, 2, 3], [1, 4]
@@ -342,7 +343,7 @@ def test_cli_target_crop_and_plots(tiled_raw, tmp_path):
 
 def per_channel_lowrank_btf(rng, shape, ranks, color="ycocg"):
     """An RGB BTF whose decorrelated channels have exactly the given ranks (about their means)."""
-    from btfdist.btf.percolor import COLOR_MODELS
+    from btfdist.model.percolor import COLOR_MODELS
 
     nv, nl, _, ny, nx = shape
     names, forward = COLOR_MODELS[color]
@@ -357,8 +358,8 @@ def per_channel_lowrank_btf(rng, shape, ranks, color="ycocg"):
 
 
 def test_as_joint_equals_the_per_channel_model(rng):
-    from btfdist.btf.decode import decode
-    from btfdist.btf.percolor import COLOR_MODELS, as_joint
+    from btfdist.model.decode import decode
+    from btfdist.model.percolor import COLOR_MODELS, as_joint
 
     names, forward = COLOR_MODELS["ycbcr"]
     nv, nl, ny, nx, ks = 3, 4, 5, 6, (4, 2, 1)
@@ -383,7 +384,7 @@ def test_as_joint_equals_the_per_channel_model(rng):
 
 def test_per_channel_ranks_beat_rgb_at_equal_storage(client, tmp_path):
     from _reference import dense_pca
-    from btfdist.btf.percolor import storage_values
+    from btfdist.model.percolor import storage_values
 
     rng = np.random.default_rng(13)
     shape, ranks = (4, 5, 3, 12, 12), (5, 2, 2)
@@ -410,7 +411,7 @@ def test_per_channel_ranks_beat_rgb_at_equal_storage(client, tmp_path):
 @pytest.mark.parametrize("kwargs, match", [
     (dict(chroma_k=2), "needs a colour decorrelation"),
     (dict(color="lab"), "color must be one of"),
-    (dict(color="ycocg", chroma_k=0), "positive integer"),
+    (dict(color="ycocg", chroma_k=0), "chroma_k must be at least 1"),
     (dict(color="ycocg", target_rmse=0.1), "choose one rank"),
 ])
 def test_bad_colour_options(raw, tmp_path, kwargs, match):

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 import xarray as xr
 
-from btfdist.cluster import ClusterError, make_client, security_from
+from btfdist.errors import ClusterError
+from btfdist.runtime.client import make_client, security_from
 from _helpers import Cluster, assert_one_error_line, env_with, synth
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,35 +1,38 @@
-"""The BTF data model: layout and validation, direction sets, synthetic BTFs, rechunking, contact sheets,
-image-folder import, Bonn DFMF export/import, and decoding parts of a compressed BTF.
+"""The public names of btfdist's data layers, kept importable from ``btfdist.btf`` for earlier callers.
 
-The layout and direction sets load eagerly (they need only NumPy, dask and xarray); the synthetic generator
-(scikit-image, SciPy), the rechunker (zarr) and the contact sheet (matplotlib) load on first use.
+Their homes are :mod:`btfdist.model` (the raw and compressed data models, direction sets, decoding),
+:mod:`btfdist.io` (stores, chunk reads, rechunking, DFMF and image files), :mod:`btfdist.synth` (synthetic
+BTFs) and :mod:`btfdist.viz` (contact sheets, plots). Every name loads on first use.
 """
 
-from .directions import UBO2003, UBO2014, DirectionSet, direction_set, plot_directions, ring_set
-from .layout import (BTFFormatError, as_matrix, choose_tile, columns_to_image, from_matrix, make_dataset,
-                     open_btf, rows_to_directions, validate_dataset, write_btf)
+import importlib
 
-_LAZY = {
-    "synthesize": "synth", "write_synthetic": "synth", "surface_maps": "synth", "MATERIALS": "synth",
-    "Material": "synth", "Mosaic": "synth",
-    "rechunk_to_columns": "rechunk",
-    "contact_sheet": "show",
-    "export_dfmf": "dfmf", "import_dfmf": "dfmf", "DFMFError": "dfmf",
-    "import_images": "images", "ImageImportError": "images", "srgb_to_linear": "images",
-    "decode": "decode", "write_decoded": "decode", "nearest_direction": "decode",
-    "checked_variable": "reader", "StoreReadError": "reader",
+_HOMES = {
+    "btfdist.errors": ("BTFFormatError", "DFMFError", "ImageImportError", "StoreReadError"),
+    "btfdist.model.directions": ("DirectionSet", "UBO2003", "UBO2014", "direction_set", "ring_set"),
+    "btfdist.model.layout": ("as_matrix", "choose_tile", "columns_to_image", "from_matrix", "make_dataset",
+                             "rows_to_directions", "validate_dataset"),
+    "btfdist.model.decode": ("decode", "nearest_direction"),
+    "btfdist.io.stores": ("open_btf", "write_btf"),
+    "btfdist.io.rechunk": ("rechunk_to_columns",),
+    "btfdist.io.dfmf": ("export_dfmf", "import_dfmf"),
+    "btfdist.io.images": ("import_images", "srgb_to_linear"),
+    "btfdist.io.reader": ("checked_variable",),
+    "btfdist.synth.materials": ("MATERIALS", "Material", "Mosaic", "surface_maps", "synthesize", "write_synthetic"),
+    "btfdist.viz.directions": ("plot_directions",),
+    "btfdist.viz.show": ("contact_sheet",),
+    "btfdist.viz.decoded": ("write_decoded",),
 }
+_LAZY = {name: module for module, names in _HOMES.items() for name in names}
 
-__all__ = [
-    "BTFFormatError", "DirectionSet", "UBO2003", "UBO2014", "as_matrix", "choose_tile", "columns_to_image",
-    "direction_set", "from_matrix", "make_dataset", "open_btf", "plot_directions", "ring_set",
-    "rows_to_directions", "validate_dataset", "write_btf", *_LAZY,
-]
+__all__ = sorted(_LAZY)
 
 
 def __getattr__(name):
     if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'btfdist.btf' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

@@ -13,13 +13,14 @@ from dask.base import tokenize
 
 from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, reconstruct, rotate,
                       stack_r, tree_reduce)
-from ..btf.chunks import ChunkStore
+from ..io.chunks import ChunkStore
 from ..linalg._backend import is_cupy, namespace, set_tf32, to_numpy
 from ..linalg._validation import first_non_finite
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
 from ..linalg.empca import sum_of_squares
 from .blocks import Block, block_grid
+from ..linalg import defaults
 
 BACKENDS = ("numpy", "cupy")
 
@@ -32,7 +33,7 @@ def _check_backend(backend: str, tf32: bool) -> None:
 
 
 def _block_data(cube, store, block: Block):
-    """What a block task receives: the :class:`~btfdist.btf.chunks.ChunkStore` (the task reads its own
+    """What a block task receives: the :class:`~btfdist.io.chunks.ChunkStore` (the task reads its own
     chunks, many at once, straight to its device) or, without one, dask's slice of the cube."""
     return store if store is not None else cube[:, block.y, block.x]
 
@@ -166,12 +167,10 @@ def _named_tree(items, func, prefix: str, token: str, split_every: int, *args, c
     """tree_reduce over delayed values with readable, unique task keys ``<prefix>-<level>-<token>-<j>``: the
     level (in words, 1 above the leaves) is part of the prefix the dashboard shows (``merge-two``).
 
-    With a :class:`~btfdist.checkpoint.Checkpoint` (and ``ranges``: the first and last block of each item, by
+    With a :class:`~btfdist.runtime.checkpoint.Checkpoint` (and ``ranges``: the first and last block of each item, by
     key), every node saves its result as ``node-<first>-<last>``, and a node saved by an earlier run is
     loaded instead (``checkpoint-merge`` task): its whole subtree is then out of the graph.
     """
-    from ..checkpoint import load_task, saving
-
     counter = itertools.count()
     levels = {}
     ranges = dict(ranges or {})
@@ -188,10 +187,10 @@ def _named_tree(items, func, prefix: str, token: str, split_every: int, *args, c
             span = (min(lo for lo, _ in covered), max(hi for _, hi in covered))
             name = f"node-{span[0]}-{span[1]}"
             if name in saved:
-                node = dask.delayed(load_task, pure=True)(checkpoint, name, backend,
+                node = dask.delayed(checkpoint.load_on, pure=True)(name, backend,
                                                           dask_key_name=f"checkpoint-merge-{token}-{j}")
             else:
-                node = dask.delayed(saving(func, checkpoint, name), pure=True)(list(group), *args,
+                node = dask.delayed(checkpoint.saving(func, name), pure=True)(list(group), *args,
                                                                                dask_key_name=key)
             ranges[node.key] = span
         levels[node.key] = level
@@ -200,28 +199,29 @@ def _named_tree(items, func, prefix: str, token: str, split_every: int, *args, c
     return tree_reduce(items, combine, split_every)
 
 
-def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, keep: int | None = None,
-              split_every: int = 2, seed: int = 0, backend: str = "numpy", dtype=np.float32,
-              store: ChunkStore | None = None, tf32: bool = False, oversample: int = 0, tol: float | None = None,
-              solver: str = "em", merge: str = "tree", coordinates: bool = False, checkpoint=None):
+def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defaults.ITERS, keep: int | None = None,
+              split_every: int = defaults.SPLIT_EVERY, seed: int = defaults.SEED, backend: str = "numpy",
+              dtype=np.float32, store: ChunkStore | None = None, tf32: bool = False,
+              oversample: int = defaults.OVERSAMPLE, tol: float | None = defaults.TOL, solver: str = defaults.SOLVER,
+              merge: str = defaults.MERGE, coordinates: bool = False, checkpoint=None):
     """Pass 1: one ``empca-block`` task per block and a tree of merges over them (task prefixes
     ``merge-one``, ``merge-two``, ... by level; ``merge-chain`` in the sequential order).
 
-    With ``checkpoint`` (a :class:`~btfdist.checkpoint.Checkpoint`), every block eigenspace and tree node is
+    With ``checkpoint`` (a :class:`~btfdist.runtime.checkpoint.Checkpoint`), every block eigenspace and tree node is
     saved by its task, and those an earlier run saved are loaded instead of computed. Building it computes
     nothing.
 
     Parameters
     ----------
     cube : dask.array.Array of shape (m, ny, nx)
-        The raw BTF (:func:`btfdist.btf.reader.as_cube`).
+        The raw BTF (:func:`btfdist.io.reader.as_cube`).
     blocks : list of Block
         The plan (:func:`~btfdist.graph.blocks.plan_blocks`).
     row_shape : tuple of int
         ``(n_view, n_light, n_channel)``, for error messages.
     k : int
         Wanted components per block (each computes ``k + oversample``).
-    iters : int, default 15
+    iters : int, default :data:`btfdist.linalg.defaults.ITERS`
         Most EM-PCA iterations per block (the stopping rule's cap).
     keep : int, optional
         Components each merge keeps (default 2k).
@@ -238,7 +238,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
         through dask (``cube`` then only gives shapes).
     tf32 : bool, default False
         Let the float32 products of CuPy blocks use TF32 tensor cores.
-    oversample : int, default 0
+    oversample : int, default :data:`btfdist.linalg.defaults.OVERSAMPLE`
         Extra columns per block; blocks hand ``k + oversample`` components to the merges.
     tol : float, optional
         The stopping rule of :func:`~btfdist.linalg.block_eigenspace` (None or 0: every iteration).
@@ -248,7 +248,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
         A ``split_every``-ary tree, or the seed's left-to-right chain.
     coordinates : bool, default False
         V in one pass: also keep what the end needs of every block (see Returns).
-    checkpoint : btfdist.checkpoint.Checkpoint, optional
+    checkpoint : btfdist.runtime.checkpoint.Checkpoint, optional
         Where block eigenspaces and tree nodes are saved, and loaded from when an earlier run saved them
         (the tree merge order and V by projection only: a one-pass run keeps block coordinates in memory).
 
@@ -267,17 +267,15 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = 15, 
                      np.dtype(dtype).str, tf32, oversample, tol, solver, merge)
     if checkpoint is not None and (coordinates or merge != "tree"):
         raise ValueError("checkpoints (--resume) need V by projection and the tree merge order")
-    from ..checkpoint import load_task, saving
-
     saved = set(checkpoint.names()) if checkpoint is not None else set()
     spaces = []
     for b in blocks:
         name = f"block-{b.index}"
         if name in saved:   # finished by an earlier run: read back, not recomputed
-            spaces.append(dask.delayed(load_task, pure=True)(checkpoint, name, backend,
+            spaces.append(dask.delayed(checkpoint.load_on, pure=True)(name, backend,
                                                              dask_key_name=f"checkpoint-block-{token}-{b.index}"))
             continue
-        task = _eigenspace_task if checkpoint is None else saving(_eigenspace_task, checkpoint, name)
+        task = _eigenspace_task if checkpoint is None else checkpoint.saving(_eigenspace_task, name)
         spaces.append(dask.delayed(task, pure=True)(
             _block_data(cube, store, b), b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype), tf32,
             oversample, tol, solver, coordinates, dask_key_name=f"empca-block-{token}-{b.index}"))
@@ -325,7 +323,8 @@ def _shared(value, name):
     return dask.delayed(value, name=name)
 
 
-def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = 2, backend: str = "numpy",
+def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = defaults.SPLIT_EVERY,
+                     backend: str = "numpy",
                      dtype=np.float32, n_components: int | None = None, store: ChunkStore | None = None,
                      tf32: bool = False, residuals: bool = False):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.

@@ -15,7 +15,7 @@ import dask.array as da
 import numpy as np
 from dask.base import tokenize
 
-from ..btf.chunks import ChunkStore
+from ..io.chunks import ChunkStore
 from ..linalg import error_terms, merge_all
 from ..linalg._backend import namespace, to_numpy
 from ..linalg.eigenspace import Eigenspace
@@ -25,6 +25,7 @@ from ..linalg.merge import tree_reduce
 from ..profiling import stage
 from .blocks import Block, block_grid
 from .compress import _block_data, _check_backend, _load, _shared, check_block_finite
+from ..linalg import defaults
 
 __all__ = ["build_cluster_evaluate", "build_cluster_fit", "build_cluster_projection", "build_round"]
 
@@ -68,7 +69,8 @@ def _sum(values):
     return sum(values)
 
 
-def build_round(points, model: LocalModel, previous, *, split_every: int = 2, backend: str = "numpy"):
+def build_round(points, model: LocalModel, previous, *, split_every: int = defaults.SPLIT_EVERY,
+                backend: str = "numpy"):
     """One clustering round over texel blocks of the coordinates.
 
     Parameters
@@ -128,7 +130,8 @@ def _merge_clusters_task(groups, keep):
 
 
 def build_cluster_fit(cube, blocks: list[Block], labels, row_shape, *, n_clusters: int, keep: int,
-                      iters: int = 15, split_every: int = 2, seed: int = 0, backend: str = "numpy",
+                      iters: int = defaults.ITERS, split_every: int = defaults.SPLIT_EVERY,
+                      seed: int = defaults.SEED, backend: str = "numpy",
                       dtype=np.float32, store: ChunkStore | None = None):
     """Pass 3: per block, an EM-PCA eigenspace of each cluster's columns (``localpca-block`` tasks); per
     cluster, a merge tree over blocks keeping ``keep`` components (``localpca-fit-merge``).

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from . import defaults
 from ._backend import is_cupy, namespace, set_tf32
 from ._validation import check_iters, check_matrix, check_oversample, check_rank, check_solver, check_tol
 from .eigenspace import Eigenspace
@@ -15,16 +16,10 @@ from .empca import block_eigenspace, products
 from .merge import merge_all, tree_reduce
 from .project import coordinates_in, finish_pca, project, r_factor, rotate, stack_r
 
-DEFAULT_BLOCK_COLS = 16384
-MERGE_ORDERS = ("tree", "sequential")
-V_MODES = ("projection", "one-pass")
-COMPUTE_DTYPES = ("float32", "float64")
-# Defaults, chosen from the trade-off sweeps (benchmarks/results/tradeoff-cpu.md and, end to end on a GPU,
-# gpu-knobs-h200.md): 7 oversampled iterations are on both fronts. The stopping rule is off by default: on
-# the GPU its per-iteration check (a small SVD and a device sync) cost more than the iterations it saved.
-DEFAULT_ITERS = 7
-DEFAULT_TOL = None
-DEFAULT_OVERSAMPLE = 20
+# The defaults and choices of every knob live in btfdist.linalg.defaults.
+DEFAULT_BLOCK_COLS = defaults.BLOCK_COLS
+MERGE_ORDERS, V_MODES, COMPUTE_DTYPES = defaults.MERGE_ORDERS, defaults.V_MODES, defaults.COMPUTE_DTYPES
+DEFAULT_ITERS, DEFAULT_TOL, DEFAULT_OVERSAMPLE = defaults.ITERS, defaults.TOL, defaults.OVERSAMPLE
 
 
 def default_keep(k: int, oversample: int) -> int:
@@ -51,8 +46,8 @@ def default_keep(k: int, oversample: int) -> int:
 
 
 def check_options(k: int, m: int, n: int, *, iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE,
-                  keep=None, merge: str = "tree", split_every=2, solver: str = "em", v: str = "projection",
-                  dtype=None) -> dict:
+                  keep=None, merge: str = defaults.MERGE, split_every=defaults.SPLIT_EVERY, solver: str = defaults.SOLVER,
+                  v: str = defaults.V, dtype=None) -> dict:
     """Every numerical option of the block method checked and normalized (defaults filled in).
 
     Parameters
@@ -187,7 +182,8 @@ def column_blocks(n: int, n_blocks: int | None = None, block_cols: int | None = 
     return [(a, min(a + width, n)) for a in range(0, n, width)]
 
 
-def reduce_eigenspaces(spaces, keep: int, merge: str = "tree", split_every: int = 2) -> Eigenspace:
+def reduce_eigenspaces(spaces, keep: int, merge: str = defaults.MERGE,
+                       split_every: int = defaults.SPLIT_EVERY) -> Eigenspace:
     """Reduce block eigenspaces to one, by a ``split_every``-ary tree or sequentially (the seed's order).
 
     Parameters
@@ -219,7 +215,7 @@ def reduce_eigenspaces(spaces, keep: int, merge: str = "tree", split_every: int 
     return tree_reduce(spaces, combine, split_every)
 
 
-def leading_basis(space: Eigenspace, k: int, seed: int = 0):
+def leading_basis(space: Eigenspace, k: int, seed: int = defaults.SEED):
     """The first ``k`` columns of a merged eigenspace's U, completed with orthonormal columns if it has fewer.
 
     Fewer is possible only when the data has fewer than k independent directions.
@@ -258,8 +254,9 @@ def leading_basis(space: Eigenspace, k: int, seed: int = 0):
 
 def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None = None,
               iters: int = DEFAULT_ITERS, tol: float | None = DEFAULT_TOL, oversample: int = DEFAULT_OVERSAMPLE,
-              keep: int | None = None, merge: str = "tree", split_every: int = 2, solver: str = "em",
-              v: str = "projection", dtype=None, tf32: bool = False, seed: int = 0) -> PCAResult:
+              keep: int | None = None, merge: str = defaults.MERGE, split_every: int = defaults.SPLIT_EVERY,
+              solver: str = defaults.SOLVER, v: str = defaults.V, dtype=None, tf32: bool = False,
+              seed: int = defaults.SEED) -> PCAResult:
     """Truncated PCA of the columns of ``M`` by the block method (EM-PCA per block, merge, project).
 
     Parameters

@@ -8,6 +8,7 @@ from ._backend import namespace
 from ._validation import check_finite as _check_finite
 from ._validation import check_iters, check_matrix, check_oversample, check_solver, check_tol
 from .eigenspace import Eigenspace
+from . import defaults
 
 
 def random_start(m: int, k: int, seed: int, block_index: int, xp=np):
@@ -130,8 +131,9 @@ def _texel_start(s: int, c: int, seed: int, block_index: int, xp):
     return random_start(s, c, seed, block_index, xp)
 
 
-def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index: int = 0,
-                     *, oversample: int = 0, tol: float | None = None, solver: str = "em",
+def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = defaults.SEED, block_index: int = 0,
+                     *, oversample: int = defaults.OVERSAMPLE, tol: float | None = defaults.TOL,
+                     solver: str = defaults.SOLVER,
                      coordinates: bool = False, column_offset: int = 0, check_finite: bool = True,
                      overwrite_block: bool = False):
     """Leading eigenspace of one column block, about the block's own mean.
@@ -143,12 +145,12 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
     k : int
         Number of wanted components; ``k + oversample`` are computed and returned (fewer when
         ``min(m, s) < k + oversample``).
-    iters : int, default 15
+    iters : int, default :data:`btfdist.linalg.defaults.ITERS`
         Largest number of subspace iterations (each one E step and one M step), at least 1 (0 would return the
         random start's span; see :func:`~btfdist.linalg._validation.check_iters`).
     seed, block_index : int
         Together they seed the random start (:func:`random_start`).
-    oversample : int, default 0
+    oversample : int, default :data:`btfdist.linalg.defaults.OVERSAMPLE`
         Extra columns p: the trailing directions of the leading k then converge like
         ``(s_(k+p+1) / s_k)^(2 iters)`` instead of ``(s_(k+1) / s_k)^(2 iters)``.
     tol : float, optional
@@ -250,7 +252,7 @@ def block_eigenspace(block, k: int, iters: int = 15, seed: int = 0, block_index:
     return (space, up.T.astype(dtype) @ x) if coordinates else space
 
 
-def products(iterations: int, solver: str = "em") -> int:
+def products(iterations: int, solver: str = defaults.SOLVER) -> int:
     """Block-sized products (each one pass over the block in memory) that one block's eigenspace cost.
 
     Parameters

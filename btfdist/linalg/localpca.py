@@ -42,6 +42,7 @@ import numpy as np
 from ._backend import namespace, to_numpy
 from .eigenspace import Eigenspace
 from .merge import merge, tree_reduce
+from . import defaults
 
 __all__ = ["LocalModel", "LocalPCAFit", "StepResult", "check_cluster_sizes", "check_options", "cluster_step",
            "equal_storage_rank", "iterate", "kmeans_plus_plus", "local_pca", "project_and_measure_clusters",
@@ -50,7 +51,7 @@ __all__ = ["LocalModel", "LocalPCAFit", "StepResult", "check_cluster_sizes", "ch
 #: Texels the k-means++ seeding looks at (a seeded uniform sample when there are more).
 SEED_SAMPLE = 8192
 #: Default cap on the rounds of each phase (k-means, then local PCA).
-DEFAULT_ITERS = 20
+DEFAULT_ITERS = defaults.CLUSTER_ITERS
 
 
 @dataclass(frozen=True)
@@ -208,7 +209,7 @@ def seed_sample(n: int, seed: int, size: int = SEED_SAMPLE) -> np.ndarray:
     return np.sort(rng.choice(n, size=size, replace=False))
 
 
-def kmeans_plus_plus(X, n_clusters: int, seed: int = 0):
+def kmeans_plus_plus(X, n_clusters: int, seed: int = defaults.SEED):
     """k-means++ centres: the first a uniform draw, each next one drawn with probability proportional to the
     squared distance to the nearest centre so far (all draws from ``SeedSequence([seed, 1])``).
 
@@ -384,8 +385,8 @@ def _blocks(n: int, n_blocks: int):
     return list(zip(edges[:-1], edges[1:]))
 
 
-def local_pca(X, n_clusters: int, n_components: int, *, iters: int = DEFAULT_ITERS, seed: int = 0,
-              n_blocks: int = 1, split_every: int = 2) -> LocalPCAFit:
+def local_pca(X, n_clusters: int, n_components: int, *, iters: int = defaults.CLUSTER_ITERS,
+              seed: int = defaults.SEED, n_blocks: int = 1, split_every: int = defaults.SPLIT_EVERY) -> LocalPCAFit:
     """LocalPCA of the rows of ``X`` in memory: k-means++ seeding, k-means, then Mueller's iteration.
 
     The same rounds as the distributed version (:mod:`btfdist.graph.localpca`): each round is
@@ -486,7 +487,8 @@ def members(labels, n_clusters: int) -> list:
     return [order[starts[j]:starts[j + 1]] for j in range(n_clusters)]
 
 
-def block_cluster_eigenspaces(block, labels, n_clusters: int, n_components: int, iters: int = 15, seed: int = 0,
+def block_cluster_eigenspaces(block, labels, n_clusters: int, n_components: int, iters: int = defaults.ITERS,
+                              seed: int = defaults.SEED,
                               block_index: int = 0) -> list:
     """EM-PCA eigenspace of each cluster's columns of one block, about their own mean (None where the block
     has none of a cluster's texels).
@@ -525,7 +527,7 @@ def block_cluster_eigenspaces(block, labels, n_clusters: int, n_components: int,
     return out
 
 
-def cluster_bases(spaces, n_components: int, seed: int = 0):
+def cluster_bases(spaces, n_components: int, seed: int = defaults.SEED):
     """Stack merged per-cluster eigenspaces into ``(means (C, m), bases (C, m, c), S (C, c))``, float64.
 
     Each basis is the leading ``c`` columns of the merged U (completed with orthonormal columns by

@@ -6,6 +6,7 @@ import math
 
 from ._backend import eps, namespace
 from .eigenspace import Eigenspace
+from . import defaults
 
 
 def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
@@ -110,7 +111,7 @@ def merge_all(spaces, keep: int | None = None) -> Eigenspace:
     return out
 
 
-def tree_reduce(items, combine, split_every: int = 2):
+def tree_reduce(items, combine, split_every: int = defaults.SPLIT_EVERY):
     """Reduce ``items`` with a tree of ``combine`` calls, ``split_every`` children per node.
 
     ``combine`` takes a list of items; a group of one passes up unchanged. Works on plain values and on

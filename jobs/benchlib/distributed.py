@@ -16,7 +16,8 @@ import dask
 import dask.array as da
 import numpy as np
 
-from btfdist.btf.layout import as_matrix, open_btf
+from btfdist.model.layout import as_matrix
+from btfdist.io.stores import open_btf
 from btfdist.linalg import abrdf_rmse_columns
 
 

@@ -15,6 +15,6 @@ def tree_digest():
 def small_set():
     """13 directions on three rings, down to 75 degrees (long shadows): m = 13 * 13 * 3 = 507 rows keeps
     synthetic BTFs tiny."""
-    from btfdist.btf.directions import ring_set
+    from btfdist.model.directions import ring_set
 
     return ring_set([0, 40, 75], [1, 4, 8], name="test-13")

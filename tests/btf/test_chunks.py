@@ -11,10 +11,12 @@ import pytest
 import zarr
 from click.testing import CliRunner
 
-from btfdist.btf.chunks import ChunkStore, zstd_content_size, zstd_frame_problem
-from btfdist.btf.layout import make_dataset, write_btf
-from btfdist.btf.lowrank import write_lowrank
-from btfdist.btf.reader import StoreReadError, checked_variable
+from btfdist.io.chunks import ChunkStore, zstd_content_size, zstd_frame_problem
+from btfdist.model.layout import make_dataset
+from btfdist.io.stores import write_btf
+from btfdist.synth.lowrank import write_lowrank
+from btfdist.errors import StoreReadError
+from btfdist.io.reader import checked_variable
 from btfdist.cli import main
 from btfdist.graph import plan_blocks
 
@@ -174,7 +176,7 @@ def test_compress_reads_chunks_and_agrees_with_zarr_reader(tmp_path, rng):
 @pytest.mark.gpu
 @pytest.mark.parametrize("tile,dtype,compressor", LAYOUTS)
 def test_device_blocks_are_bit_identical_to_zarr(tmp_path, rng, tile, dtype, compressor, monkeypatch):
-    import btfdist.btf.chunks as chunks
+    import btfdist.io.chunks as chunks
 
     monkeypatch.setattr(chunks, "GPU_BATCH_BYTES", 3 * ChunkStore.open(
         _store(tmp_path, rng, tile=tile, dtype=dtype, compressor=compressor, name="probe.zarr")).chunk_nbytes)

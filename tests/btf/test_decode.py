@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from btfdist.btf.decode import decode, nearest_direction, write_decoded
+from btfdist.model.decode import decode, nearest_direction
+from btfdist.viz.decoded import write_decoded
 
 
 @pytest.fixture
@@ -56,8 +57,8 @@ def test_write_png_and_npy(compressed, tmp_path):
     np.testing.assert_array_equal(np.load(write_decoded(d, tmp_path / "a.npy")), d.values)
     import imageio.v3 as iio
 
-    from btfdist.btf.decode import png_pixels
-    from btfdist.btf.show import srgb_encode
+    from btfdist.viz.decoded import png_pixels
+    from btfdist.viz.show import srgb_encode
 
     img = iio.imread(write_decoded(d, tmp_path / "a.png", exposure=2.0))
     # The PNG holds exactly the tone-mapped pixels: sRGB of 2 * value, 8 bits, one channel per colour.
@@ -73,7 +74,7 @@ def test_write_png_and_npy(compressed, tmp_path):
 
 
 def test_decode_refuses_what_is_not_a_compressed_btf(compressed):
-    from btfdist.btf.layout import BTFFormatError
+    from btfdist.errors import BTFFormatError
 
     with pytest.raises(BTFFormatError, match=r"compressed BTF has no V; is it a `btfdist compress` output\?"):
         decode(compressed.drop_vars("V"))
@@ -88,7 +89,7 @@ def test_png_writing_leaves_matplotlib_backend_alone(compressed, tmp_path):
 
     compressed.to_zarr(tmp_path / "c.zarr", zarr_format=3, consolidated=False)
     code = ("import sys, matplotlib, xarray as xr; matplotlib.use('svg');"
-            "from btfdist.btf.decode import decode, write_decoded;"
+            "from btfdist.model.decode import decode; from btfdist.viz.decoded import write_decoded;"
             "ds = xr.open_zarr(sys.argv[1], consolidated=False);"
             "write_decoded(decode(ds, view=0, light=0), sys.argv[2]); print(matplotlib.get_backend())")
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "c.zarr"), str(tmp_path / "a.png")],

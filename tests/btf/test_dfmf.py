@@ -11,8 +11,9 @@ import pytest
 import xarray as xr
 from _reference import orthonormality_error, random_orthonormal, tol
 
-from btfdist.btf import dfmf
-from btfdist.btf.dfmf import LOG_TRANSFORM, DFMFError, export_dfmf, import_dfmf
+from btfdist.io import dfmf
+from btfdist.io.dfmf import LOG_TRANSFORM, export_dfmf, import_dfmf
+from btfdist.errors import DFMFError
 
 N_VIEW, N_LIGHT, N_CHANNEL, NY, NX, K = 6, 5, 3, 6, 8, 4  # texels not square: catches a width/height swap
 M, N = N_VIEW * N_LIGHT * N_CHANNEL, NY * NX
@@ -484,7 +485,7 @@ def test_failed_export_writes_nothing(rng, tmp_path):
     nan["V"][0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="V holds non-finite"):
         export(nan, tmp_path)
-    with pytest.raises(ValueError, match="compressed BTF has no V"):  # btfdist.btf.compressed's check
+    with pytest.raises(ValueError, match="compressed BTF has no V"):  # btfdist.model.compressed's check
         export(nan.drop_vars("V"), tmp_path)
     with pytest.raises(ValueError, match="scalar must be one of"):
         export(nan, tmp_path, scalar="int8")

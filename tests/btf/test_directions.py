@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from btfdist.btf.directions import (UBO2003, UBO2014, DirectionSet, direction_set, from_parabolic, from_vectors,
-                                    plot_directions, ring_set, to_parabolic, to_vectors)
+from btfdist.model.directions import (UBO2003, UBO2014, DirectionSet, direction_set, from_parabolic, from_vectors,
+                                      ring_set, to_parabolic, to_vectors)
+from btfdist.viz.directions import plot_directions
 
 S2 = np.sqrt(0.5)
 

@@ -15,9 +15,10 @@ import pytest
 from _helpers import tree_hash
 from _reference import tol
 
-from btfdist.btf import images
-from btfdist.btf.images import ImageImportError, import_images
-from btfdist.btf.layout import open_btf
+from btfdist.io import images
+from btfdist.errors import ImageImportError
+from btfdist.io.images import import_images
+from btfdist.io.stores import open_btf
 
 # Deliberately not in sorted order: the import must sort by (theta, phi).
 VIEWS = [(15.0, 60.0), (0.0, 0.0), (15.0, 0.0)]
@@ -253,7 +254,7 @@ def test_overwrite(rng, tmp_path, dst):
 
 
 def test_shipped_sampling_is_recognised():
-    from btfdist.btf.directions import UBO2003, UBO2014
+    from btfdist.model.directions import UBO2003, UBO2014
 
     ubo = list(zip(UBO2003.theta, UBO2003.phi))
     dome = list(zip(UBO2014.theta, UBO2014.phi % 360))  # names would carry phi in [0, 360)

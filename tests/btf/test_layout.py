@@ -9,9 +9,10 @@ import pytest
 import xarray as xr
 
 import btfdist
-from btfdist.btf.layout import (DIMS, MAX_CHUNK_BYTES, BTFFormatError, as_matrix, choose_tile, columns_to_image,
-                                from_matrix, make_dataset, open_btf, rows_to_directions, validate_dataset,
-                                write_btf)
+from btfdist.model.layout import (DIMS, MAX_CHUNK_BYTES, as_matrix, choose_tile, columns_to_image, from_matrix,
+                                  make_dataset, rows_to_directions, validate_dataset)
+from btfdist.errors import BTFFormatError
+from btfdist.io.stores import open_btf, write_btf
 
 SHAPE = (13, 13, 3, 6, 10)  # small_set views x lights, RGB, 6 x 10 texels
 

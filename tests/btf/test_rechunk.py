@@ -5,8 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from btfdist.btf import BTFFormatError, make_dataset, open_btf, write_btf
-from btfdist.btf.rechunk import _group_shape, rechunk_to_columns
+from btfdist.errors import BTFFormatError
+from btfdist.model.layout import make_dataset
+from btfdist.io.stores import open_btf, write_btf
+from btfdist.io.rechunk import _group_shape, rechunk_to_columns
 
 SHAPE = (13, 13, 3, 9, 11)
 

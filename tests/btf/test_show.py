@@ -4,9 +4,10 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from btfdist.btf import UBO2003, write_synthetic
-from btfdist.btf.show import contact_sheet, default_pairs, srgb_encode, tone_map
-from btfdist.btf.synth import synthesize
+from btfdist.model.directions import UBO2003
+from btfdist.synth.materials import write_synthetic
+from btfdist.viz.show import contact_sheet, default_pairs, srgb_encode, tone_map
+from btfdist.synth.materials import synthesize
 
 
 def test_srgb_encode_known_values():

@@ -4,9 +4,11 @@ import dask
 import numpy as np
 import pytest
 
-from btfdist.btf import as_matrix, open_btf, ring_set
-from btfdist.btf import synth
-from btfdist.btf.synth import MATERIALS, Material, Mosaic, surface_maps, synthesize, write_synthetic
+from btfdist.model.layout import as_matrix
+from btfdist.io.stores import open_btf
+from btfdist.model.directions import ring_set
+from btfdist.synth import materials as synth
+from btfdist.synth.materials import MATERIALS, Material, Mosaic, surface_maps, synthesize, write_synthetic
 
 FLAT = dict(shadows=False, masking=False, parallax=False)
 SIZE = 16

@@ -51,7 +51,7 @@ def test_building_computes_nothing_and_names_tasks(rng):
     M, cube = make_cube(rng)
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], 60)
     with raise_if_dask_computes():
-        fit = build_fit(cube, blocks, (2, 5, 3), k=4, dtype=np.float64)
+        fit = build_fit(cube, blocks, (2, 5, 3), k=4, dtype=np.float64, oversample=0, iters=15)
         W, R, terms = build_projection(cube, blocks, np.zeros(30), np.eye(30)[:, :4], dtype=np.float64)
         V = rotate_store(W, np.eye(4))
     prefixes = {key_split(k) for k in dict(fit.__dask_graph__())}
@@ -72,7 +72,7 @@ def test_merge_tasks_are_named_by_their_level(rng):
     M, cube = make_cube(rng, ny=10, nx=10, chunks=(2, 10))
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], 20)
     assert len(blocks) == 5
-    fit = build_fit(cube, blocks, (2, 5, 3), k=2, dtype=np.float64)
+    fit = build_fit(cube, blocks, (2, 5, 3), k=2, dtype=np.float64, oversample=0, iters=15)
     counts = {}
     for key in dict(fit.__dask_graph__()):
         counts[key_split(key)] = counts.get(key_split(key), 0) + 1
@@ -97,7 +97,7 @@ def test_graph_passes_equal_in_memory_block_pca(rng):
     M, cube = make_cube(rng)
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], 30)
     with dask.config.set(scheduler="sync"):
-        root = build_fit(cube, blocks, (2, 5, 3), k=5, dtype=np.float64).compute()
+        root = build_fit(cube, blocks, (2, 5, 3), k=5, dtype=np.float64, oversample=0, iters=15).compute()
         u = leading_basis(root, 5)
         W, R, terms = build_projection(cube, blocks, root.mean, u, dtype=np.float64)
         W, R, terms = dask.compute(W, R, terms)
@@ -120,7 +120,7 @@ def test_nan_is_named_by_view_light_channel_and_texel(rng):
     with dask.config.set(scheduler="sync"), pytest.raises(
             ValueError, match=r"block 2 \(y 6:9, x 0:10\) contains 1 non-finite value\(s\); the first is NaN at "
                               r"view 1, light 0, channel 2, texel y=7, x=3"):
-        build_fit(cube, blocks, (2, 5, 3), k=3, dtype=np.float64).compute()
+        build_fit(cube, blocks, (2, 5, 3), k=3, dtype=np.float64, oversample=0, iters=15).compute()
 
 
 @pytest.mark.parametrize("to_disk", [True, False])
@@ -131,7 +131,8 @@ def test_pass_two_runs_each_projection_once(tmp_path, rng, to_disk):
 
     from btfdist import profiling
     from btfdist.api import compress
-    from btfdist.btf.layout import make_dataset, write_btf
+    from btfdist.model.layout import make_dataset
+    from btfdist.io.stores import write_btf
 
     data = rng.uniform(0.1, 1.0, (3, 4, 3, 12, 6)).astype(np.float32)
     ds = make_dataset(data, np.linspace(0, 60, 3), np.zeros(3), np.linspace(0, 75, 4), np.linspace(-90, 90, 4))

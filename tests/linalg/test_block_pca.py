@@ -275,7 +275,7 @@ def test_iters_must_be_at_least_one(rng, iters):
     M = rng.standard_normal((20, 60))
     with pytest.raises(ValueError, match=r"iters must be at least 1.*random start"):
         block_pca(M, 3, iters=iters)
-    from btfdist import BlockPCA
+    from btfdist.estimator import BlockPCA
 
     with pytest.raises(ValueError, match="iters"):
         BlockPCA(n_components=3, iters=iters).fit(M.T)

@@ -14,7 +14,7 @@ def test_low_rank_block_is_recovered_exactly(xp, rng, dtype):
     m, s, k = 120, 300, 8
     spectrum = np.logspace(0, -2, 6)
     M, mu, U0, _, _ = matrix_with_spectrum(rng, m, s, spectrum, mean=rng.uniform(1, 2, m), dtype=dtype)
-    es = block_eigenspace(xp.asarray(M), k)
+    es = block_eigenspace(xp.asarray(M), k, oversample=0, iters=15)
     assert es.n == s and es.U.shape == (m, k) and es.S.shape == (k,)
     assert es.U.dtype == np.float64
     S = to_numpy(es.S)
@@ -35,7 +35,7 @@ def test_converges_to_top_k_with_a_spectral_gap(xp, rng):
     m, s, k = 150, 400, 5
     spectrum = np.concatenate([np.linspace(10, 5, k), np.linspace(0.5, 0.1, 20)])
     M, _, U0, _, _ = matrix_with_spectrum(rng, m, s, spectrum)
-    es = block_eigenspace(xp.asarray(M), k)
+    es = block_eigenspace(xp.asarray(M), k, oversample=0, iters=15)
     _, Uref, Sref, _ = dense_pca(M)
     np.testing.assert_allclose(to_numpy(es.S), Sref[:k], rtol=tol(np.float64, rounding_factor(m, s), 10))
     gap = spectrum[k - 1] - spectrum[k]
@@ -45,7 +45,7 @@ def test_converges_to_top_k_with_a_spectral_gap(xp, rng):
 def test_block_narrower_than_k_is_exact(xp, rng):
     m, s, k = 50, 6, 10
     M = rng.standard_normal((m, s)) + 3.0
-    es = block_eigenspace(xp.asarray(M), k)
+    es = block_eigenspace(xp.asarray(M), k, oversample=0, iters=15)
     _, Uref, Sref, _ = dense_pca(M)
     assert es.U.shape == (m, s)
     np.testing.assert_allclose(to_numpy(es.S), Sref, atol=tol(np.float64, rounding_factor(m, s), Sref[0]))
@@ -61,7 +61,7 @@ def test_block_narrower_than_k_is_exact(xp, rng):
 def test_degenerate_blocks_give_zeros_not_nan(xp, rng, make, dtype):
     m, s, k = 40, 90, 4
     M = make(rng, m, s).astype(dtype)
-    es = block_eigenspace(xp.asarray(M), k)
+    es = block_eigenspace(xp.asarray(M), k, oversample=0, iters=15)
     S, U = to_numpy(es.S), to_numpy(es.U)
     assert np.all(np.isfinite(S)) and np.all(np.isfinite(U))
     assert np.all(S <= tol(dtype, rounding_factor(m, s), max(1.0, np.abs(M).max())))
@@ -70,9 +70,9 @@ def test_degenerate_blocks_give_zeros_not_nan(xp, rng, make, dtype):
 
 def test_same_seed_same_bits_other_seed_same_subspace(xp, rng):
     M = xp.asarray(rng.standard_normal((80, 200)).astype(np.float32))
-    a = block_eigenspace(M, 6, seed=3, block_index=2)
-    b = block_eigenspace(M, 6, seed=3, block_index=2)
-    c = block_eigenspace(M, 6, seed=4, block_index=2)
+    a = block_eigenspace(M, 6, seed=3, block_index=2, oversample=0, iters=15)
+    b = block_eigenspace(M, 6, seed=3, block_index=2, oversample=0, iters=15)
+    c = block_eigenspace(M, 6, seed=4, block_index=2, oversample=0, iters=15)
     assert np.array_equal(to_numpy(a.U), to_numpy(b.U)) and np.array_equal(to_numpy(a.S), to_numpy(b.S))
     assert not np.array_equal(to_numpy(a.U), to_numpy(c.U))
 
@@ -80,7 +80,7 @@ def test_same_seed_same_bits_other_seed_same_subspace(xp, rng):
 def test_input_is_not_modified(xp, rng):
     M = xp.asarray(rng.standard_normal((30, 70)))
     before = to_numpy(M).copy()
-    block_eigenspace(M, 3)
+    block_eigenspace(M, 3, oversample=0, iters=15)
     assert np.array_equal(to_numpy(M), before)
 
 
@@ -91,7 +91,7 @@ def test_non_finite_input_names_block_and_position(xp, rng, bad, kind):
     M[9, 12] = bad
     with pytest.raises(ValueError, match=rf"block 4 contains 2 non-finite value\(s\); the first is {kind} "
                                          r"at row 7, column 111"):
-        block_eigenspace(xp.asarray(M), 3, block_index=4, column_offset=100)
+        block_eigenspace(xp.asarray(M), 3, block_index=4, column_offset=100, oversample=0, iters=15)
 
 
 @pytest.mark.parametrize("dtype", [np.int64, np.complex128, np.float16, bool])

@@ -41,7 +41,7 @@ def test_oversampling_converges_at_the_rate_past_the_oversampled_columns(xp, rng
     assert es.U.shape == (m, c) and es.iterations == (iters,)
     assert sine_angle(to_numpy(es.U)[:, :K], U0[:, :K]) <= bound
     # Without oversampling the k-th direction converges like 0.95^(2t): nowhere near that bound.
-    plain = block_eigenspace(xp.asarray(M), K, iters)
+    plain = block_eigenspace(xp.asarray(M), K, iters, oversample=0)
     assert sine_angle(to_numpy(plain.U), U0[:, :K]) > bound
 
 
@@ -55,8 +55,8 @@ def test_stopping_rule_stops_early_within_its_tolerance(xp, rng):
     # of the way is at most tol * rho / (1 - rho) < tol; rounding adds eps * sigma_1 / gap (Wedin).
     gap = spectrum[k - 1] - spectrum[k]
     assert sine_angle(to_numpy(es.U)[:, :k], U0[:, :k]) <= 1e-8 + tol(np.float64, rounding_factor(m, s), spectrum[0] / gap)
-    assert block_eigenspace(xp.asarray(M), k, 7, tol=None).iterations == (7,)
-    assert block_eigenspace(xp.asarray(M), k, 7, tol=0).iterations == (7,)
+    assert block_eigenspace(xp.asarray(M), k, 7, tol=None, oversample=0).iterations == (7,)
+    assert block_eigenspace(xp.asarray(M), k, 7, tol=0, oversample=0).iterations == (7,)
 
 
 def test_stopping_rule_is_capped_by_iters(rng):

@@ -251,7 +251,7 @@ def test_project_and_measure_in_slabs_matches_the_whole_block(xp, rng, monkeypat
     M, labels = clustered(rng)
     C, c = len(SIZES), len(SPREAD)
     Md, lab = xp.asarray(M), xp.asarray(labels)
-    spaces = block_cluster_eigenspaces(Md, lab, C, 2 * c)
+    spaces = block_cluster_eigenspaces(Md, lab, C, 2 * c, iters=15)
     means, bases, _ = cluster_bases(spaces, c)
     W, terms = lp.project_and_measure_clusters(Md, lab, means, bases, xp.asarray(M.mean(axis=1)), stored)
     # The same products on fewer columns: equal to rounding (BLAS may block them differently).

@@ -40,8 +40,8 @@ def test_merging_the_same_subspace_keeps_u_orthonormal(xp, rng):
     # U_b lies in span(U_a): H is pure rounding and must be dropped, not normalized into garbage.
     m, r = 60, 5
     M, _, _, _, _ = matrix_with_spectrum(rng, m, 200, np.linspace(3, 1, r), mean=np.ones(m))
-    a = block_eigenspace(xp.asarray(M[:, :100]), r)
-    b = block_eigenspace(xp.asarray(M[:, 100:]), r)
+    a = block_eigenspace(xp.asarray(M[:, :100]), r, oversample=0)
+    b = block_eigenspace(xp.asarray(M[:, 100:]), r, oversample=0)
     merged = merge(a, b)
     assert orthonormality_error(merged.U) <= tol(np.float64, rounding_factor(m, 2 * r))
     _, Uref, Sref, _ = dense_pca(M)
@@ -81,7 +81,7 @@ def test_tree_equals_sequential(xp, rng, n_blocks):
     m, n, k = 50, 7 * 40, 6
     M, _, _, _, _ = matrix_with_spectrum(rng, m, n, np.logspace(1, -1, k), mean=rng.uniform(0, 9, m))
     edges = np.linspace(0, n, n_blocks + 1).astype(int)
-    spaces = [block_eigenspace(xp.asarray(M[:, a:b]), k, block_index=i)
+    spaces = [block_eigenspace(xp.asarray(M[:, a:b]), k, block_index=i, oversample=0)
               for i, (a, b) in enumerate(zip(edges[:-1], edges[1:]))]
     tree = tree_reduce(spaces, lambda g: merge_all(g, keep=2 * k))
     seq = merge_all(spaces, keep=2 * k)

@@ -87,7 +87,7 @@ def test_finish_pca_from_a_merged_eigenspace_matches_the_dense_svd(xp, rng):
     m, n, k = 25, 400, 3
     spectrum = [50.0, 20.0, 10.0, 1e-3, 5e-4]
     M, _, _, _, _ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(1, 2, m))
-    space = block_eigenspace(xp.asarray(M), k, 15, 0, 0)
+    space = block_eigenspace(xp.asarray(M), k, 15, 0, 0, oversample=0)
     basis = leading_basis(space, k)
     W = project(xp.asarray(M), space.mean, basis)
     final = finish_pca(space, basis, r_factor(W), M.dtype)

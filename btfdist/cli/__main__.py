@@ -1,0 +1,5 @@
+"""``python -m btfdist.cli``: the command line."""
+
+from . import main
+
+main()

@@ -1,0 +1,264 @@
+"""Make a Dask client: a LocalCluster of NumPy workers (default), a LocalCUDACluster with one worker per
+GPU, or a connection to a running scheduler (by address or scheduler file). Also what a run needs to know
+of the workers (memory, threads) and where a command-line run's cluster logs go."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import multiprocessing
+import os
+from pathlib import Path
+
+from distributed import Client, LocalCluster
+from ..errors import ClusterError
+from .jobqueue import jobqueue_cluster
+from .resources import GPU_THREADS_PER_WORKER
+from .tls import _check_security, security_from
+
+
+GUARD_MESSAGE = (
+    "btfdist was asked to start a LocalCluster while a worker process was importing the main script: the "
+    "script starts a cluster at import time. Dask starts its worker processes by importing the main module "
+    "again, so put the code that calls btfdist.compress/evaluate under `if __name__ == \"__main__\":` "
+    "(see the README's Python example)"
+)
+
+
+def _check_not_bootstrapping() -> None:
+    """Raise RuntimeError if this process is a spawned child still importing the parent's main module.
+
+    ``multiprocessing`` marks the current process ``_inheriting`` while a spawn (or forkserver) child runs the
+    parent's main script to recreate it; a cluster started then would start children that do the same, and
+    the parent waits for workers that never come.
+    """
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise RuntimeError(GUARD_MESSAGE)
+
+
+def _scheduler_address(scheduler: str | None, scheduler_file: str | None) -> str | None:
+    if scheduler:
+        return scheduler
+    try:
+        return json.loads(Path(scheduler_file).read_text()).get("address")
+    except (OSError, ValueError, AttributeError):
+        return None  # Client reports an unreadable file itself
+
+
+def make_client(*, workers: int | None = None, threads_per_worker: int | None = None,
+                memory_limit="auto", scheduler: str | None = None, scheduler_file: str | None = None,
+                gpu: bool = False, timeout: float = 10, dashboard: bool = True, host: str = "127.0.0.1",
+                dashboard_address: str | None = None, jobqueue: dict | None = None,
+                tls_ca_file: str | None = None, tls_cert: str | None = None, tls_key: str | None = None) -> Client:
+    """Start or connect to a cluster and return a client: the one place where btfdist makes a client.
+
+    Every argument is checked against :data:`btfdist.config.OPTIONS` (as the ``cluster`` section) first.
+
+    Parameters
+    ----------
+    workers, threads_per_worker : int, optional
+        Sizing of a LocalCluster (ignored when connecting). ``workers=None`` lets Dask size it to the machine.
+    memory_limit : str, int or None, default "auto"
+        Memory limit per LocalCluster worker: ``"auto"``, a size such as ``"4GiB"``, or bytes.
+    scheduler : str, optional
+        Address of a running scheduler (``tcp://host:8786``). A ``tls://`` address needs the TLS settings of
+        the Dask config (``distributed.comm.tls.*``).
+    scheduler_file : str, optional
+        Scheduler file written by ``dask scheduler --scheduler-file``.
+    gpu : bool
+        Start a ``dask_cuda.LocalCUDACluster`` (one worker per visible GPU).
+    timeout : float
+        Seconds to wait for a scheduler: a dead address fails fast instead of hanging.
+    dashboard : bool
+        Serve the dashboard of a local cluster.
+    host : str, default "127.0.0.1"
+        Interface a local cluster's scheduler and workers listen on (``"0.0.0.0"``: every interface).
+    dashboard_address : str, optional
+        ``host:port`` of a local cluster's dashboard; default a free port on ``host``.
+    jobqueue : dict, optional
+        Workers from a batch system through dask-jobqueue (:func:`jobqueue_cluster`); the scheduler runs in
+        this process, on ``host``.
+    tls_ca_file, tls_cert, tls_key : str, optional
+        TLS files (:func:`security_from`): a ``tls://`` scheduler, or a local or jobqueue cluster that speaks
+        TLS.
+
+    Returns
+    -------
+    distributed.Client
+        Connected to the scheduler given, or to a cluster started here (closed by :func:`close_client`).
+
+    Raises
+    ------
+    ClusterError
+        No scheduler answered, a scheduler file is missing, or a ``tls://`` address has no TLS settings.
+    ValueError
+        Both ``scheduler`` and ``scheduler_file``, or ``jobqueue`` with either of them.
+    RuntimeError
+        Called while a spawned worker process imports the main script (no ``if __name__ == "__main__":``).
+    """
+    from ..config import validate
+
+    validate({"cluster": {"workers": workers, "threads-per-worker": threads_per_worker,
+                          "memory-limit": memory_limit, "scheduler": scheduler, "scheduler-file": scheduler_file,
+                          "gpu": gpu, "timeout": timeout, "host": host, "dashboard-address": dashboard_address,
+                          "jobqueue": jobqueue, "tls-ca-file": tls_ca_file, "tls-cert": tls_cert,
+                          "tls-key": tls_key}},
+             "make_client")
+    if scheduler and scheduler_file:
+        raise ValueError("give --scheduler or --scheduler-file, not both")
+    if jobqueue and (scheduler or scheduler_file):
+        raise ValueError("cluster.jobqueue starts a scheduler of its own: give no --scheduler or --scheduler-file")
+    security = security_from(tls_ca_file, tls_cert, tls_key)
+    if scheduler or scheduler_file:
+        if scheduler_file:
+            scheduler_file = str(Path(scheduler_file).expanduser())
+        if scheduler_file and not Path(scheduler_file).is_file():
+            raise ClusterError(f"scheduler file {scheduler_file} does not exist")
+        _check_security(_scheduler_address(scheduler, scheduler_file), security)
+        target = scheduler or None
+        try:
+            return Client(target, scheduler_file=scheduler_file, timeout=f"{timeout}s", security=security)
+        except (OSError, TimeoutError) as exc:
+            where = scheduler or f"the address in {scheduler_file}"
+            raise ClusterError(f"no Dask scheduler answered at {where} within {timeout:g} s ({type(exc).__name__})") from None
+    _check_not_bootstrapping()
+    # A batch cluster's scheduler listens where the compute nodes reach it (host), its dashboard stays on this
+    # node's loopback unless configured (an ssh tunnel reaches it).
+    address = (dashboard_address or ("127.0.0.1:0" if jobqueue else f"{host}:0")) if dashboard else None
+    protocol = {"protocol": "tls://", "security": security} if security is not None else {}
+    if jobqueue:
+        cluster = jobqueue_cluster(jobqueue, host=host, dashboard_address=address, security=security)
+        client = Client(cluster, security=security)
+        wait = float(jobqueue.get("wait", 600))
+        try:
+            client.wait_for_workers(1, timeout=wait)
+        except TimeoutError:
+            close_client(client)
+            raise ClusterError(f"no worker of the {jobqueue['system']} jobs joined within {wait:g} s "
+                               "(cluster.jobqueue.wait): see the jobs' logs (cluster.jobqueue.log-directory)") from None
+        return client
+    if gpu:
+        try:
+            from dask_cuda import LocalCUDACluster
+        except ImportError:
+            raise ClusterError("--gpu needs dask-cuda and CuPy: pip install 'btfdist[gpu]'") from None
+        # Two threads per GPU worker: one block's chunks are read while another's products run (measured on
+        # an H200, 28.4 GB store: 4.5 s against 5.4 s with one thread; benchmarks/results/gpu-e2e.md).
+        cluster = LocalCUDACluster(memory_limit=memory_limit, dashboard_address=address, host=host,
+                                   threads_per_worker=threads_per_worker or GPU_THREADS_PER_WORKER, **protocol)
+    else:
+        kwargs = {}
+        if workers is not None:
+            kwargs["n_workers"] = workers
+        if threads_per_worker is not None:
+            kwargs["threads_per_worker"] = threads_per_worker
+        elif workers is not None:
+            kwargs["threads_per_worker"] = max(1, (os.cpu_count() or 1) // workers)
+        cluster = LocalCluster(memory_limit=memory_limit, dashboard_address=address, host=host, processes=True,
+                               **kwargs, **protocol)
+    return Client(cluster, security=security)
+
+
+# Keys of the ``cluster`` section that make_client takes (the others: progress, pause-timeout).
+CLIENT_KEYS = ("workers", "threads-per-worker", "memory-limit", "scheduler", "scheduler-file", "gpu", "timeout",
+               "host", "dashboard-address", "jobqueue", "tls-ca-file", "tls-cert", "tls-key")
+
+
+def client_from_options(options: dict) -> Client:
+    """:func:`make_client` from a resolved ``cluster`` config section (keys as in btfdist.yaml).
+
+    Parameters
+    ----------
+    options : dict
+        The section, keys with dashes (``threads-per-worker``); keys not in ``CLIENT_KEYS`` are ignored.
+
+    Returns
+    -------
+    distributed.Client
+        As :func:`make_client` returns it.
+    """
+    return make_client(**{key.replace("-", "_"): options[key] for key in CLIENT_KEYS if key in options})
+
+
+def close_client(client: Client) -> None:
+    """Close ``client`` and the cluster it started, if it started one.
+
+    Parameters
+    ----------
+    client : distributed.Client
+        The client; its ``cluster`` (if any) is closed even when closing the client fails.
+    """
+    cluster = getattr(client, "cluster", None)
+    try:
+        client.close()
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
+@contextlib.contextmanager
+def use_client(client: Client | None, options: dict):
+    """Context manager: ``client`` if given, else the current client, else a new one from ``options``.
+
+    Parameters
+    ----------
+    client : distributed.Client or None
+        A client to use as it is.
+    options : dict
+        The resolved ``cluster`` section, for :func:`client_from_options`.
+
+    Yields
+    ------
+    distributed.Client
+        The client; one made here is closed, with the cluster it started, on exit.
+    """
+    if client is None:
+        client = _current_client()
+    if client is not None:
+        yield client
+        return
+    made = client_from_options(options)
+    try:
+        yield made
+    finally:
+        close_client(made)
+
+
+def _current_client() -> Client | None:
+    """The current client (the default one, or a worker's), or None when there is none.
+
+    Only the lookup is guarded: a ValueError raised by the caller's own work must reach the caller, not
+    be taken for "no client" (``get_client`` raises ValueError when there is none).
+    """
+    from distributed import get_client
+
+    try:
+        return get_client()
+    except ValueError:
+        return None
+
+
+def dashboard_link(client: Client) -> str | None:
+    """The dashboard URL, if the scheduler serves one (a scheduler started with ``--no-dashboard`` has none).
+
+    Parameters
+    ----------
+    client : distributed.Client
+        A connected client.
+
+    Returns
+    -------
+    str or None
+        ``client.dashboard_link``, or None without a dashboard service or when the scheduler cannot be asked.
+    """
+    try:
+        if "dashboard" not in client.scheduler_info(n_workers=0).get("services", {}):
+            return None
+        return client.dashboard_link
+    except Exception:  # no dashboard service: not an error for the job
+        return None
+
+
+# ---- where a command-line run's logs go ---------------------------------------------------------------
+
+

@@ -1,0 +1,158 @@
+"""What a run needs to know of the workers: memory limits, threads, GPU memory, and whether a block fits
+(:func:`worker_resources`, :class:`WorkerResources`)."""
+
+from __future__ import annotations
+import math
+import time
+from dataclasses import dataclass
+from distributed import Client
+from ..errors import ClusterError, WorkerMemoryError
+
+
+def _gpu_memory():
+    """Total memory of this worker's GPU, or None if the worker has no CuPy or no GPU."""
+    try:
+        import cupy
+
+        return int(cupy.cuda.runtime.memGetInfo()[1]) if cupy.cuda.runtime.getDeviceCount() else None
+    except Exception:  # no cupy, no driver: a CPU worker
+        return None
+
+
+def pause_fraction() -> float:
+    """Share of its memory limit at which distributed stops a worker from running tasks.
+
+    The ``pause`` threshold, else the nanny's ``terminate`` threshold, else the whole limit (this process's
+    Dask config; a LocalCluster's workers share it).
+
+    Returns
+    -------
+    float
+        A fraction in (0, 1], e.g. 0.8 with distributed's defaults.
+    """
+    import dask
+
+    for key in ("distributed.worker.memory.pause", "distributed.worker.memory.terminate"):
+        value = dask.config.get(key, False)
+        if value:
+            return float(value)
+    return 1.0
+
+
+@dataclass(frozen=True)
+class WorkerResources:
+    """What the workers can give a run, as sizing and the memory check need it.
+
+    Parameters
+    ----------
+    memory_limit : int or None
+        Smallest memory limit of a worker, bytes (None: no limit).
+    available : float or None
+        Smallest, over workers, of ``pause_fraction * limit - process memory in use``: the bytes a worker's
+        running tasks may add before distributed pauses it (None: no limit).
+    in_use : int
+        Process memory of the worker that has least available, bytes.
+    threads : int
+        Largest number of threads of a worker (its tasks at once).
+    total_threads : int
+        Threads of all workers.
+    gpu_memory : int or None
+        Smallest total GPU memory of a worker (None: NumPy workers).
+    fraction : float
+        :func:`pause_fraction`.
+    tightest : str
+        Address of the worker with least available memory.
+    """
+
+    memory_limit: int | None
+    available: float | None
+    in_use: int
+    threads: int
+    total_threads: int
+    gpu_memory: int | None
+    fraction: float
+    tightest: str
+
+    def check_fits(self, task_bytes: float, what: str) -> None:
+        """Raise unless ``threads`` tasks of ``task_bytes`` each fit in :attr:`available`.
+
+        Passes when :attr:`available` is None (no memory limit).
+
+        Parameters
+        ----------
+        task_bytes : float
+            Worker memory one task needs, bytes.
+        what : str
+            Describes one task's block for the message (its texels and rows).
+
+        Raises
+        ------
+        WorkerMemoryError
+            If they do not fit; the message names the memory limit that would be needed.
+        """
+        from dask.utils import format_bytes
+
+        if self.available is None or self.threads * task_bytes <= self.available:
+            return
+        need = math.ceil((self.in_use + self.threads * task_bytes) / self.fraction / 2**20) * 2**20
+        raise WorkerMemoryError(
+            f"{what} needs about {format_bytes(task_bytes)} of worker memory per task; worker {self.tightest} runs "
+            f"{self.threads} task(s) at once and its process already uses {format_bytes(self.in_use)}, so it needs a "
+            f"memory limit of at least {format_bytes(need)} (distributed pauses a worker at "
+            f"{self.fraction:.0%} of its limit) but has {format_bytes(self.memory_limit)}: raise --memory-limit "
+            f"(cluster.memory-limit), use fewer threads per worker or smaller blocks (--block-cols)"
+        )
+
+
+def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
+    """:class:`WorkerResources` of the client's cluster now.
+
+    Parameters
+    ----------
+    client : distributed.Client
+        A connected client.
+    wait : float
+        Seconds to wait for a first worker (a LocalCluster's worker may be restarting).
+
+    Returns
+    -------
+    WorkerResources
+        From the scheduler's worker info; GPU memory asked of the workers unless the tightest one is past its
+        pause threshold.
+
+    Raises
+    ------
+    ClusterError
+        The cluster has no workers.
+    """
+    deadline = time.monotonic() + wait
+    info = client.scheduler_info(n_workers=-1)["workers"]
+    while not info and time.monotonic() < deadline:
+        time.sleep(0.1)
+        info = client.scheduler_info(n_workers=-1)["workers"]
+    if not info:
+        raise ClusterError("the cluster has no workers")
+    fraction = pause_fraction()
+    limits = [w.get("memory_limit") or 0 for w in info.values()]
+    room = {addr: (fraction * w["memory_limit"] - (w.get("metrics") or {}).get("memory", 0))
+            for addr, w in info.items() if w.get("memory_limit")}
+    limited = bool(room) and all(limits)
+    tightest = min(room, key=room.get) if limited else next(iter(info))
+    in_use = int((info[tightest].get("metrics") or {}).get("memory", 0))
+    # A worker already past its pause threshold runs nothing, client.run included: the caller's
+    # check_fits fails on it, so do not ask it for its GPU.
+    starved = limited and room[tightest] <= 0
+    gpus = [] if starved else [g for g in client.run(_gpu_memory).values() if g]
+    return WorkerResources(
+        memory_limit=min(limits) if all(limits) else None,
+        available=room[tightest] if limited else None,
+        in_use=in_use,
+        threads=max((w.get("nthreads") or 1) for w in info.values()),
+        total_threads=sum((w.get("nthreads") or 1) for w in info.values()),
+        gpu_memory=min(gpus) if gpus else None,
+        fraction=fraction,
+        tightest=tightest,
+    )
+
+
+GPU_THREADS_PER_WORKER = 2

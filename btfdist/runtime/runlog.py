@@ -1,0 +1,166 @@
+"""Where a command-line run's log records go: a private file, named on failure, so that the terminal shows
+one line per error (:class:`RunLog`)."""
+
+from __future__ import annotations
+import contextlib
+import logging
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from distributed import Client, LocalCluster
+from distributed.diagnostics.plugin import WorkerPlugin
+
+
+class _StderrToFile(WorkerPlugin):
+    """Points a local worker process's standard error (its log records, tracebacks, warnings) at a file."""
+
+    name = "btfdist-stderr-to-file"
+
+    def __init__(self, path: str, client_pid: int):
+        self.path, self.client_pid = path, client_pid
+
+    def setup(self, worker):
+        if os.getpid() == self.client_pid:  # a worker thread in the client's own process: leave its stderr
+            return
+        sys.stderr.flush()
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        os.dup2(fd, 2)
+        os.close(fd)
+
+
+def _stderr_handlers():
+    """(logger, handler) pairs of this process's handlers that write to standard error."""
+    streams = {id(sys.stderr), id(sys.__stderr__)}
+    loggers = [logging.getLogger()] + [logging.getLogger(name) for name, obj in
+                                       list(logging.Logger.manager.loggerDict.items())
+                                       if isinstance(obj, logging.Logger)]
+    return [(lg, h) for lg in loggers for h in lg.handlers
+            if type(h) is logging.StreamHandler and id(getattr(h, "stream", None)) in streams]
+
+
+def _start_resource_tracker(path) -> None:
+    """Start multiprocessing's resource tracker (one per process, started on first use) with its standard
+    error on ``path``: at exit it reports the semaphores of worker processes the nanny killed, which is a
+    log record, not a message for the terminal."""
+    from multiprocessing import resource_tracker
+
+    if getattr(resource_tracker._resource_tracker, "_fd", None) is not None:  # already running
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.dup2(fd, 2)
+        resource_tracker.ensure_running()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(fd)
+
+
+# Folder of RunLog files; None: the system's temporary folder (tempfile.gettempdir()).
+LOG_FOLDER: str | None = None
+
+
+class RunLog:
+    """Where the log records of a command-line run go.
+
+    A file (``btfdist-<time>-<pid>.log`` in the system temporary folder), so that the terminal shows one line
+    per failure; with ``verbose`` they stay on standard error.
+
+    Use as a context manager around the run; :meth:`attach` also sends the standard error of a LocalCluster's
+    worker processes to the file. On a clean exit the file is removed; after a failure it is kept, and
+    :meth:`hint` names it.
+
+    Parameters
+    ----------
+    verbose : bool
+        Leave the records on standard error (no file).
+    folder : str or path-like, optional
+        Folder of the log file; default ``LOG_FOLDER``, else the system temporary folder.
+    """
+
+    def __init__(self, verbose: bool = False, folder=None):
+        self.path = None
+        if not verbose:
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            self.path = Path(folder or LOG_FOLDER or tempfile.gettempdir()) / f"btfdist-{stamp}-{os.getpid()}.log"
+        self._swapped: list = []
+        self._handler = None
+        self._warnings = False
+
+    def __enter__(self) -> "RunLog":
+        if self.path is None:
+            return self
+        import dask
+
+        self._handler = logging.FileHandler(self.path, delay=True)
+        self._handler.setFormatter(logging.Formatter(dask.config.get("distributed.admin.log-format")))
+        for logger, handler in _stderr_handlers():
+            logger.removeHandler(handler)
+            logger.addHandler(self._handler)
+            self._swapped.append((logger, handler))
+        _start_resource_tracker(self.path)
+        # Python warnings raised here (e.g. by distributed) go to the file too.
+        logging.captureWarnings(True)
+        self._warnings = True
+        logging.getLogger("py.warnings").addHandler(self._handler)
+        logging.getLogger("py.warnings").propagate = False
+        return self
+
+    def attach(self, client: Client) -> None:
+        """Send the standard error of the client's local worker processes to the file.
+
+        No effect with ``verbose``, on a cluster this process did not start, or on batch jobs: their workers
+        log where they were started.
+
+        Parameters
+        ----------
+        client : distributed.Client
+            The run's client; only a LocalCluster's (or LocalCUDACluster's) workers are redirected.
+        """
+        # Only a LocalCluster's (a LocalCUDACluster is one): batch jobs' workers run on other nodes and keep
+        # their output in the jobs' logs.
+        if self.path is not None and isinstance(getattr(client, "cluster", None), LocalCluster):
+            client.register_plugin(_StderrToFile(str(self.path), os.getpid()))
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self.path is None or self._handler is None:
+            return
+        for logger, handler in self._swapped:
+            logger.removeHandler(self._handler)
+            logger.addHandler(handler)
+        self._swapped.clear()
+        if self._warnings:
+            logging.getLogger("py.warnings").removeHandler(self._handler)
+            logging.getLogger("py.warnings").propagate = True
+            logging.captureWarnings(False)
+        self._handler.close()
+        if exc_type is None or not self.has_records():
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+
+    def has_records(self) -> bool:
+        """Whether the file exists and holds anything.
+
+        Returns
+        -------
+        bool
+            False with ``verbose`` (no file) or when the file is missing or empty.
+        """
+        try:
+            return self.path is not None and self.path.stat().st_size > 0
+        except OSError:
+            return False
+
+    def hint(self) -> str:
+        """`` (log: PATH)`` when the file holds the failure's records, else ``""``.
+
+        Returns
+        -------
+        str
+            The suffix for a failure's one-line message.
+        """
+        return f" (log: {self.path})" if self.has_records() else ""
