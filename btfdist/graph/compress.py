@@ -82,8 +82,8 @@ def check_block_finite(data, block: Block, row_shape) -> None:
     )
 
 
-def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf32=False, oversample=0, tol=None,
-                     solver="em", coordinates=False):
+def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf32, oversample, tol, solver,
+                     coordinates):
     if backend == "cupy":
         set_tf32(tf32)
     with stage("read block"):
