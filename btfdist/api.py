@@ -235,7 +235,7 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     Returns
     -------
     dict
-        ``abrdf_rmse`` (the seed paper's eq. 7), ``relative_frobenius_error``, ``psnr_db`` (peak = max |raw|;
+        ``abrdf_rmse`` (the seed paper's eq. 7), ``relative_frobenius_error``, ``psnr_db`` (peak = ``max |raw|``;
         None for an exact reconstruction), ``captured_energy``, the sizes, ``n_blocks`` and ``seconds``.
         Every value is JSON (``allow_nan=False``).
     """

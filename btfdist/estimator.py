@@ -84,7 +84,7 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
         Iterations each block ran (the stopping rule may end a block before ``iters``; 0 for an exact SVD).
     n_samples_ : int
     n_features_in_ : int
-    feature_names_in_ : ndarray of shape (n_features_in_,)
+    feature_names_in_ : ndarray of shape (``n_features_in_``,)
         Only when ``X`` has string column names.
     """
 
@@ -193,7 +193,7 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
 
         Returns
         -------
-        numpy.ndarray of shape (n_samples, n_components_)
+        numpy.ndarray of shape (n_samples, ``n_components_``)
             The component scores.
         """
         check_is_fitted(self)

@@ -1,6 +1,6 @@
 """The commands that run on a cluster: ``btfdist compress`` and ``btfdist evaluate``.
 
-Every ``compress`` option is generated from :data:`btfdist.config.OPTIONS` (:mod:`.options`) and passed to
+Every ``compress`` option is generated from :data:`btfdist.config.OPTIONS` (:mod:`btfdist.cli.options`) and passed to
 :func:`btfdist.api.check_compress_inputs` as given (None: not given), which resolves and checks them all
 before a cluster starts; the command checks nothing itself.
 """

@@ -43,7 +43,7 @@ them to be. All channels share ``S_file`` and ``SxV_file``: that is what marks a
 On import, a joint file (all channels with the same S and SxV, the leading component being the mean) is
 taken back verbatim: ``U`` is the stack of the channels' ``U_file[:, 1:]``, ``mean`` their first columns,
 ``S = S_file[1:]``, ``V = SxV_file[:, 1:] / S``. Those are the exported factors rounded to the file's
-scalar type, so U and V are orthonormal to that precision only (max |U^T U - I| about eps(scalar), ~1e-3
+scalar type, so U and V are orthonormal to that precision only (``max |U^T U - I|`` about eps(scalar), ~1e-3
 for float16) -- and exporting them again gives the same bytes. Every other file (Bonn's own, per-channel
 factorizations with their own k each, or ``orthonormalize=True``) is reassembled in float64: with ``A`` the
 m x K matrix whose rows for channel c hold the channel's U rows in that channel's column block (mixed by the

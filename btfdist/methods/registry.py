@@ -5,7 +5,8 @@ declares its own options, the common options it refuses and how it runs; :func:`
 resolves the options, looks the method up and calls it. A method never calls the front door back: the
 block factorization every method builds on is :func:`btfdist.pipeline.pca.run_pca`.
 
-Built in: ``pca`` (:mod:`.pca`), ``localpca`` (:mod:`.localpca`) and ``per-channel`` (:mod:`.percolor`).
+Built in: ``pca`` (:mod:`btfdist.methods.pca`), ``localpca`` (:mod:`btfdist.methods.localpca`) and ``per-channel``
+(:mod:`btfdist.methods.percolor`).
 Another package registers one with :func:`register_method`, or through the entry point group
 ``btfdist.methods`` (an entry point naming a :class:`Method`), loaded on first lookup.
 """
