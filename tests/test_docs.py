@@ -93,3 +93,29 @@ def test_the_api_page_documents_the_front_door(build):
     assert "Parameters" in text(entry.group(2)) and "source" in text(entry.group(2))   # numpydoc's sections
     assert 'id="btfdist.estimator.BlockPCA"' in document and 'id="btfdist.options.CompressOptions"' in document
 
+
+def test_the_layout_page_holds_the_layer_rule(build):
+    document = page(build, "layout.html")
+    assert "tests/test_layers.py" in text(document)
+    layers = {row[0]: row[1] for row in table_rows(document) if len(row) == 2}
+    assert layers["btfdist.linalg"] == "nothing"   # the table read from the layer test
+    assert "api" not in layers["btfdist.methods"].split(", ")
+
+
+def _expand(path: str) -> list[str]:
+    """``a.{json,md}`` -> ``a.json``, ``a.md`` (one brace group at most, as the pages write them)."""
+    match = re.search(r"\{([^}]*)\}", path)
+    if not match:
+        return [path]
+    return [path[:match.start()] + choice + path[match.end():] for choice in match.group(1).split(",")]
+
+
+def test_every_repository_path_the_pages_name_exists():
+    root = DOCS.parent
+    named = set()
+    for source in [*DOCS.rglob("*.md"), *DOCS.rglob("*.rst")]:
+        named.update(re.findall(r"`((?:btfdist|docs|tests|jobs|configs|deploy|notebooks|benchmarks)/[^`\s]*)`",
+                                source.read_text()))
+    assert "tests/test_layers.py" in named
+    missing = sorted(path for path in named if not all(list(root.glob(p.rstrip("/"))) for p in _expand(path)))
+    assert not missing, f"the docs name paths that do not exist: {missing}"
