@@ -1,4 +1,4 @@
-# The speed/accuracy sweep of `btfdist bench tradeoff` (btfdist/tradeoff.py); small enough for 2 CPU cores
+# The speed/accuracy sweep of `btfdist bench tradeoff` (btfdist/bench/tradeoff.py); small enough for 2 CPU cores
 # (a few minutes). Every setting runs on every case; the peers run on each case with the same blocks.
 tradeoff:
   n_blocks: 4                 # column blocks of block_pca (dask chunks of svd_compressed)
