@@ -308,7 +308,7 @@ def validate(options: dict, source: str) -> dict:
     Parameters
     ----------
     options : dict
-        Sections (``compress``, ``cluster``) of key/value pairs, as in ``btfdist.yaml``.
+        Sections (``compress``, ``cluster``, ``job``) of key/value pairs, keys as in :data:`OPTIONS`.
     source : str
         Where the options came from (a file name, ``environment``, ``arguments``), for the messages.
 

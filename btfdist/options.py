@@ -29,7 +29,7 @@ __all__ = ["PRESETS", "ColorOptions", "CompressOptions", "LocalPCAOptions", "Tar
 
 SECTION = "compress"
 
-# What `btfdist compress --preset` means (chosen from benchmarks/results/tradeoff-cpu.md; see the README).
+# What `btfdist compress --preset` means (chosen from benchmarks/results/tradeoff-cpu.md; docs/knobs.md).
 PRESETS: dict[str, dict[str, Any]] = {
     "fast": dict(iters=4, tol=0.0, oversample=10, solver="randomized"),
     # tol 0.0, not None: None would read as "not given" and let a configured tol through.

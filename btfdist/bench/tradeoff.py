@@ -7,7 +7,7 @@ block-sized products and the passes over the data, the ABRDF RMSE (seed paper eq
 the exact float64 truncated SVD of the same matrix, and the largest principal angle between the computed and
 the exact rank-k subspaces. Peers in the same run: scikit-learn ``randomized_svd`` and dask
 ``svd_compressed``, both with QR-normalized power iterations. The outputs are JSON, a markdown table and a
-Pareto plot (time against mean excess error, the default marked), from which the README's presets come.
+Pareto plot (time against mean excess error, the default marked), from which the presets (btfdist.options.PRESETS, docs/knobs.md) come.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ def bench():
 
 @bench.command("tradeoff")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, exists=True), default=None,
-              help="YAML sweep definition [configs/tradeoff.yaml of the source tree, else the packaged copy].")
+              help="YAML sweep definition [configs/tradeoff.yaml of the source tree; outside one, give --config].")
 @click.option("--out", "out_prefix", type=click.Path(dir_okay=False), default="tradeoff", show_default=True,
               help="Output prefix: writes PREFIX.json, PREFIX.md and PREFIX.png.")
 @click.option("--backend", type=click.Choice(["numpy", "cupy"]), default="numpy", show_default=True,

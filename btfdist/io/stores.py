@@ -58,7 +58,7 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compr
         On-disk dtype; default the data's.
     compressor : {None, "none", "zstd"}
         Chunk compression; default :data:`DEFAULT_COMPRESSOR`. Measured BTF data saves only ~10 % with zstd
-        while decoding it caps reads (README, "On-disk layout"), so chunks are stored uncompressed by default.
+        while decoding it caps reads (docs/performance.md, "On-disk layout"), so chunks are stored uncompressed by default.
     compute : bool
         Write now (default) or return a ``dask.delayed`` object that writes and renames when computed (until
         then the data sits in a marked temporary that the next write to ``path`` removes if this process has

@@ -165,7 +165,7 @@ CLIENT_KEYS = ("workers", "threads-per-worker", "memory-limit", "scheduler", "sc
 
 
 def client_from_options(options: dict) -> Client:
-    """:func:`make_client` from a resolved ``cluster`` config section (keys as in btfdist.yaml).
+    """:func:`make_client` from a resolved ``cluster`` config section (keys as in :data:`btfdist.config.OPTIONS`).
 
     Parameters
     ----------
