@@ -457,7 +457,8 @@ def _check_ownership(values: dict, method, methods: Mapping) -> None:
     for other in methods.values():
         if other is method:
             continue
-        stray = [key for key in _own_keys(other) if key not in mine and values.get(key) is not None]
+        stray = [key for key in _own_keys(other)   # set to something other than its default, in any layer
+                 if key not in mine and values.get(key) != config.OPTIONS[SECTION][key].default]
         if stray:
             names = [_field(key) for key in stray]
             listed = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]

@@ -4,6 +4,6 @@
 """
 
 from . import localpca, pca, percolor  # noqa: F401  (each registers its method)
-from .registry import METHODS, Method, get_method, register_method, registered
+from .registry import METHODS, Method, get_method, register_method, registered, unregister_method
 
-__all__ = ["METHODS", "Method", "get_method", "register_method", "registered"]
+__all__ = ["METHODS", "Method", "get_method", "register_method", "registered", "unregister_method"]

@@ -16,7 +16,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
-__all__ = ["METHODS", "Method", "get_method", "register_method", "registered"]
+import dask.config
+
+from ..config import OPTIONS
+
+__all__ = ["METHODS", "Method", "get_method", "register_method", "registered", "unregister_method"]
 
 
 @dataclass(frozen=True)
@@ -41,6 +45,10 @@ class Method:
         A dataclass of the method's own options; its fields are keys of the ``compress`` section of
         :data:`btfdist.config.OPTIONS` (underscores for dashes), and it has ``from_values(values)`` and
         ``for_matrix(m, n, k)``. Given without this method, they are an error.
+    option_specs : dict of str to btfdist.config.Option
+        Keys the method adds to the ``compress`` section (a method of another package declares its own
+        options here; the built-in ones are in the table already). They are then checked, layered and
+        defaulted like every other key.
     refuses : dict of str to str
         Common keys (dashed) the method does not combine with, each with the reason (or ""); setting one is
         an error that says why.
@@ -63,6 +71,7 @@ class Method:
     evaluate: Callable | None = None
     options: type | None = None
     refuses: dict = field(default_factory=dict)
+    option_specs: dict = field(default_factory=dict)
     selected_by: str | None = None
     needs: str = ""
     description: str = ""
@@ -93,8 +102,29 @@ def register_method(method: Method) -> Method:
     """
     if method.name in METHODS and METHODS[method.name] is not method:
         raise ValueError(f"a method named {method.name!r} is registered already")
+    section = OPTIONS["compress"]
+    for key, spec in method.option_specs.items():
+        if key in section and section[key] is not spec:
+            raise ValueError(f"method {method.name!r} declares the option {key!r}, which exists already")
+    for key, spec in method.option_specs.items():
+        section[key] = spec
+        dask.config.update_defaults({"btfdist": {"compress": {key: spec.default}}})
     METHODS[method.name] = method
     return method
+
+
+def unregister_method(name: str) -> None:
+    """Forget the method ``name`` and the options it added (a plug-in's teardown; tests use it).
+
+    Parameters
+    ----------
+    name : str
+    """
+    method = METHODS.pop(name)
+    for key in method.option_specs:
+        OPTIONS["compress"].pop(key, None)
+        for layer in (dask.config.config, *dask.config.defaults):
+            layer.get("btfdist", {}).get("compress", {}).pop(key, None)
 
 
 _ENTRY_POINTS_LOADED = False
