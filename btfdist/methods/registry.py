@@ -70,8 +70,8 @@ class Method:
     summary: Callable
     evaluate: Callable | None = None
     options: type | None = None
-    refuses: dict = field(default_factory=dict)
     option_specs: dict = field(default_factory=dict)
+    refuses: dict = field(default_factory=dict)
     selected_by: str | None = None
     needs: str = ""
     description: str = ""
