@@ -1,7 +1,6 @@
 """compress() and evaluate() end to end on real LocalClusters and real Zarr stores."""
 
 import os
-from pathlib import Path
 
 import dask
 import dask.array as da
@@ -244,17 +243,18 @@ def test_an_error_inside_compress_with_a_current_client_is_raised_as_it_is(clien
     assert not (tmp_path / "c.zarr").exists()
 
 
-def test_an_error_inside_evaluate_with_a_current_client_is_raised_as_it_is(client, raw_store, tmp_path):
-    """evaluate the same way: a WorkerMemoryError (a ValueError) found once the client is in use, here on
-    a worker whose process alone uses more than its 20 MiB limit."""
-    from btfdist.errors import WorkerMemoryError
-
-    _, raw = raw_store
-    out = btfdist.compress(raw, tmp_path / "c.zarr", k=3, client=client, block_cols=160)
-    with LocalCluster(n_workers=1, threads_per_worker=1, memory_limit="20MiB", dashboard_address=None) as small, \
-            Client(small) as current:
+def test_an_error_inside_evaluate_with_a_current_client_is_raised_as_it_is(client, tmp_path, rng):
+    """evaluate the same way: raw data holding a NaN fails in its evaluate-block task with the value's place
+    (before, the report came back with NaN errors and no error at all), the current client serves on."""
+    _, ds = low_rank_btf(rng)
+    clean = write_btf(ds, tmp_path / "raw.zarr", tile=(4, 20))
+    ds["btf"][1, 2, 0, 3, 4] = np.nan
+    dirty = write_btf(ds, tmp_path / "nan.zarr", tile=(4, 20))
+    out = btfdist.compress(clean, tmp_path / "c.zarr", k=3, client=client, block_cols=160)
+    with client.as_current():
         before = _clients_in_this_process()
-        with pytest.raises(WorkerMemoryError, match="evaluate block"):
-            btfdist.evaluate(raw, out)
+        with pytest.raises(ValueError, match=r"1 non-finite value\(s\); the first is NaN at view 1, light 2, "
+                                             r"channel 0, texel y=3, x=4"):
+            btfdist.evaluate(dirty, out)
         assert _clients_in_this_process() == before, "evaluate started a cluster of its own"
-        assert current.status == "running"
+        assert btfdist.evaluate(clean, out)["abrdf_rmse"] >= 0

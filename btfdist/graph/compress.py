@@ -441,13 +441,14 @@ def rotate_store(W, rotation):
     return da.Array(graph, name, chunks, meta=W._meta)
 
 
-def _evaluate_task(data, V, mean, U, S, block):
+def _evaluate_task(data, V, mean, U, S, block, row_shape):
     m, _ = _load(data, block, "numpy", np.promote_types(data.dtype, np.float32))
+    check_block_finite(m, block, row_shape)   # a NaN would otherwise come out as a NaN error, not a message
     approx = reconstruct(mean, U, S, V.reshape(-1, V.shape[-1]))
     return error_terms(m, approx, mean)
 
 
-def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStore | None = None):
+def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, row_shape, store: ChunkStore | None = None):
     """The error of ``mean + U diag(S) V^T`` (:func:`btfdist.linalg.reconstruct`) against the cube, one
     ``evaluate-block`` task per block.
 
@@ -465,6 +466,9 @@ def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStor
         float64.
     V : dask.array.Array of shape (ny, nx, k)
         The compressed BTF's V.
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``: a block holding NaN/Inf fails naming its first one
+        (:func:`check_block_finite`).
     store : ChunkStore, optional
         As in :func:`build_fit`.
 
@@ -479,7 +483,7 @@ def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStor
     s_d = _shared(S, f"eval-s-{token}")
     terms = [
         dask.delayed(_evaluate_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, u_d, s_d, b,
-                                                dask_key_name=f"evaluate-block-{token}-{b.index}")
+                                                tuple(row_shape), dask_key_name=f"evaluate-block-{token}-{b.index}")
         for b in blocks
     ]
     return dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"evaluate-total-{token}")

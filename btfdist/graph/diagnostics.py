@@ -16,7 +16,7 @@ from dask.base import tokenize
 from ..linalg.metrics import ErrorTerms, error_terms
 from ..linalg.rank import prefix_column_residuals, prefix_column_residuals_projected, prefix_sum_rmse
 from .blocks import Block
-from .compress import _block_data, _load, _shared
+from .compress import _block_data, _load, _shared, check_block_finite
 
 
 @dataclass(frozen=True)
@@ -72,8 +72,9 @@ class Diagnostics:
         return self.prefix_sum_rmse / self.terms.n_columns
 
 
-def _diagnostics_task(data, V, mean, U, S, block: Block) -> Diagnostics:
+def _diagnostics_task(data, V, mean, U, S, block: Block, row_shape) -> Diagnostics:
     m, _ = _load(data, block, "numpy", np.promote_types(data.dtype, np.float32))
+    check_block_finite(m, block, row_shape)
     US = np.asarray(U, dtype=np.float64) * np.asarray(S, dtype=np.float64)[None, :]
     W = V.reshape(-1, V.shape[-1]).astype(np.float64).T    # (k, s): V^T; the model is mean + (U S) W
     approx = mean[:, None] + US @ W
@@ -85,7 +86,7 @@ def _diagnostics_task(data, V, mean, U, S, block: Block) -> Diagnostics:
                        ((block.y, block.x, prefix_sq[-1].reshape(by, bx)),))
 
 
-def build_diagnostics(cube, blocks: list[Block], mean, U, S, V, *, store=None):
+def build_diagnostics(cube, blocks: list[Block], mean, U, S, V, *, row_shape, store=None):
     """Delayed summed :class:`Diagnostics` of ``mean + U diag(S) V^T`` against the cube, one
     ``diagnose-block`` task per block (arguments as :func:`btfdist.graph.compress.build_evaluate`).
 
@@ -106,6 +107,8 @@ def build_diagnostics(cube, blocks: list[Block], mean, U, S, V, *, store=None):
         Its singular values.
     V : dask.array.Array of shape (ny, nx, k)
         Its right factor.
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``: a block holding NaN/Inf fails naming its first one.
     store : ChunkStore or CroppedStore, optional
         The chunk reader the blocks use.
 
@@ -120,7 +123,7 @@ def build_diagnostics(cube, blocks: list[Block], mean, U, S, V, *, store=None):
     s_d = _shared(S, f"diag-s-{token}")
     parts = [
         dask.delayed(_diagnostics_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, u_d, s_d, b,
-                                                   dask_key_name=f"diagnose-block-{token}-{b.index}")
+                                                   tuple(row_shape), dask_key_name=f"diagnose-block-{token}-{b.index}")
         for b in blocks
     ]
     return dask.delayed(lambda ds: reduce(lambda a, b: a + b, ds), pure=True)(

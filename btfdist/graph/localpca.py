@@ -249,14 +249,15 @@ def build_cluster_projection(cube, blocks: list[Block], labels, means, bases, gl
     return weights, total
 
 
-def _cluster_evaluate_task(data, weights, labels, means, bases, global_mean, block):
+def _cluster_evaluate_task(data, weights, labels, means, bases, global_mean, block, row_shape):
     m, _ = _load(data, block, "numpy", np.promote_types(data.dtype, np.float32))
+    check_block_finite(m, block, row_shape)
     lab = np.asarray(labels).reshape(-1)
     approx = reconstruct_clusters(lab, means, bases, np.asarray(weights, dtype=np.float64).reshape(lab.size, -1))
     return error_terms(m, approx, global_mean)
 
 
-def build_cluster_evaluate(cube, blocks: list[Block], means, bases, weights, labels, global_mean, *,
+def build_cluster_evaluate(cube, blocks: list[Block], means, bases, weights, labels, global_mean, *, row_shape,
                            store: ChunkStore | None = None):
     """The summed error terms of a LocalPCA model against the cube, one ``evaluate-block`` task per block.
 
@@ -274,6 +275,8 @@ def build_cluster_evaluate(cube, blocks: list[Block], means, bases, weights, lab
         The texels' clusters.
     global_mean : array of shape (m,), float64, or a future of one
         The mean the captured energy is taken about.
+    row_shape : tuple of int
+        ``(n_view, n_light, n_channel)``: a block holding NaN/Inf fails naming its first one.
     store : ChunkStore, optional
         As in :func:`build_cluster_fit`.
 
@@ -289,7 +292,7 @@ def build_cluster_evaluate(cube, blocks: list[Block], means, bases, weights, lab
     terms = [
         dask.delayed(_cluster_evaluate_task, pure=True)(_block_data(cube, store, b), weights[b.y, b.x],
                                                         labels[b.y, b.x], means_d, bases_d, gmean_d, b,
-                                                        dask_key_name=f"evaluate-block-{token}-{b.index}")
+                                                        tuple(row_shape), dask_key_name=f"evaluate-block-{token}-{b.index}")
         for b in blocks
     ]
     return dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"evaluate-total-{token}")

@@ -121,7 +121,7 @@ def evaluate_localpca(ds: xr.Dataset, comp: xr.Dataset, client, *, store=None, b
     if plots is not None:
         raise ValueError("evaluate --plots reads a full factorization's components; a LocalPCA store has none")
     check_localpca(comp, ds["btf"].shape)
-    cube, _ = as_cube(ds)
+    cube, row_shape = as_cube(ds)
     m, ny, nx = cube.shape
     C = comp.sizes["cluster_id"]
     c = comp.sizes["component"]
@@ -138,7 +138,8 @@ def evaluate_localpca(ds: xr.Dataset, comp: xr.Dataset, client, *, store=None, b
         host_available=res.available, copies=EVALUATE_BYTES_PER_VALUE)
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
     means_f, bases_f, gmean_f = client.scatter([means, bases, gmean], broadcast=True)
-    terms = build_cluster_evaluate(cube, blocks, means_f, bases_f, weights, labels, gmean_f, store=store)
+    terms = build_cluster_evaluate(cube, blocks, means_f, bases_f, weights, labels, gmean_f, row_shape=row_shape,
+                                   store=store)
     (total,), seconds = _progress.compute(client, [terms], label="evaluate", prefix="evaluate-block",
                                           n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                           show=progress, pause_timeout=pause_timeout)
@@ -183,7 +184,7 @@ def evaluate_pca(ds: xr.Dataset, comp: xr.Dataset, client, *, store=None, block_
     dict
         As :func:`btfdist.evaluate`.
     """
-    cube, _ = as_cube(ds)
+    cube, row_shape = as_cube(ds)
     m, ny, nx = cube.shape
     with dask.config.set(scheduler="threads"):   # small things here, not as tasks on the cluster
         U = np.asarray(comp["U"].values, dtype=np.float64).reshape(m, -1)
@@ -201,9 +202,9 @@ def evaluate_pca(ds: xr.Dataset, comp: xr.Dataset, client, *, store=None, block_
                    f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
     # graph keys, as in compress: recomputed if the workers holding them die
     if plots is None:
-        terms, prefix = build_evaluate(cube, blocks, mean, U, S, V, store=store), "evaluate-block"
+        terms, prefix = build_evaluate(cube, blocks, mean, U, S, V, row_shape=row_shape, store=store), "evaluate-block"
     else:
-        terms, prefix = build_diagnostics(cube, blocks, mean, U, S, V, store=store), "diagnose-block"
+        terms, prefix = build_diagnostics(cube, blocks, mean, U, S, V, row_shape=row_shape, store=store), "diagnose-block"
     (total,), seconds = _progress.compute(client, [terms], label="evaluate", prefix=prefix, n_blocks=len(blocks),
                                           block_bytes=cube.nbytes / len(blocks), show=progress,
                                           pause_timeout=pause_timeout)
