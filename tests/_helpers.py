@@ -10,6 +10,7 @@ import json
 import os
 import re
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -114,6 +115,96 @@ def compressed_dataset(rng, shape=(3, 4, 3, 8, 6), k: int = 2) -> xr.Dataset:
                                                   "y", "x")}, "component": np.arange(k)},
         attrs={"title": "btfdist compressed BTF", "row_order": "view,light,channel", "column_order": "y,x"},
     )
+
+
+def decodable_dataset(rng) -> xr.Dataset:
+    """A small compressed BTF in float64 whose directions are spread over the hemisphere (4 views, 5 lights,
+    RGB, 6 x 7 texels, k = 3), for decoding and its writers."""
+    nv, nl, nc, ny, nx, k = 4, 5, 3, 6, 7, 3
+    U = np.linalg.qr(rng.standard_normal((nv * nl * nc, k)))[0].reshape(nv, nl, nc, k)
+    V = np.linalg.qr(rng.standard_normal((ny * nx, k)))[0].reshape(ny, nx, k)
+    return xr.Dataset(
+        {"U": (("view", "light", "channel", "component"), U), "S": (("component",), [3.0, 2.0, 1.0]),
+         "V": (("y", "x", "component"), V), "mean": (("view", "light", "channel"), rng.uniform(1, 2, (nv, nl, nc)))},
+        coords={"view_theta": ("view", [0.0, 15, 30, 45]), "view_phi": ("view", [0.0, 0, 90, 180]),
+                "light_theta": ("light", [0.0, 15, 30, 45, 60]), "light_phi": ("light", [0.0, 90, 0, 270, 180]),
+                "channel": ["R", "G", "B"], "y": np.arange(ny), "x": np.arange(nx)})
+
+
+#: A raw BTF of known spectrum: view, light, channel, y, x, so m = 60 rows and n = 192 texels.
+KNOWN_SHAPE = (4, 5, 3, 16, 12)
+#: Gaps of 2: every rank's error is well separated from the next.
+KNOWN_SPECTRUM = 2.0 ** -np.arange(12) * 10
+#: The texel chunks of :func:`tiled_spectrum_store` (4 x 3 = 12 chunks).
+CROP_TILE = (4, 4)
+
+
+def known_spectrum_btf(rng, shape=KNOWN_SHAPE, spectrum=KNOWN_SPECTRUM, dtype=np.float64):
+    """A raw BTF whose centred matrix has exactly the singular values ``spectrum``.
+
+    Returns
+    -------
+    M : numpy.ndarray of shape (m, n)
+        The matrix.
+    ds : xarray.Dataset
+        The raw BTF of ``M``.
+    """
+    from _reference import matrix_with_spectrum
+    from btfdist.model.layout import make_dataset
+
+    nv, nl, nc, ny, nx = shape
+    M, mean, U, S, V = matrix_with_spectrum(rng, nv * nl * nc, ny * nx, spectrum, mean=rng.uniform(1, 2, nv * nl * nc),
+                                            dtype=dtype)
+    ds = make_dataset(M.reshape(shape), np.linspace(0, 60, nv), np.zeros(nv), np.linspace(0, 70, nl),
+                      np.linspace(-90, 90, nl), source="test: known spectrum")
+    return M, ds
+
+
+def spectrum_store(folder):
+    """The known-spectrum BTF (seed 11) written to ``folder/raw.zarr`` in 4 x 12 texel chunks: (M, path)."""
+    from btfdist.io.stores import write_btf
+
+    M, ds = known_spectrum_btf(np.random.default_rng(11))
+    return M, write_btf(ds, Path(folder) / "raw.zarr", tile=(4, 12))
+
+
+def tiled_spectrum_store(folder):
+    """Rank-12 data (seed 12) in 4 x 4 texel chunks (4 x 3 = 12 chunks) at ``folder/raw.zarr``: the data as a
+    5-d array, and the path."""
+    from btfdist.io.stores import write_btf
+
+    M, ds = known_spectrum_btf(np.random.default_rng(12))
+    return M.reshape(KNOWN_SHAPE), write_btf(ds, Path(folder) / "raw.zarr", tile=CROP_TILE)
+
+
+def png_size(path) -> tuple[int, int]:
+    """Width and height of a PNG file (which must be one)."""
+    data = Path(path).read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", data[16:24])
+
+
+#: The LocalPCA test material: a Mosaic of MOSAIC_CELLS x MOSAIC_CELLS squares of MOSAIC_PARTS materials on
+#: MOSAIC_SIZE x MOSAIC_SIZE texels (cell (i, j) holds part (i + 2 j) % MOSAIC_PARTS).
+MOSAIC_SIZE, MOSAIC_CELLS, MOSAIC_PARTS = 16, 4, 3
+
+
+def mosaic_store(folder) -> Path:
+    """Three flat materials of distinct colour and gloss, each with its own albedo texture (so a cluster has
+    its own directions of variation, not one BRDF vector), on a Mosaic, written to ``folder/raw.zarr``
+    (13 directions on three rings, noise 0.01, chunks of 4 texel rows)."""
+    from btfdist.model.directions import ring_set
+    from btfdist.synth.materials import Material, Mosaic, write_synthetic
+
+    parts = tuple(Material(f"part{j}", texture, dark=tuple(0.3 * np.array(colour)), bright=colour, roughness=r, f0=f)
+                  for j, (colour, texture, r, f) in enumerate([((0.6, 0.1, 0.1), "brick", 0.2, 0.04),
+                                                               ((0.1, 0.6, 0.1), "grass", 0.5, 0.1),
+                                                               ((0.1, 0.1, 0.6), "gravel", 0.3, 0.6)]))
+    assert len(parts) == MOSAIC_PARTS
+    path = Path(folder) / "raw.zarr"
+    write_synthetic(path, Mosaic("three", parts, cells=MOSAIC_CELLS), MOSAIC_SIZE, ring_set([0, 30, 60], [1, 4, 6]),
+                    noise=0.01, tile=(4, MOSAIC_SIZE))
+    return path
 
 
 # ---- real clusters and the command line (shared by the CLI, config, deploy, TLS and fault tests)

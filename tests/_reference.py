@@ -110,3 +110,27 @@ def seed_block_pca(M, k: int, n_blocks: int, iters: int = 15, seed: int = 0):
     w = (M - mean[:, None]).T @ u
     s = np.linalg.norm(w, axis=0)
     return mean, u, s, w / s
+
+
+def model_matrices(ds, m):
+    """mean, U, S, V of a compressed BTF as float64 matrices (m rows)."""
+    U = ds.U.values.reshape(m, -1).astype(np.float64)
+    S = ds.S.values.astype(np.float64)
+    V = ds.V.values.reshape(-1, S.size).astype(np.float64)
+    mean = ds["mean"].values.reshape(m).astype(np.float64)
+    return mean, U, S, V
+
+
+def direct_prefix_rmse(M, mean, U, S, V):
+    """ABRDF RMSE of every prefix, reconstructing each prefix in float64."""
+    out = []
+    for p in range(S.size + 1):
+        approx = mean[:, None] + (U[:, :p] * S[:p]) @ V[:, :p].T
+        out.append(np.mean(np.sqrt(np.sum(np.square(M - approx), axis=0) / M.shape[0])))
+    return np.array(out)
+
+
+def exact_rank_errors(M):
+    """ABRDF RMSE and captured energy of the exact truncated SVD, for every rank 0..min(m, n)."""
+    mean, U, S, V = dense_pca(M.astype(np.float64))
+    return direct_prefix_rmse(M.astype(np.float64), mean, U, S, V), np.concatenate([[0], np.cumsum(S**2)]) / np.sum(S**2)

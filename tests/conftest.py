@@ -1,10 +1,11 @@
-"""Shared fixtures: the array backend (NumPy always, CuPy on a GPU machine) and a seeded generator; the
-Hypothesis profile; the opt-in for tests marked ``slow``."""
+"""Shared fixtures: the array backend (NumPy always, CuPy on a GPU machine), a seeded generator, a small
+direction set and a store digest; the Hypothesis profile; the opt-in for tests marked ``slow``."""
 
 import numpy as np
 import pytest
 from hypothesis import settings
 
+from _helpers import tree_hash
 from _suite import run_slow_tests
 
 # Every run tests the same examples, a newcomer's first `pytest -q` and CI alike: derandomized, and no
@@ -68,3 +69,18 @@ def _run_logs_in_a_test_folder(tmp_path_factory, monkeypatch):
 @pytest.fixture
 def rng():
     return np.random.default_rng(20090301)
+
+
+@pytest.fixture
+def tree_digest():
+    """Hash a store before and after an operation to prove it was not touched."""
+    return tree_hash
+
+
+@pytest.fixture
+def small_set():
+    """13 directions on three rings, down to 75 degrees (long shadows): m = 13 * 13 * 3 = 507 rows keeps
+    synthetic BTFs tiny."""
+    from btfdist.model.directions import ring_set
+
+    return ring_set([0, 40, 75], [1, 4, 8], name="test-13")

@@ -278,7 +278,7 @@ CASES = {name[len("_case_"):]: fn for name, fn in sorted(globals().items()) if n
 
 def test_every_command_that_reads_a_file_has_bad_input_cases(tmp_path, rng):
     """Each command that reads a user's file (store, DFMF file, image folder) is exercised with bad input
-    here; synth, show and demo are covered by tests/test_cli_btf.py."""
+    here; synth, show and demo are covered by tests/cli/test_cli_data.py."""
     commands = set()
     for name, case in CASES.items():
         folder = tmp_path / name

@@ -9,7 +9,7 @@ from btfdist.errors import ConfigError
 from btfdist.config import env_options, load_file, resolve
 
 # Option files for compress/evaluate; sweep definitions (a top-level `tradeoff:` section, read by
-# btfdist.bench.tradeoff) are checked in tests/test_compress_knobs.py.
+# btfdist.bench.tradeoff) are checked in tests/bench/test_tradeoff.py.
 CONFIGS = [p for p in sorted((Path(__file__).parents[1] / "configs").glob("*.yaml"))
            if not p.read_text().lstrip("#\n ").startswith("tradeoff:") and "\ntradeoff:" not in p.read_text()]
 

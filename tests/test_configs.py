@@ -27,7 +27,7 @@ EXERCISED_BY = {
     "gpu.yaml": "test_gpu_config",
     "slurm-gpu.yaml": "test_deploy.py::test_jobqueue_config_runs_through_stand_in_batch_commands",
     "pbs-gpu.yaml": "test_deploy.py::test_jobqueue_config_runs_through_stand_in_batch_commands",
-    "tls.yaml": "test_tls.py::test_compress_over_tls_with_real_processes",
+    "tls.yaml": "runtime/test_tls.py::test_compress_over_tls_with_real_processes",
 }
 
 
@@ -38,13 +38,16 @@ def run_job(config, *args, cwd, env, timeout=300):
 
 # Sweep definitions of `btfdist bench tradeoff` (section `tradeoff`, not option files), and their test.
 SWEEPS = {
-    "tradeoff.yaml": "test_compress_knobs.py::test_the_shipped_sweep_configs_define_every_part",
-    "tradeoff-gpu.yaml": "test_compress_knobs.py::test_the_shipped_sweep_configs_define_every_part",
+    "tradeoff.yaml": "bench/test_tradeoff.py::test_the_shipped_sweep_configs_define_every_part",
+    "tradeoff-gpu.yaml": "bench/test_tradeoff.py::test_the_shipped_sweep_configs_define_every_part",
 }
 
 
 def test_every_config_file_is_exercised():
     assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted({**EXERCISED_BY, **SWEEPS})
+    for test in {**EXERCISED_BY, **SWEEPS}.values():   # and the test named for each one exists
+        path, _, name = test.rpartition("::")
+        assert f"\ndef {name}(" in (Path(__file__).parent / (path or Path(__file__).name)).read_text(), test
 
 
 @pytest.mark.parametrize("name", sorted(EXERCISED_BY))

@@ -107,10 +107,10 @@ def setup(tmp_path):
 @pytest.mark.timeout(400)
 def test_a_run_whose_client_died_resumes_without_recomputing_saved_blocks(setup):
     tmp_path, logs, raw = setup
-    # The workers import this module to run _executing.
-    tests = str(Path(__file__).parent)
+    # The workers import this module (and the _helpers it imports) to run _executing.
+    here = Path(__file__).parent
     cluster = Cluster(tmp_path, tmp_path / "workers",
-                      env={"PYTHONPATH": os.pathsep.join([tests, os.environ.get("PYTHONPATH", "")])})
+                      env={"PYTHONPATH": os.pathsep.join([str(here), str(here.parent), os.environ.get("PYTHONPATH", "")])})
     try:
         with Client(scheduler_file=str(cluster.file), timeout="30s") as client:
             reference = btfdist.compress(raw, tmp_path / "reference.zarr", k=4, iters=ITERS, tol=TOL, block_cols=80,

@@ -1,39 +1,27 @@
 """LocalPCA end to end on a real LocalCluster and real Zarr stores: masks recovered, error against a full PCA of
-the same storage, determinism, evaluate/decode, and bad options through the real CLI."""
-
-import json
+the same storage, determinism, evaluate/decode, a cluster too small after clustering."""
 
 import numpy as np
 import pytest
 import xarray as xr
 from sklearn.metrics import adjusted_rand_score
 
-from _helpers import error_lines, hidden_siblings, run_cli, tree_hash
+from _helpers import MOSAIC_CELLS, MOSAIC_PARTS, MOSAIC_SIZE, hidden_siblings, mosaic_store
 import btfdist
 from btfdist.model.layout import as_matrix
 from btfdist.io.stores import open_btf
-from btfdist.model.directions import ring_set
-from btfdist.synth.materials import write_synthetic
 from btfdist.model.decode import decode
-from btfdist.synth.materials import Material, Mosaic
 from btfdist.linalg.localpca import equal_storage_rank
 
-SIZE = 16
-CELLS = 4
+SIZE, CELLS = MOSAIC_SIZE, MOSAIC_CELLS
 C, c, K = 3, 2, 8
-# Three flat materials of distinct colour and gloss, each with its own albedo texture (so a cluster has its
-# own directions of variation, not one BRDF vector), on a Mosaic of CELLS x CELLS squares.
-PARTS = tuple(Material(f"part{j}", texture, dark=tuple(0.3 * np.array(colour)), bright=colour, roughness=r, f0=f)
-              for j, (colour, texture, r, f) in enumerate([((0.6, 0.1, 0.1), "brick", 0.2, 0.04),
-                                                           ((0.1, 0.6, 0.1), "grass", 0.5, 0.1),
-                                                           ((0.1, 0.1, 0.6), "gravel", 0.3, 0.6)]))
 
 
 def mask():
     """The Mosaic's material index of every texel (its rule: cell (i, j) holds part (i + 2 j) % parts)."""
     yy, xx = np.meshgrid(np.arange(SIZE), np.arange(SIZE), indexing="ij")
     cell = SIZE // CELLS
-    return (yy // cell + 2 * (xx // cell)) % len(PARTS)
+    return (yy // cell + 2 * (xx // cell)) % MOSAIC_PARTS
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +35,7 @@ def client():
 
 @pytest.fixture(scope="module")
 def raw(tmp_path_factory):
-    path = tmp_path_factory.mktemp("lpca") / "raw.zarr"
-    write_synthetic(path, Mosaic("three", PARTS, cells=CELLS), SIZE, ring_set([0, 30, 60], [1, 4, 6]), noise=0.01,
-                    tile=(4, SIZE))
-    return path
+    return mosaic_store(tmp_path_factory.mktemp("lpca"))
 
 
 @pytest.fixture(scope="module")
@@ -125,42 +110,6 @@ def test_a_cluster_too_small_after_clustering_writes_nothing(tmp_path, client, r
     with pytest.raises(ValueError, match="cluster_k=2 is larger than cluster .* it has 1 texel"):
         btfdist.compress(ds, out, k=6, method="localpca", clusters=3, cluster_k=2, client=client)
     assert not out.exists() and hidden_siblings(out) == []
-
-
-@pytest.mark.parametrize("options, message", [
-    (["--clusters", "0", "--cluster-k", "2"], "Invalid value for '--clusters'"),
-    (["--clusters", "3", "--cluster-k", "0"], "Invalid value for '--cluster-k'"),
-    (["--clusters", "257", "--cluster-k", "1"], "clusters=257 is more than the 256 texels"),
-    (["--clusters", "100", "--cluster-k", "2"], "cluster_k=2 is larger than a cluster can hold"),
-    (["--clusters", "3", "--cluster-k", "8"], "cluster_k=8 must be less than k=8"),
-    (["--clusters", "3"], "method 'localpca' needs clusters and cluster_k (CLI: --clusters C --cluster-k c)"),
-])
-def test_bad_options_are_one_line_errors_and_leave_nothing(raw, tmp_path, options, message):
-    out = tmp_path / "out.zarr"
-    before = tree_hash(raw)
-    result = run_cli("compress", raw, out, "-k", str(K), "--method", "localpca", *options, "--workers", "1")
-    assert result.returncode in (1, 2), result.stderr
-    lines = error_lines(result.stderr)
-    assert len(lines) == 1 and message in lines[0], result.stderr
-    assert not out.exists() and hidden_siblings(out) == [] and tree_hash(raw) == before
-
-
-def test_cli_compress_evaluate_decode(raw, tmp_path):
-    out = tmp_path / "cli.zarr"
-    result = run_cli("compress", raw, out, "-k", str(K), "--method", "localpca", "--clusters", str(C),
-                     "--cluster-k", str(c), "--workers", "1", "--threads-per-worker", "2", "--json")
-    assert result.returncode == 0, result.stderr
-    summary = json.loads(result.stdout)
-    assert summary["parameters"]["method"] == "localpca"
-    report = run_cli("evaluate", raw, out, "--workers", "1", "--json")
-    assert report.returncode == 0, report.stderr
-    evaluated = json.loads(report.stdout)
-    assert evaluated["method"] == "localpca"
-    assert evaluated["abrdf_rmse"] == pytest.approx(summary["error_report"]["abrdf_rmse"], rel=1e-9)
-    png = tmp_path / "one.png"
-    decoded = run_cli("decode", out, png, "--view", "0", "--light", "0")
-    assert decoded.returncode == 0, decoded.stderr
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.gpu

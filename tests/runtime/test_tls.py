@@ -16,7 +16,7 @@ from btfdist.errors import ClusterError
 from btfdist.runtime.client import make_client, security_from
 from _helpers import Cluster, assert_one_error_line, env_with, synth
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -1,14 +1,8 @@
-"""The raw BTF layout: building, validating, Zarr round trips, atomic writes, the matrix view, bad input."""
+"""The raw BTF layout: building, validating, the chunk shape, the matrix view and its inverses, bad input."""
 
-import json
-import os
-
-import dask.array as da
 import numpy as np
 import pytest
-import xarray as xr
 
-import btfdist
 from btfdist.model.layout import (DIMS, MAX_CHUNK_BYTES, as_matrix, choose_tile, columns_to_image, from_matrix,
                                   make_dataset, rows_to_directions, validate_dataset)
 from btfdist.errors import BTFFormatError
@@ -37,12 +31,8 @@ def _siblings(tmp_path):
     return sorted(p.name for p in tmp_path.iterdir())
 
 
-def _chunk_shape(store, var="btf"):
-    return tuple(json.loads((store / var / "zarr.json").read_text())["chunk_grid"]["configuration"]["chunk_shape"])
-
-
 # --------------------------------------------------------------------------------------------------------
-# building and round trips
+# building
 
 
 def test_make_dataset_layout(ds, data, small_set):
@@ -55,94 +45,6 @@ def test_make_dataset_layout(ds, data, small_set):
     assert ds["channel"].values.tolist() == ["R", "G", "B"]
     assert ds["y"].values.tolist() == list(range(6)) and ds["x"].values.tolist() == list(range(10))
     assert ds["btf"].data is data  # no copy
-
-
-def test_round_trip(store, ds, data):
-    opened = open_btf(store)
-    assert isinstance(opened["btf"].data, da.Array)  # lazy
-    assert opened["btf"].dtype == np.float32
-    np.testing.assert_array_equal(opened["btf"].values, data)
-    # the store's attributes, plus the marker that lets a later overwrite=True replace it
-    assert opened.attrs == {**ds.attrs, "btfdist_written": btfdist.__version__}
-    xr.testing.assert_identical(opened.drop_vars("btf").compute(), ds.drop_vars("btf").assign_attrs(opened.attrs))
-    assert opened.attrs["cosine_in_data"] is False
-    # dask chunks are exactly the store's chunks
-    assert _chunk_shape(store) == (13, 13, 3, 2, 10)
-    assert opened["btf"].data.chunks == ((13,), (13,), (3,), (2, 2, 2), (10,))
-
-
-def test_float16_on_disk(ds, data, tmp_path):
-    path = write_btf(ds, tmp_path / "half.zarr", dtype="float16")
-    meta = json.loads((path / "btf" / "zarr.json").read_text())
-    assert meta["data_type"] == "float16"
-    opened = open_btf(path)
-    assert opened["btf"].dtype == np.float16
-    np.testing.assert_array_equal(opened["btf"].values, data.astype(np.float16))
-    assert as_matrix(opened).dtype == np.float32  # the linear algebra needs at least float32
-
-
-def test_write_from_dask_keeps_chunks_lazy(ds, data, tmp_path):
-    calls = []
-
-    def block(x):
-        if x.size:  # dask calls it once on an empty array to learn the output type
-            calls.append(x.shape)
-        return x
-
-    lazy = ds.copy()
-    lazy["btf"] = (DIMS, da.from_array(data, chunks=(13, 13, 3, 3, 10)).map_blocks(block, dtype=np.float32))
-    path = write_btf(lazy, tmp_path / "lazy.zarr", tile=(3, 10))
-    assert sorted(calls) == [(13, 13, 3, 3, 10)] * 2  # one call per chunk, never the whole array
-    np.testing.assert_array_equal(open_btf(path)["btf"].values, data)
-
-
-def test_overwrite_replaces_atomically(store, ds, tmp_path, tree_digest):
-    before = tree_digest(store)
-    with pytest.raises(FileExistsError, match="already exists; pass overwrite=True"):
-        write_btf(ds, store)
-    assert tree_digest(store) == before
-    new = ds.copy()
-    new["btf"] = ds["btf"] * 2
-    write_btf(new, store, overwrite=True)
-    np.testing.assert_array_equal(open_btf(store)["btf"].values, ds["btf"].values * 2)
-    assert _siblings(tmp_path) == ["raw.zarr"]  # no temporary or old copy left behind
-
-
-def test_overwrite_refuses_what_is_not_a_store(ds, tmp_path):
-    folder = tmp_path / "photos"
-    folder.mkdir()
-    (folder / "keep.txt").write_text("precious")
-    with pytest.raises(FileExistsError, match="not a Zarr store"):
-        write_btf(ds, folder, overwrite=True)
-    assert (folder / "keep.txt").read_text() == "precious"
-
-
-def test_failed_write_leaves_nothing(ds, store, tmp_path, tree_digest):
-    def explode(x, block_info=None):
-        if block_info[None]["chunk-location"][3] == 1:
-            raise RuntimeError("disk on fire")
-        return x
-
-    broken = ds.copy()
-    broken["btf"] = (DIMS, da.from_array(ds["btf"].values, chunks=(13, 13, 3, 2, 10)).map_blocks(
-        explode, dtype=np.float32))
-    with pytest.raises(RuntimeError, match="disk on fire"):
-        write_btf(broken, tmp_path / "new.zarr", tile=(2, 10))
-    assert _siblings(tmp_path) == ["raw.zarr"]
-    before = tree_digest(store)
-    with pytest.raises(RuntimeError, match="disk on fire"):
-        write_btf(broken, store, tile=(2, 10), overwrite=True)
-    assert tree_digest(store) == before  # the old store survives a failed overwrite
-    assert _siblings(tmp_path) == ["raw.zarr"]
-
-
-def test_delayed_write(ds, tmp_path):
-    target = tmp_path / "later.zarr"
-    delayed = write_btf(ds, target, compute=False)
-    assert not target.exists()
-    assert delayed.compute() == target
-    np.testing.assert_array_equal(open_btf(target)["btf"].values, ds["btf"].values)
-    assert _siblings(tmp_path) == ["later.zarr"]
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -287,42 +189,3 @@ def test_make_dataset_bad_data(small_set):
         make_dataset(np.zeros((13, 13, 3, 6), np.float32), t, p, t, p)
     with pytest.raises(BTFFormatError, match="dtype int32"):
         make_dataset(np.zeros((13, 13, 3, 2, 2), np.int32), t, p, t, p)
-
-
-def test_open_missing_path(tmp_path):
-    with pytest.raises(FileNotFoundError, match="nope.zarr does not exist"):
-        open_btf(tmp_path / "nope.zarr")
-
-
-def test_open_not_a_store(tmp_path):
-    (tmp_path / "empty").mkdir()
-    (tmp_path / "file.zarr").write_text("hello")
-    for path in (tmp_path / "empty", tmp_path / "file.zarr"):
-        with pytest.raises(BTFFormatError, match="is not a Zarr store"):
-            open_btf(path)
-
-
-def test_open_wrong_layout_names_path_and_leaves_store(ds, tmp_path, tree_digest):
-    path = tmp_path / "other.zarr"
-    ds.rename({"btf": "radiance"}).to_zarr(path, zarr_format=3, consolidated=False)
-    before = tree_digest(path)
-    with pytest.raises(BTFFormatError, match=r"other.zarr: no data variable 'btf' \(found: radiance\)"):
-        open_btf(path)
-    assert tree_digest(path) == before
-
-
-def test_open_does_not_modify(store, tree_digest):
-    before = tree_digest(store)
-    stat = os.stat(store)
-    opened = open_btf(store)
-    opened["btf"].values  # read everything
-    as_matrix(opened).sum().compute()
-    assert tree_digest(store) == before
-    assert os.stat(store).st_mtime_ns == stat.st_mtime_ns
-
-
-def test_top_level_open_btf(store, data):
-    import btfdist
-
-    assert btfdist.open_btf is open_btf
-    np.testing.assert_array_equal(btfdist.open_btf(store)["btf"].values, data)

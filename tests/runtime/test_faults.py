@@ -17,7 +17,7 @@ import btfdist
 from btfdist.io.stores import write_btf
 from _helpers import Cluster, low_rank_btf
 
-TESTS = Path(__file__).parent
+HERE = Path(__file__).parent
 
 
 class KillOnce(WorkerPlugin):
@@ -50,8 +50,8 @@ class KillOnce(WorkerPlugin):
 @pytest.fixture(scope="module")
 def workers(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("faults")
-    # The workers import this module to unpickle KillOnce.
-    env = {"PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    # The workers import this module (and the _helpers it imports) to unpickle KillOnce.
+    env = {"PYTHONPATH": os.pathsep.join([str(HERE), str(HERE.parent), os.environ.get("PYTHONPATH", "")])}
     cluster = Cluster(tmp, tmp / "workers", env=env)
     rng = np.random.default_rng(11)
     _, ds = low_rank_btf(rng)

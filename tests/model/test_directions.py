@@ -5,7 +5,6 @@ import pytest
 
 from btfdist.model.directions import (UBO2003, UBO2014, DirectionSet, direction_set, from_parabolic, from_vectors,
                                       ring_set, to_parabolic, to_vectors)
-from btfdist.viz.directions import plot_directions
 
 S2 = np.sqrt(0.5)
 
@@ -112,14 +111,3 @@ def test_ring_set_validation_and_immutability():
         ring_set([0, 30], [1, 0])
     with pytest.raises(ValueError, match="same length"):
         ring_set([0, 30], [1])
-
-
-def test_plot_directions_png(tmp_path):
-    import imageio.v3 as iio
-
-    out = tmp_path / "dirs.png"
-    plot_directions("ubo2014", out)
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    image = iio.imread(out)
-    assert image.shape[0] > 300 and image.shape[1] > 300
-    assert image[..., :3].std() > 10  # not a blank canvas
