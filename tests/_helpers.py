@@ -57,8 +57,39 @@ def all_hidden(folder) -> list[str]:
 
 
 def run_cli(*args, timeout: float = 240, **kwargs) -> subprocess.CompletedProcess:
-    """Run the real ``btfdist`` console script in a subprocess; text output captured."""
+    """Run the real ``btfdist`` console script in a subprocess; text output captured.
+
+    For tests where the process is the point: signals, kills, the console entry point itself, workers in
+    another working directory, TLS, a lost scheduler, resource limits. Everything else runs :func:`cli`.
+    """
     return subprocess.run([str(BIN), *map(str, args)], capture_output=True, text=True, timeout=timeout, **kwargs)
+
+
+def cli(*args, env=None):
+    """Run ``btfdist ARGS`` in this process through click's CliRunner, on the real error path.
+
+    The group's standalone ``main`` runs as the console script runs it (it reports an error as one line and
+    calls ``sys.exit``); CliRunner catches the exit. ``env`` sets environment variables for the run; no
+    BTFDIST_* variable from outside the test applies (as :func:`env_with` does for a subprocess). Any other
+    exception is a bug the console script would print as a traceback: it fails here.
+
+    Returns
+    -------
+    click.testing.Result
+        ``exit_code``, and ``stdout`` and ``stderr`` apart.
+    """
+    import traceback
+
+    from click.testing import CliRunner
+
+    from btfdist.cli import main
+
+    env = {**{k: None for k in os.environ if k.startswith("BTFDIST_")}, **(env or {})}
+    result = CliRunner().invoke(main, [str(a) for a in args], env=env)
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        raise AssertionError("btfdist " + " ".join(map(str, args)) + " raised:\n"
+                             + "".join(traceback.format_exception(*result.exc_info)) + result.stderr)
+    return result
 
 
 def error_lines(stderr: str) -> list[str]:
@@ -211,9 +242,9 @@ def mosaic_store(folder) -> Path:
 
 
 def synth(path, size=8):
-    """A small synthetic raw store written by the real ``btfdist synth`` command."""
-    r = run_cli("synth", path, "--size", size)
-    assert r.returncode == 0, r.stderr
+    """A small synthetic raw store written by the ``btfdist synth`` command (in this process)."""
+    r = cli("synth", path, "--size", size)
+    assert r.exit_code == 0, r.stderr
     return Path(path)
 
 

@@ -1,5 +1,8 @@
 """Shared fixtures: the array backend (NumPy always, CuPy on a GPU machine), a seeded generator, a small
-direction set and a store digest; the Hypothesis profile; the opt-in for tests marked ``slow``."""
+direction set and a store digest, one real LocalCluster for the session; the Hypothesis profile; the opt-in
+for tests marked ``slow``."""
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -84,3 +87,35 @@ def small_set():
     from btfdist.model.directions import ring_set
 
     return ring_set([0, 40, 75], [1, 4, 8], name="test-13")
+
+
+@pytest.fixture(scope="session")
+def local_cluster(tmp_path_factory):
+    """One real LocalCluster for the whole session: 2 worker processes of 1 thread each on 127.0.0.1, its
+    scheduler in this process writing a scheduler file (for ``--scheduler-file``), no dashboard.
+
+    For tests that only run work on a cluster. Tests that kill, pause or limit workers, count what runs in
+    this process, or need real ``dask scheduler`` / ``dask worker`` processes start a cluster of their own.
+    """
+    from distributed import LocalCluster
+
+    scheduler_file = tmp_path_factory.mktemp("cluster") / "scheduler.json"
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+                      scheduler_kwargs={"scheduler_file": str(scheduler_file)}) as cluster:
+        yield cluster
+
+
+@pytest.fixture(scope="session")
+def client(local_cluster):
+    """A client of the session's :func:`local_cluster`. It is not the default client: a call without ``client=``
+    still finds none (``client.as_current()`` makes it current where a test wants that)."""
+    from distributed import Client
+
+    with Client(local_cluster, set_as_default=False) as c:
+        yield c
+
+
+@pytest.fixture(scope="session")
+def scheduler_file(local_cluster):
+    """The session cluster's scheduler file, for commands run with ``--scheduler-file``."""
+    return Path(local_cluster.scheduler.scheduler_file)

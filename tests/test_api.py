@@ -20,13 +20,6 @@ from btfdist.linalg import abrdf_rmse, block_pca, reconstruct
 SHAPE = LOW_RANK_SHAPE   # view, light, channel, y, x: m = 60, n = 480
 
 
-@pytest.fixture(scope="module")
-def client():
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            Client(cluster) as c:
-        yield c
-
-
 @pytest.fixture
 def raw_store(tmp_path, rng):
     M, ds = low_rank_btf(rng)

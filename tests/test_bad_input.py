@@ -45,13 +45,26 @@ def _xarray_store(tmp, ds, name="raw.zarr", encoding=None):
     return path
 
 
+# One compressed store written by `btfdist compress` for the module (on the first case that needs one); each case
+# gets its own copy.
+_COMPRESSED = {}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _compressed_store_folder(tmp_path_factory):
+    _COMPRESSED["folder"] = tmp_path_factory.mktemp("compressed")
+    yield
+    _COMPRESSED.clear()
+
+
 def _compressed(tmp, rng):
-    raw = _raw(tmp, rng, "src.zarr")
-    out = tmp / "c.zarr"
-    r = CliRunner().invoke(main, ["compress", str(raw), str(out), "-k", "2", "--workers", "1"])
-    assert r.exit_code == 0, r.output
-    shutil.rmtree(raw)
-    return out
+    template = _COMPRESSED["folder"] / "c.zarr"
+    if not template.exists():
+        raw = _raw(_COMPRESSED["folder"], rng, "src.zarr")
+        r = CliRunner().invoke(main, ["compress", str(raw), str(template), "-k", "2", "--workers", "1"])
+        assert r.exit_code == 0, r.output
+        shutil.rmtree(raw)
+    return Path(shutil.copytree(template, tmp / "c.zarr", symlinks=True))
 
 
 def _dfmf(tmp, rng):

@@ -5,20 +5,12 @@ import math
 
 import numpy as np
 import pytest
-from distributed import Client, LocalCluster
 
 import btfdist
-from _helpers import error_lines, low_rank_btf, run_cli
+from _helpers import cli, error_lines, low_rank_btf
 from _reference import orthonormality_error, rounding_factor, sine_angle, tol
 from btfdist.io.stores import write_btf
 from btfdist.linalg import block_pca
-
-
-@pytest.fixture(scope="module")
-def client():
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster, \
-            Client(cluster) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")
@@ -90,19 +82,19 @@ def test_one_pass_reads_the_data_once_and_its_estimate_matches_evaluate(client, 
 ])
 def test_bad_knobs_on_the_command_line_are_one_line_errors(raw_store, tmp_path, args, message):
     _, raw = raw_store
-    result = run_cli("compress", raw, tmp_path / "c.zarr", "-k", 4, *args)
-    assert result.returncode != 0
+    result = cli("compress", raw, tmp_path / "c.zarr", "-k", 4, *args)
+    assert result.exit_code != 0
     lines = error_lines(result.stderr)
     assert len(lines) == 1 and message in lines[0], result.stderr
     assert not (tmp_path / "c.zarr").exists()
 
 
-def test_cli_compress_records_the_knobs(raw_store, tmp_path):
+def test_cli_compress_records_the_knobs(raw_store, tmp_path, scheduler_file):
     _, raw = raw_store
-    result = run_cli("compress", raw, tmp_path / "c.zarr", "-k", 4, "--oversample", 3, "--tol", "1e-3",
-                     "--solver", "randomized", "--merge", "sequential", "--block-cols", 160, "--workers", 1,
-                     "--json")
-    assert result.returncode == 0, result.stderr
+    result = cli("compress", raw, tmp_path / "c.zarr", "-k", 4, "--oversample", 3, "--tol", "1e-3",
+                 "--solver", "randomized", "--merge", "sequential", "--block-cols", 160,
+                 "--scheduler-file", scheduler_file, "--json")
+    assert result.exit_code == 0, result.stderr
     p = json.loads(result.stdout)["parameters"]
     assert (p["oversample"], p["tol"], p["solver"], p["merge"], p["v"]) == (3, 1e-3, "randomized", "sequential",
                                                                            "projection")

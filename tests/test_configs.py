@@ -1,9 +1,12 @@
 """Every file in configs/ is exercised: each one loads and validates, and a compression runs with it through
-jobs/compress.py (the same code as `btfdist compress --config`) on the kind of cluster it names: a LocalCluster,
-a running scheduler by address or by scheduler file (real `dask scheduler` / `dask worker` processes), a GPU
-machine (marked gpu), batch-system jobs (tests/test_deploy.py runs those through stand-in sbatch/qsub)."""
+jobs/compress.py (the same code as `btfdist compress --config`) on the kind of cluster it names: a LocalCluster
+(the script in a real process), a running scheduler by address or by scheduler file (the session's
+LocalCluster; the script in this process), a GPU machine (marked gpu), batch-system jobs (tests/test_deploy.py
+runs those through stand-in sbatch/qsub), TLS (tests/runtime/test_tls.py)."""
 
+import json
 import os
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +17,7 @@ import xarray as xr
 from btfdist.runtime.jobqueue import jobqueue_options
 from btfdist.errors import ConfigError
 from btfdist.config import load_file
-from _helpers import Cluster, env_with, synth
+from _helpers import env_with, synth
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -32,8 +35,25 @@ EXERCISED_BY = {
 
 
 def run_job(config, *args, cwd, env, timeout=300):
+    """jobs/compress.py CONFIG ARGS in a real process."""
     return subprocess.run([sys.executable, str(JOB), str(config), *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, env={**env, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}, timeout=timeout)
+
+
+def run_job_here(config, *args, cwd, env, monkeypatch, capsys):
+    """jobs/compress.py CONFIG ARGS run as a script in this process (runpy), in ``cwd``, with the environment
+    variables ``env`` and no other BTFDIST_* one: (exit status, stdout, stderr)."""
+    for name in [k for k in os.environ if k.startswith("BTFDIST_")]:
+        monkeypatch.delenv(name)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.chdir(cwd)
+    monkeypatch.setattr(sys, "argv", [str(JOB), str(config), *map(str, args)])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        runpy.run_path(str(JOB), run_name="__main__")
+    out = capsys.readouterr()
+    return stop.value.code, out.out, out.err
 
 
 # Sweep definitions of `btfdist bench tradeoff` (section `tradeoff`, not option files), and their test.
@@ -80,34 +100,28 @@ def test_laptop_config_runs_from_its_own_job_section(tmp_path):
     assert xr.open_zarr(tmp_path / "compressed.zarr", consolidated=False)["S"].size == 4
 
 
-def test_a_config_without_paths_is_a_usage_error(tmp_path):
+def test_a_config_without_paths_is_a_usage_error(tmp_path, monkeypatch, capsys):
     config = tmp_path / "c.yaml"
     config.write_text("compress:\n  k: 4\n")
-    r = run_job(config, cwd=tmp_path, env=env_with(tmp_path))
-    assert r.returncode == 2
-    assert r.stderr.strip().splitlines() == [
+    code, _, stderr = run_job_here(config, cwd=tmp_path, env={}, monkeypatch=monkeypatch, capsys=capsys)
+    assert code == 2
+    assert stderr.strip().splitlines() == [
         "error: missing RAW and OUT: give RAW and OUT on the command line or job.input / job.output in the "
         "--config file (see 'jobs/compress.py compress --help')"]
 
 
-def test_running_scheduler_configs(tmp_path):
-    client, workers, logs = tmp_path / "client", tmp_path / "workers", tmp_path / "tmp"
-    for d in (client, logs):
-        d.mkdir()
-    cluster = Cluster(tmp_path, workers)
-    try:
-        raw = synth(client / "raw.zarr")
-        address = cluster.address()
-        # The files name a lab's scheduler; the environment points them at this one (it overrides the file).
-        for name, variable, value in (("scheduler-address.yaml", "BTFDIST_CLUSTER__SCHEDULER", address),
-                                      ("cluster.yaml", "BTFDIST_CLUSTER__SCHEDULER_FILE", str(cluster.file))):
-            out = client / f"{name}.zarr"
-            r = run_job(CONFIGS / name, raw, out, "-k", 3, "--json", cwd=client,
-                        env=env_with(logs, **{variable: value}))
-            assert r.returncode == 0, (name, r.stderr)
-            assert xr.open_zarr(out, consolidated=False)["S"].size == 3
-    finally:
-        cluster.close()
+def test_running_scheduler_configs(tmp_path, scheduler_file, monkeypatch, capsys):
+    raw = synth(tmp_path / "raw.zarr")
+    address = json.loads(scheduler_file.read_text())["address"]
+    # The files name a lab's scheduler; the environment points them at this one (it overrides the file).
+    for name, variable, value in (("scheduler-address.yaml", "BTFDIST_CLUSTER__SCHEDULER", address),
+                                  ("cluster.yaml", "BTFDIST_CLUSTER__SCHEDULER_FILE", str(scheduler_file))):
+        out = tmp_path / f"{name}.zarr"
+        code, stdout, stderr = run_job_here(CONFIGS / name, raw, out, "-k", 3, "--json", cwd=tmp_path,
+                                            env={variable: value}, monkeypatch=monkeypatch, capsys=capsys)
+        assert code == 0, (name, stderr)
+        assert json.loads(stdout)["parameters"]["k"] == 3
+        assert xr.open_zarr(out, consolidated=False)["S"].size == 3
 
 
 @pytest.mark.gpu

@@ -1,9 +1,11 @@
 """Outputs never cost data, and no run leaves temporaries behind (issue 9, "Data loss" and "Leftovers").
 
-Everything here runs the real thing: stores on disk, the ``btfdist`` console script in a subprocess, real
-signals sent to a real process (group), a real file-size limit. Each refusal checks the command's exit
-status, its one ``error:`` line, and that nothing in the test folder changed (every input and every earlier
-output hashed before and after; no new entry, hidden or not).
+Everything here runs the real thing: stores on disk, the ``btfdist`` commands, real signals sent to a real
+process (group), a real file-size limit. The console script runs in a subprocess where the process is the
+point (signals, kills, the file-size limit); refusals and the runs around a kill run the same command in this
+process (``cli``). Each refusal checks the command's exit status, its one ``error:`` line, and that nothing in
+the test folder changed (every input and every earlier output hashed before and after; no new entry, hidden
+or not).
 """
 
 from __future__ import annotations
@@ -25,8 +27,8 @@ import psutil
 import pytest
 import xarray as xr
 import zarr
-from _helpers import (BIN, all_hidden, compressed_dataset, error_lines, hidden_siblings, raw_dataset, run_cli,
-                      tree_hash)
+from _helpers import (BIN, all_hidden, cli, compressed_dataset, error_lines, hidden_siblings, raw_dataset,
+                      run_cli, tree_hash)
 
 from btfdist.io.compressed import write_compressed
 from btfdist.model.layout import make_dataset
@@ -192,8 +194,8 @@ REFUSALS = {name[len("_case_"):]: fn for name, fn in sorted(globals().items()) i
 def test_refused_output(case, tmp_path, rng):
     argv, message = REFUSALS[case](tmp_path, rng)
     before = _snapshot(tmp_path)
-    result = run_cli(*argv)
-    assert result.returncode == 1, result.stderr
+    result = cli(*argv)
+    assert result.exit_code == 1, result.stderr
     errors = error_lines(result.stderr)
     assert len(errors) == 1 and result.stderr.strip().splitlines()[-1] == errors[0], result.stderr
     assert re.search(message, errors[0]), errors[0]
@@ -204,10 +206,10 @@ def test_refused_output(case, tmp_path, rng):
 def test_overwrite_of_a_store_btfdist_wrote(tmp_path, rng):
     """The rule that refuses the rest still replaces btfdist's own store, and leaves nothing beside it."""
     store = tmp_path / "mine.zarr"
-    assert run_cli("synth", store, "--size", "4", "--material", "lambert").returncode == 0
+    assert cli("synth", store, "--size", "4", "--material", "lambert").exit_code == 0
     first = tree_hash(store)
-    result = run_cli("synth", store, "--size", "4", "--material", "lambert", "--seed", "1", "--overwrite")
-    assert result.returncode == 0, result.stderr
+    result = cli("synth", store, "--size", "4", "--material", "lambert", "--seed", "1", "--overwrite")
+    assert result.exit_code == 0, result.stderr
     assert tree_hash(store) != first and open_btf(store).attrs["btfdist_written"]
     assert sorted(os.listdir(tmp_path)) == ["mine.zarr"]
 
@@ -382,8 +384,8 @@ def test_the_run_after_a_sigkill_removes_its_leftovers(long_raw, tmp_path):
 
     # The resumed run removes the dead writer's scratch, keeps (and uses) the checkpoint, and removes it once
     # the output is committed.
-    result = run_cli("compress", long_raw, out, "-k", "2", "--iters", "1", "--workers", "1", "--resume")
-    assert result.returncode == 0, result.stderr
+    result = cli("compress", long_raw, out, "-k", "2", "--iters", "1", "--workers", "1", "--resume")
+    assert result.exit_code == 0, result.stderr
     warning = [ln for ln in result.stderr.splitlines() if ln.startswith("warning:")]
     assert warning == [f"warning: removed 1 leftover(s) of an earlier interrupted run (pid {proc.pid}): {scratch}"], \
         result.stderr
@@ -410,7 +412,7 @@ write_synthetic(out, "lambert", 4, seed=1, overwrite=True)
 
 def test_a_kill_between_the_renames_of_an_overwrite_loses_nothing(tmp_path):
     out = tmp_path / "out.zarr"
-    assert run_cli("synth", out, "--size", "4", "--material", "lambert").returncode == 0
+    assert cli("synth", out, "--size", "4", "--material", "lambert").exit_code == 0
     before = tree_hash(out)
     killed = subprocess.run([sys.executable, "-c", _KILL_BETWEEN_RENAMES, str(out)], capture_output=True, text=True,
                             timeout=120)
@@ -418,9 +420,9 @@ def test_a_kill_between_the_renames_of_an_overwrite_loses_nothing(tmp_path):
     assert not out.exists()  # the worst moment: the output is only in .out.zarr.old-*
     assert any(n.startswith(".out.zarr.old-") for n in hidden_siblings(out))
 
-    result = run_cli("synth", out, "--size", "4", "--material", "lambert")  # the next write to it, no --overwrite
+    result = cli("synth", out, "--size", "4", "--material", "lambert")  # the next write to it, no --overwrite
     assert "restored" in result.stderr and "removed 2 leftover(s)" in result.stderr, result.stderr
-    assert result.returncode == 1 and "already exists" in error_lines(result.stderr)[0]
+    assert result.exit_code == 1 and "already exists" in error_lines(result.stderr)[0]
     assert tree_hash(out) == before  # the last good copy is back
     assert os.listdir(tmp_path) == ["out.zarr"]
 
@@ -572,8 +574,12 @@ def test_clean_leftovers_removes_only_what_dead_writers_of_this_host_left(tmp_pa
 def test_exported_file_gets_the_mode_open_gives(tmp_path, rng, umask):
     comp = _compressed(tmp_path, rng)
     out = tmp_path / "c.btf"
-    result = run_cli("export-dfmf", comp, out, preexec_fn=lambda: os.umask(umask))
-    assert result.returncode == 0, result.stderr
+    previous = os.umask(umask)
+    try:
+        result = cli("export-dfmf", comp, out)
+    finally:
+        os.umask(previous)
+    assert result.exit_code == 0, result.stderr
     assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # as open(path, "w") creates it, not mkstemp's 0600
 
 

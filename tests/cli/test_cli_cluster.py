@@ -1,6 +1,10 @@
 """The command line on real clusters, as users run them: `dask scheduler` and `dask worker` processes started
 on 127.0.0.1 in another working directory than the client, a LocalCluster started by the CLI, real stores
-written by `btfdist synth`, and failures that must end in one `error:` line (the record in a log file)."""
+written by `btfdist synth`, and failures that must end in one `error:` line (the record in a log file).
+
+The console script runs in a real process where the process is the point (workers in another directory, a
+memory limit, a file-size limit, TLS, a lost scheduler, where the workers' records go); option checks and
+results run the same command in this process (``cli``), on the session's LocalCluster where they need one."""
 
 import json
 import re
@@ -15,7 +19,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from _helpers import BIN, Cluster, assert_one_error_line, env_with, report_lines, run_cli, synth
+from _helpers import BIN, Cluster, assert_one_error_line, cli, env_with, run_cli, synth
 from _reference import orthonormality_error, rounding_factor, tol
 from btfdist.model.layout import make_dataset
 from btfdist.io.stores import write_btf
@@ -96,7 +100,7 @@ def test_output_the_workers_write_where_this_process_cannot_read_is_not_committe
 def test_zero_iterations_are_refused(tmp_path, dirs, how):
     client, _, logs = dirs
     raw = synth(client / "raw.zarr")
-    args, env = ["compress", raw, client / "out.zarr", "-k", 2], env_with(logs)
+    args, env = ["compress", raw, client / "out.zarr", "-k", 2], {}
     if how == "flag":
         args += ["--iters", 0]
     elif how == "file":
@@ -104,8 +108,8 @@ def test_zero_iterations_are_refused(tmp_path, dirs, how):
         args += ["--config", tmp_path / "c.yaml"]
     else:
         env["BTFDIST_COMPRESS__ITERS"] = "0"
-    r = run_cli(*args, env=env)
-    assert r.returncode != 0
+    r = cli(*args, env=env)
+    assert r.exit_code != 0
     line = assert_one_error_line(r.stderr, r"iters")
     assert re.search(r"x>=1|at least 1", line), line
     if how != "flag":
@@ -142,23 +146,24 @@ def test_a_memory_limit_below_one_block_fails_at_once(dirs):
 def test_environment_options_are_checked_when_read(dirs, variable, value, message):
     client, _, logs = dirs
     raw = synth(client / "raw.zarr")
-    r = run_cli("compress", raw, client / "out.zarr", "-k", 2, env=env_with(logs, **{variable: value}))
-    assert r.returncode == 1
+    r = cli("compress", raw, client / "out.zarr", "-k", 2, env={variable: value})
+    assert r.exit_code == 1
     assert_one_error_line(r.stderr, rf"environment variable {variable}.*{message}")
     assert "dashboard:" not in r.stderr, "checked before any cluster starts"
 
 
-def test_boolean_environment_values(dirs):
+def test_boolean_environment_values(dirs, scheduler_file):
     client, _, logs = dirs
     raw = synth(client / "raw.zarr")
     out = client / "out.zarr"
-    assert run_cli("compress", raw, out, "-k", 2, "--workers", 1, env=env_with(logs)).returncode == 0
-    r = run_cli("compress", raw, out, "-k", 3, "--workers", 1, env=env_with(logs, BTFDIST_COMPRESS__OVERWRITE="no"))
+    on = ("--scheduler-file", scheduler_file)
+    assert cli("compress", raw, out, "-k", 2, *on).exit_code == 0
+    r = cli("compress", raw, out, "-k", 3, *on, env={"BTFDIST_COMPRESS__OVERWRITE": "no"})
+    assert r.exit_code == 1
     assert_one_error_line(r.stderr, r"already exists; pass overwrite=True")
     for k, value in ((3, "1"), (4, "yes")):
-        r = run_cli("compress", raw, out, "-k", k, "--workers", 1,
-                    env=env_with(logs, BTFDIST_COMPRESS__OVERWRITE=value))
-        assert r.returncode == 0, r.stderr
+        r = cli("compress", raw, out, "-k", k, *on, env={"BTFDIST_COMPRESS__OVERWRITE": value})
+        assert r.exit_code == 0, r.stderr
         assert xr.open_zarr(out, consolidated=False)["S"].size == k
 
 
@@ -274,6 +279,7 @@ def test_a_lost_scheduler_is_one_line(cluster, dirs):
 # ---- what a successful run prints ----------------------------------------------------------------------
 
 def test_summary_line_and_json_are_exact(dirs):
+    """The console script in a real process: its summary line, and no log file left by a run that succeeded."""
     client, _, logs = dirs
     raw = synth(client / "raw.zarr")
     r = run_cli("compress", raw, client / "out.zarr", "-k", 4, "--workers", 1, env=env_with(logs))
@@ -282,19 +288,21 @@ def test_summary_line_and_json_are_exact(dirs):
     assert not list(logs.glob("btfdist-*.log")), "a run that succeeded leaves no log file"
 
 
-def test_an_exact_reconstruction_reports_null_psnr_in_valid_json(dirs):
+def test_an_exact_reconstruction_reports_null_psnr_in_valid_json(dirs, scheduler_file):
     # Every texel the same: the centred data is exactly zero, so the residual is 0 and the PSNR infinite.
     client, _, logs = dirs
+    on = ("--scheduler-file", scheduler_file)
     data = np.broadcast_to(np.linspace(0.5, 1.5, 2 * 3 * 3)[:, None, None].reshape(2, 3, 3, 1, 1),
                            (2, 3, 3, 8, 8)).astype(np.float32)
     raw = write_btf(make_dataset(data, [0, 30], [0, 0], [0, 20, 40], [0, 0, 0]), client / "raw.zarr", tile=(8, 8))
     out = client / "out.zarr"
-    r = run_cli("compress", raw, out, "-k", 1, "--workers", 1, "--json", env=env_with(logs))
-    assert r.returncode == 0, r.stderr
+    r = cli("compress", raw, out, "-k", 1, *on, "--json")
+    assert r.exit_code == 0, r.stderr
     assert _strict_json(r.stdout)["error_report"]["psnr_db"] is None
     assert _strict_json((out / "zarr.json").read_text())["attributes"]["error_report"]["psnr_db"] is None
-    r = run_cli("evaluate", raw, out, "--workers", 1, "--json", env=env_with(logs))
-    assert r.returncode == 0, r.stderr
+    r = cli("evaluate", raw, out, *on, "--json")
+    assert r.exit_code == 0, r.stderr
     assert _strict_json(r.stdout)["psnr_db"] is None
-    r = run_cli("evaluate", raw, out, "--workers", 1, env=env_with(logs))
+    r = cli("evaluate", raw, out, *on)
+    assert r.exit_code == 0, r.stderr
     assert re.search(r"^psnr_db +infinite \(exact\)$", r.stdout, re.M), r.stdout

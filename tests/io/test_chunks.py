@@ -9,15 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from click.testing import CliRunner
 
+from _helpers import cli
 from btfdist.io.chunks import ChunkStore, zstd_content_size, zstd_frame_problem
 from btfdist.model.layout import make_dataset
 from btfdist.io.stores import write_btf
 from btfdist.synth.lowrank import write_lowrank
 from btfdist.errors import StoreReadError
 from btfdist.io.reader import checked_variable
-from btfdist.cli import main
 from btfdist.graph import plan_blocks
 
 # (view, light, channel, y, x): edges on both texel axes for the tiles below
@@ -98,7 +97,7 @@ def test_missing_chunk_is_an_error_for_both_readers(tmp_path, rng, compressor):
         checked_variable(path).compute()
 
 
-def test_missing_chunk_with_fill_value_zero(tmp_path, rng):
+def test_missing_chunk_with_fill_value_zero(tmp_path, rng, scheduler_file):
     """A store we did not write: zarr's default fill value 0 would turn a lost chunk into zeros."""
     data = rng.uniform(0.1, 1.0, SHAPE).astype(np.float32)
     ds = make_dataset(data, np.linspace(0, 60, 3), np.zeros(3), np.linspace(0, 75, 4), np.linspace(-90, 90, 4))
@@ -113,9 +112,8 @@ def test_missing_chunk_with_fill_value_zero(tmp_path, rng):
         checked_variable(path).compute()
     out = tmp_path / "out.zarr"
     for reader in ("auto", "zarr"):
-        r = CliRunner().invoke(main, ["compress", str(path), str(out), "-k", "2", "--workers", "1",
-                                      "--reader", reader])
-        assert r.exit_code == 1 and "chunk missing" in r.output, r.output
+        r = cli("compress", path, out, "-k", "2", "--scheduler-file", scheduler_file, "--reader", reader)
+        assert r.exit_code == 1 and "chunk missing" in r.stderr, r.output
         assert not out.exists()
 
 
@@ -157,15 +155,15 @@ def test_zstd_frame_walk(rng, kind):
         assert zstd_frame_problem(b"\0" * len(frame)) == "not a zstd frame"
 
 
-def test_compress_reads_chunks_and_agrees_with_zarr_reader(tmp_path, rng):
+def test_compress_reads_chunks_and_agrees_with_zarr_reader(tmp_path, rng, scheduler_file):
     path = _store(tmp_path, rng, tile=(2, 9), compressor="zstd")
     results = {}
     for reader in ("auto", "zarr"):
         out = tmp_path / f"{reader}.zarr"
-        r = CliRunner().invoke(main, ["compress", str(path), str(out), "-k", "3", "--block-cols", "36",
-                                      "--workers", "1", "--reader", reader, "--json"])
+        r = cli("compress", path, out, "-k", "3", "--block-cols", "36", "--scheduler-file", scheduler_file,
+                "--reader", reader, "--json")
         assert r.exit_code == 0, r.output
-        summary = json.loads(r.output[r.output.index("{"):])
+        summary = json.loads(r.stdout)
         assert summary["parameters"]["reader"] == ("chunks" if reader == "auto" else "zarr")
         results[reader] = zarr.open_group(str(out), mode="r")
     # The same bytes reach the same kernels in the same order: the factors agree to the last bit.

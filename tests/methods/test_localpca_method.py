@@ -25,15 +25,6 @@ def mask():
 
 
 @pytest.fixture(scope="module")
-def client():
-    from distributed import Client, LocalCluster
-
-    with LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=":0",
-                      processes=True) as cluster, Client(cluster) as cl:
-        yield cl
-
-
-@pytest.fixture(scope="module")
 def raw(tmp_path_factory):
     return mosaic_store(tmp_path_factory.mktemp("lpca"))
 

@@ -3,20 +3,12 @@ channel beat one RGB factorization of equal storage; bad colour options fail bef
 
 import numpy as np
 import pytest
-from distributed import Client, LocalCluster
 
 import btfdist
 from _helpers import spectrum_store
 from _reference import direct_prefix_rmse, matrix_with_spectrum, rounding_factor, tol
 from btfdist.io.stores import write_btf
 from btfdist.model.layout import make_dataset
-
-
-@pytest.fixture(scope="module")
-def client():
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=True, dashboard_address=":0") as cluster, \
-            Client(cluster) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")

@@ -12,13 +12,6 @@ from _reference import rounding_factor, tol
 
 
 @pytest.fixture(scope="module")
-def client():
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=True, dashboard_address=":0") as cluster, \
-            Client(cluster) as c:
-        yield c
-
-
-@pytest.fixture(scope="module")
 def tiled_raw(tmp_path_factory):
     """Rank-12 data in 4 x 4 texel chunks (4 x 3 = 12 chunks)."""
     return tiled_spectrum_store(tmp_path_factory.mktemp("crop"))

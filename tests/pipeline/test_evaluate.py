@@ -5,18 +5,10 @@ import json
 
 import numpy as np
 import pytest
-from distributed import Client, LocalCluster
 
 import btfdist
 from _helpers import KNOWN_SPECTRUM, png_size, spectrum_store
 from _reference import direct_prefix_rmse, model_matrices, rounding_factor, tol
-
-
-@pytest.fixture(scope="module")
-def client():
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=True, dashboard_address=":0") as cluster, \
-            Client(cluster) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")

@@ -6,18 +6,10 @@ import math
 
 import numpy as np
 import pytest
-from distributed import Client, LocalCluster
 
 import btfdist
 from _helpers import spectrum_store
 from _reference import direct_prefix_rmse, exact_rank_errors, model_matrices, rounding_factor, tol
-
-
-@pytest.fixture(scope="module")
-def client():
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=True, dashboard_address=":0") as cluster, \
-            Client(cluster) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")
