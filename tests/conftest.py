@@ -1,10 +1,14 @@
-"""Shared fixtures: the array backend (NumPy always, CuPy on a GPU machine) and a seeded generator; the
-Hypothesis profile; the opt-in for tests marked ``slow``."""
+"""Shared fixtures: the array backend (NumPy always, CuPy on a GPU machine), a seeded generator, a small
+direction set and a store digest, one real LocalCluster for the session; the Hypothesis profile; the opt-in
+for tests marked ``slow``."""
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import settings
 
+from _helpers import tree_hash
 from _suite import run_slow_tests
 
 # Every run tests the same examples, a newcomer's first `pytest -q` and CI alike: derandomized, and no
@@ -68,3 +72,50 @@ def _run_logs_in_a_test_folder(tmp_path_factory, monkeypatch):
 @pytest.fixture
 def rng():
     return np.random.default_rng(20090301)
+
+
+@pytest.fixture
+def tree_digest():
+    """Hash a store before and after an operation to prove it was not touched."""
+    return tree_hash
+
+
+@pytest.fixture
+def small_set():
+    """13 directions on three rings, down to 75 degrees (long shadows): m = 13 * 13 * 3 = 507 rows keeps
+    synthetic BTFs tiny."""
+    from btfdist.model.directions import ring_set
+
+    return ring_set([0, 40, 75], [1, 4, 8], name="test-13")
+
+
+@pytest.fixture(scope="session")
+def local_cluster(tmp_path_factory):
+    """One real LocalCluster for the whole session: 2 worker processes of 1 thread each on 127.0.0.1, its
+    scheduler in this process writing a scheduler file (for ``--scheduler-file``), no dashboard.
+
+    For tests that only run work on a cluster. Tests that kill, pause or limit workers, count what runs in
+    this process, or need real ``dask scheduler`` / ``dask worker`` processes start a cluster of their own.
+    """
+    from distributed import LocalCluster
+
+    scheduler_file = tmp_path_factory.mktemp("cluster") / "scheduler.json"
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+                      scheduler_kwargs={"scheduler_file": str(scheduler_file)}) as cluster:
+        yield cluster
+
+
+@pytest.fixture(scope="session")
+def client(local_cluster):
+    """A client of the session's :func:`local_cluster`. It is not the default client: a call without ``client=``
+    still finds none (``client.as_current()`` makes it current where a test wants that)."""
+    from distributed import Client
+
+    with Client(local_cluster, set_as_default=False) as c:
+        yield c
+
+
+@pytest.fixture(scope="session")
+def scheduler_file(local_cluster):
+    """The session cluster's scheduler file, for commands run with ``--scheduler-file``."""
+    return Path(local_cluster.scheduler.scheduler_file)
