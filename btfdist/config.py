@@ -156,6 +156,11 @@ OPTIONS: dict[str, dict[str, Option]] = {
                           help="Array library of the blocks; null: CuPy on GPU workers, else NumPy."),
         "tf32": Option(bool, default=False,
                        help="GPU: float32 products on TF32 tensor cores (faster; error measured in the README)."),
+        "keep-blocks": Option(str, choices=("auto", "always", "never"), default="auto",
+                              help="Keep the blocks in the workers' memory (GPU memory on GPU workers) between "
+                                   "pass 1 and pass 2, so the store is read once: auto when the blocks and the "
+                                   "tasks' working copies fit 70 % of a GPU's memory (a host worker's spill "
+                                   "threshold), always, or never (read twice)."),
         "reader": Option(str, choices=("auto", "zarr"), default="auto",
                          help="auto: read chunk files directly (threads; pinned memory and nvCOMP on GPUs) where "
                               "the store's layout allows; zarr: through zarr-python."),
@@ -204,6 +209,14 @@ OPTIONS: dict[str, dict[str, Option]] = {
         "scheduler-file": Option(str, nullable=True, help="Scheduler file of a running scheduler to use."),
         "gpu": Option(bool, default=False,
                       help="LocalCUDACluster: one worker per GPU, CuPy blocks (needs btfdist[gpu])."),
+        "gpu-memory-limit": Option("size", nullable=True, check=_memory_limit,
+                                   help="GPU workers: cap each worker's CuPy memory pool at this size (blocks are "
+                                        "planned for it, and nothing allocates past it), e.g. 8GiB; null: the "
+                                        "card's memory."),
+        "gpu-warmup": Option(bool, default=True,
+                             help="GPU workers: at start, compile the CuPy kernels the block tasks use (in "
+                                  "parallel, into CuPy's kernel cache) and create the CUDA context and library "
+                                  "handles, while the input is opened."),
         "timeout": Option(float, minimum=0, exclusive=True, default=10.0,
                           help="Seconds to wait for a scheduler before failing."),
         "progress": Option(bool, default=True, help="Text progress bars on stderr."),

@@ -290,7 +290,7 @@ class CompressOptions:
         The rank by error target, or None for a fixed k.
     k, iters, tol, oversample, solver, v, keep, split_every, merge, seed, block_cols, dtype, backend : optional
         As in :data:`btfdist.config.OPTIONS`.
-    tf32, reader, texels, views, lights, overwrite, checkpoint, resume, preset : optional
+    tf32, keep_blocks, reader, texels, views, lights, overwrite, checkpoint, resume, preset : optional
         As in :data:`btfdist.config.OPTIONS`. ``keep`` is None until :meth:`for_matrix` fills it in;
         ``checkpoint`` is False where the run saves none (V in one pass, the sequential merge order).
     """
@@ -312,6 +312,7 @@ class CompressOptions:
     dtype: str
     backend: str | None
     tf32: bool
+    keep_blocks: str
     reader: str
     texels: Any
     views: Any
@@ -373,7 +374,7 @@ class CompressOptions:
                     else None, energy=self.target.value if self.target and self.target.kind == "energy" else None,
                     iters=self.iters, keep=self.keep, split_every=self.split_every, seed=self.seed,
                     dtype=self.dtype, tf32=self.tf32, tol=self.tol, oversample=self.oversample,
-                    solver=self.solver, v=self.v, merge=self.merge, preset=self.preset)
+                    solver=self.solver, v=self.v, merge=self.merge, preset=self.preset, keep_blocks=self.keep_blocks)
 
 
 def _common_fields() -> tuple[str, ...]:

@@ -197,3 +197,168 @@ def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None,
     if n_columns and total_threads and total_threads > 1:
         cols = min(cols, max(n_columns // total_threads, 1))
     return max(cols, 2 * k)
+
+
+# --------------------------------------------------------------------------------------------------------
+# one read: whether the blocks may stay in the workers' memory between pass 1 and pass 2
+
+#: Share of a GPU's memory that the kept blocks and the tasks' working copies may fill. Nothing spills
+#: CuPy's device memory behind its back, and CuPy's pool holds freed buffers for reuse, so the rest is left to
+#: the pool's rounding and fragmentation, cuBLAS/cuSOLVER workspaces and the merges' m x 2k factors.
+KEEP_DEVICE_FRACTION = 0.7
+#: Working copies of a block a task holds besides the kept block itself: the centred copy and a copy's worth
+#: of slack on a GPU; on the host also the chunks dask hands the reading task (zarr reader).
+KEEP_DEVICE_COPIES = GPU_COPIES - 1
+KEEP_HOST_COPIES = HOST_COPIES - 1
+KEEP_MODES = ("auto", "always", "never")
+
+
+@dataclass(frozen=True)
+class KeepPlan:
+    """Whether a run keeps its blocks in the workers' memory between the passes (one read), and why.
+
+    Parameters
+    ----------
+    keep : bool
+        Keep them: pass 2 projects the blocks pass 1 read, and the store is read once.
+    where : {"device", "host"}
+        The memory they stay in: GPU memory (CuPy blocks) or the worker process (NumPy blocks).
+    kept_bytes : int
+        Bytes of blocks the fullest worker holds, the blocks spread evenly over the workers.
+    working_bytes : int
+        Bytes its running tasks add: threads x working copies x the largest block.
+    budget_bytes : int
+        What the rule allows: the fraction x the worker's memory (0 when unknown).
+    mode : {"auto", "always", "never"}
+        The ``keep-blocks`` option.
+    reason : str
+        The rule's verdict in words (recorded in the output's attrs).
+    """
+
+    keep: bool
+    where: str
+    kept_bytes: int
+    working_bytes: int
+    budget_bytes: int
+    mode: str
+    reason: str
+
+    def record(self) -> dict:
+        """The plan as an output's attrs record it (``parameters["one_read"]``).
+
+        Returns
+        -------
+        dict
+        """
+        return {"kept": self.keep, "where": self.where, "kept_bytes": self.kept_bytes,
+                "working_bytes": self.working_bytes, "budget_bytes": self.budget_bytes, "mode": self.mode,
+                "reason": self.reason}
+
+
+def plan_keep(block_bytes, *, workers: int, threads: int, memory: float | None, device: bool,
+              fraction: float = KEEP_DEVICE_FRACTION, mode: str = "auto") -> KeepPlan:
+    """The one-read rule: keep the blocks between the passes when they fit with the tasks' working copies.
+
+    Kept, the fullest worker holds ``ceil(blocks / workers)`` of the largest blocks; its ``threads`` running
+    tasks add :data:`KEEP_DEVICE_COPIES` (GPU) or :data:`KEEP_HOST_COPIES` (host) copies of the largest
+    block each. The blocks are kept when that sum is at most ``fraction`` of the worker's memory (on a GPU:
+    its card's memory, shared among the workers on the card; on the host: the worker's memory limit), else
+    the store is read a second time.
+
+    Parameters
+    ----------
+    block_bytes : sequence of int
+        Bytes of each block as the tasks hold it (columns x rows x the compute dtype's size).
+    workers : int
+        Workers of the cluster.
+    threads : int
+        Tasks a worker runs at once.
+    memory : float or None
+        Memory of one worker for its blocks (None: unknown, never kept in "auto").
+    device : bool
+        CuPy blocks (GPU memory) rather than NumPy blocks (host memory).
+    fraction : float, default :data:`KEEP_DEVICE_FRACTION`
+        Share of ``memory`` allowed (the host's: distributed's spill threshold,
+        :func:`btfdist.runtime.resources.keep_fraction`).
+    mode : {"auto", "always", "never"}, default "auto"
+        "always" keeps whatever the rule says (a GPU then runs out of memory, a host worker spills to disk
+        where it does not fit); "never" reads twice.
+
+    Returns
+    -------
+    KeepPlan
+
+    Examples
+    --------
+    The seed-size store (27075 x 262144 float32, 28.4 GB) in 5 blocks on one 80 GB GPU worker of 2 threads:
+    28.4 GB kept and 2 x 2 x 6.2 GB of working copies fit 70 % of the card.
+
+    >>> plan = plan_keep([int(28.39e9 // 5)] * 5, workers=1, threads=2, memory=85e9, device=True)
+    >>> plan.keep, plan.reason
+    (True, 'kept in GPU memory: 26.44 GiB of blocks + 21.15 GiB of working copies <= 70% of 79.16 GiB')
+    >>> plan_keep([int(28.39e9 // 5)] * 5, workers=1, threads=2, memory=40e9, device=True).keep
+    False
+    """
+    if mode not in KEEP_MODES:
+        raise ValueError(f"keep_blocks must be one of {', '.join(KEEP_MODES)}, got {mode!r}")
+    sizes = sorted((int(b) for b in block_bytes), reverse=True)
+    per_worker = -(-len(sizes) // max(int(workers), 1))
+    kept = sum(sizes[:per_worker])
+    copies = KEEP_DEVICE_COPIES if device else KEEP_HOST_COPIES
+    working = int(max(threads, 1) * copies * (sizes[0] if sizes else 0))
+    budget = int(fraction * memory) if memory else 0
+    where = "device" if device else "host"
+    place = "GPU memory" if device else "worker memory"
+    from dask.utils import format_bytes
+
+    amounts = f"{format_bytes(kept)} of blocks + {format_bytes(working)} of working copies"
+    share = f"{fraction:.0%} of {format_bytes(memory)}" if memory else "an unknown memory size"
+    if mode == "never":
+        return KeepPlan(False, where, kept, working, budget, mode, "read twice: keep-blocks is 'never'")
+    fits = bool(memory) and kept + working <= budget
+    if mode == "always":
+        verdict = "within" if fits else "beyond"
+        return KeepPlan(True, where, kept, working, budget, mode,
+                        f"kept in {place} (keep-blocks 'always'): {amounts}, {verdict} {share}")
+    if fits:
+        return KeepPlan(True, where, kept, working, budget, mode, f"kept in {place}: {amounts} <= {share}")
+    return KeepPlan(False, where, kept, working, budget, mode,
+                    f"read twice: {amounts} > {share}" if memory else
+                    f"read twice: the workers' memory is not limited, so the rule cannot tell that {amounts} fit")
+
+
+def keep_block_columns(total_bytes: float, bytes_per_column: float, *, workers: int, threads: int,
+                       memory: float, device: bool, fraction: float = KEEP_DEVICE_FRACTION) -> int:
+    """Widest block for which :func:`plan_keep` would keep all blocks (0 when none would do).
+
+    Each worker keeps about ``total / workers`` and one block more (the blocks do not divide evenly), and its
+    threads hold their working copies.
+
+    Parameters
+    ----------
+    total_bytes : float
+        Bytes of the whole matrix as the tasks hold it.
+    bytes_per_column : float
+        Bytes of one column (rows x the compute dtype's size).
+    workers, threads : int
+        As in :func:`plan_keep`.
+    memory : float
+        As in :func:`plan_keep`.
+    device : bool
+        As in :func:`plan_keep`.
+    fraction : float
+        As in :func:`plan_keep`.
+
+    Returns
+    -------
+    int
+        Texel columns, or 0 when even the data alone does not fit.
+
+    Examples
+    --------
+    >>> keep_block_columns(28.39e9, 27075 * 4, workers=1, threads=2, memory=60e9, device=True)
+    25133
+    """
+    copies = KEEP_DEVICE_COPIES if device else KEEP_HOST_COPIES
+    room = fraction * memory - total_bytes / max(int(workers), 1)
+    return max(int(room / ((max(threads, 1) * copies + 1) * bytes_per_column)), 0)

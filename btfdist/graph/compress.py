@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 from functools import reduce
 from operator import add, itemgetter
@@ -18,7 +19,7 @@ from ..linalg._backend import is_cupy, namespace, set_tf32, to_numpy
 from ..linalg._validation import first_non_finite
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
-from ..linalg.empca import sum_of_squares
+from ..linalg.empca import column_sums_of_squares, sum_of_squares
 from .blocks import Block, block_grid
 from ..linalg import defaults
 
@@ -32,18 +33,31 @@ def _check_backend(backend: str, tf32: bool) -> None:
         raise ValueError("tf32 needs GPU workers (backend 'cupy'): NumPy has no TF32 mode")
 
 
-def _block_data(cube, store, block: Block):
-    """What a block task receives: the :class:`~btfdist.io.chunks.ChunkStore` (the task reads its own
-    chunks, many at once, straight to its device) or, without one, dask's slice of the cube."""
+def _block_data(cube, store, block: Block, kept=None):
+    """What a block task receives: the block kept in worker memory (a future of a ``read-block`` task), the
+    :class:`~btfdist.io.chunks.ChunkStore` (the task reads its own chunks, many at once, straight to its
+    device) or, without one, dask's slice of the cube."""
+    if kept and block.index in kept:
+        return kept[block.index]
     return store if store is not None else cube[:, block.y, block.x]
 
 
 def _load(data, block: Block, backend: str, dtype):
     """A block as an (m, s) matrix of ``dtype`` on the backend's device, and whether the task owns it (a
-    fresh buffer it may overwrite, not a view of the caller's array)."""
+    fresh buffer it may overwrite, not a view of the caller's array).
+
+    ``data`` is a :class:`~btfdist.io.chunks.ChunkStore` (read here), dask's (m, by, bx) slice of the cube,
+    or a block kept in the worker's memory by a ``read-block`` task (:func:`build_reads`): an (m, s) matrix
+    already in ``dtype`` on the device, which other tasks read too, so it is never owned.
+    """
     if hasattr(data, "read_block"):   # a ChunkStore, or a CroppedStore over one
         matrix = data.read_block(block.y, block.x, device=backend == "cupy")
         return matrix.astype(dtype, copy=False), True
+    if getattr(data, "ndim", None) == 2:   # kept by read-block: the same matrix pass 2 projects
+        if (backend == "cupy") != is_cupy(data) or data.dtype != dtype:
+            raise TypeError(f"{block.label()}: a kept block of {type(data).__module__} {data.dtype}, expected "
+                            f"{backend} {np.dtype(dtype)}")
+        return data, False
     source = data.reshape(data.shape[0], -1)
     block_matrix = np.ascontiguousarray(source, dtype=dtype)
     if backend == "cupy":
@@ -51,6 +65,47 @@ def _load(data, block: Block, backend: str, dtype):
 
         return cupy.asarray(block_matrix), True
     return block_matrix, not np.may_share_memory(block_matrix, source)
+
+
+def _reading(data):
+    """The "read block" stage, except for a block kept in memory (nothing is read)."""
+    return contextlib.nullcontext() if getattr(data, "ndim", None) == 2 else stage("read block")
+
+
+def _read_task(data, block, backend, dtype):
+    with stage("read block", device=backend == "cupy"):
+        return _load(data, block, backend, dtype)[0]
+
+
+def build_reads(cube, blocks: list[Block], *, backend: str = "numpy", dtype=np.float32,
+                store: ChunkStore | None = None) -> dict:
+    """One ``read-block`` task per block whose result, the block as an (m, s) matrix of ``dtype`` on the
+    backend's device, stays in its worker's memory: pass 1 and pass 2 both use it (one read of the store).
+
+    Parameters
+    ----------
+    cube : dask.array.Array of shape (m, ny, nx)
+        As in :func:`build_fit`.
+    blocks : list of Block
+        The blocks to read.
+    backend : {"numpy", "cupy"}, default "numpy"
+        As in :func:`build_fit`.
+    dtype : numpy dtype, default float32
+        As in :func:`build_fit`.
+    store : ChunkStore, optional
+        As in :func:`build_fit`.
+
+    Returns
+    -------
+    dict of int to dask.delayed.Delayed
+        By block index. Compute them to futures (``client.compute``) and hand those to :func:`build_fit`
+        and :func:`build_projection` as ``kept``; releasing the futures frees the blocks.
+    """
+    _check_backend(backend, False)
+    token = tokenize(cube, store, [(b.y, b.x) for b in blocks], backend, np.dtype(dtype).str)
+    return {b.index: dask.delayed(_read_task, pure=True)(_block_data(cube, store, b), b, backend, np.dtype(dtype),
+                                                        dask_key_name=f"read-block-{token}-{b.index}")
+            for b in blocks}
 
 
 def check_block_finite(data, block: Block, row_shape) -> None:
@@ -86,7 +141,7 @@ def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf3
                      coordinates):
     if backend == "cupy":
         set_tf32(tf32)
-    with stage("read block"):
+    with _reading(data):
         matrix, owned = _load(data, block, backend, dtype)
     with stage("EM-PCA", device=backend == "cupy"):
         check_block_finite(matrix, block, row_shape)   # on the device: a host pass would cost more than EM-PCA
@@ -100,8 +155,7 @@ def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf3
         space, coords = block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
                                          solver=solver, coordinates=True, check_finite=False, overwrite_block=owned)
         centred = matrix if owned else matrix - space.mean.astype(matrix.dtype)[:, None]
-        column_sq = xp.concatenate([xp.sum(xp.square(centred[:, j:j + 4096]), axis=0, dtype=xp.float64)
-                                    for j in range(0, centred.shape[1], 4096)])
+        column_sq = column_sums_of_squares(centred)
         return space, (_to_host(space), to_numpy(coords), to_numpy(column_sq), data_sq, peak)
 
 
@@ -203,7 +257,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defa
               split_every: int = defaults.SPLIT_EVERY, seed: int = defaults.SEED, backend: str = "numpy",
               dtype=np.float32, store: ChunkStore | None = None, tf32: bool = False,
               oversample: int = defaults.OVERSAMPLE, tol: float | None = defaults.TOL, solver: str = defaults.SOLVER,
-              merge: str = defaults.MERGE, coordinates: bool = False, checkpoint=None):
+              merge: str = defaults.MERGE, coordinates: bool = False, checkpoint=None, kept: dict | None = None):
     """Pass 1: one ``empca-block`` task per block and a tree of merges over them (task prefixes
     ``merge-one``, ``merge-two``, ... by level; ``merge-chain`` in the sequential order).
 
@@ -251,6 +305,9 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defa
     checkpoint : btfdist.runtime.checkpoint.Checkpoint, optional
         Where block eigenspaces and tree nodes are saved, and loaded from when an earlier run saved them
         (the tree merge order and V by projection only: a one-pass run keeps block coordinates in memory).
+    kept : dict of int to distributed.Future, optional
+        Blocks already read into the workers' memory (:func:`build_reads`), by block index: their tasks
+        take the kept matrix (and leave it as it is for pass 2) instead of reading the store.
 
     Returns
     -------
@@ -263,8 +320,12 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defa
     """
     _check_backend(backend, tf32)
     keep = 2 * k if keep is None else keep
+    kept = dict(kept or {})
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], k, iters, keep, split_every, seed, backend,
-                     np.dtype(dtype).str, tf32, oversample, tol, solver, merge)
+                     np.dtype(dtype).str, tf32, oversample, tol, solver, merge,
+                     sorted((i, getattr(f, "key", f)) for i, f in kept.items()))
+    if kept and coordinates:
+        raise ValueError("V in one pass reads the data once already: it keeps no blocks")
     if checkpoint is not None and (coordinates or merge != "tree"):
         raise ValueError("checkpoints (--resume) need V by projection and the tree merge order")
     saved = set(checkpoint.names()) if checkpoint is not None else set()
@@ -277,7 +338,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defa
             continue
         task = _eigenspace_task if checkpoint is None else checkpoint.saving(_eigenspace_task, name)
         spaces.append(dask.delayed(task, pure=True)(
-            _block_data(cube, store, b), b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype), tf32,
+            _block_data(cube, store, b, kept), b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype), tf32,
             oversample, tol, solver, coordinates, dask_key_name=f"empca-block-{token}-{b.index}"))
     kept = None
     if coordinates:
@@ -302,7 +363,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defa
 def _project_task(data, block, mean, U, backend, dtype, tf32=False, residuals=False):
     if backend == "cupy":
         set_tf32(tf32)
-    with stage("read block"):
+    with _reading(data):
         m, _ = _load(data, block, backend, dtype)
     xp = namespace(m)
     with stage("projection", device=backend == "cupy"):
@@ -326,7 +387,7 @@ def _shared(value, name):
 def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = defaults.SPLIT_EVERY,
                      backend: str = "numpy",
                      dtype=np.float32, n_components: int | None = None, store: ChunkStore | None = None,
-                     tf32: bool = False, residuals: bool = False):
+                     tf32: bool = False, residuals: bool = False, kept: dict | None = None):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
 
     Compute the three results together so each block is read once.
@@ -356,6 +417,9 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = d
         As in :func:`build_fit`.
     residuals : bool, default False
         Also return each texel's squared residual (a fourth value).
+    kept : dict of int to distributed.Future, optional
+        Blocks pass 1 kept in the workers' memory (:func:`build_reads`), by block index: projected where
+        they are, without reading the store again (the others are read).
 
     Returns
     -------
@@ -372,13 +436,14 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = d
     """
     k = int(U.shape[1]) if hasattr(U, "shape") else int(n_components)
     _check_backend(backend, tf32)
+    kept = dict(kept or {})
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], mean, U, backend, np.dtype(dtype).str, tf32,
-                     residuals)
+                     residuals, sorted((i, getattr(f, "key", f)) for i, f in kept.items()))
     mean_d = _shared(mean, f"global-mean-{token}")
     u_d = _shared(U, f"merged-basis-{token}")
     outputs = {
         b.index: dask.delayed(_project_task, pure=True, nout=4 if residuals else 3)(
-            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32, residuals,
+            _block_data(cube, store, b, kept), b, mean_d, u_d, backend, np.dtype(dtype), tf32, residuals,
             dask_key_name=f"project-{token}-{b.index}")
         for b in blocks
     }

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from ._backend import namespace
+from ._backend import namespace, to_numpy
 from ._validation import check_finite as _check_finite
 from ._validation import check_iters, check_matrix, check_oversample, check_solver, check_tol
 from .eigenspace import Eigenspace
@@ -58,6 +60,31 @@ def sum_of_squares(a, width: int = 4096):
     """
     xp = namespace(a)
     return sum(xp.sum(xp.square(a[:, j:j + width]), dtype=xp.float64) for j in range(0, a.shape[1], width))
+
+
+def column_sums_of_squares(a, width: int = 4096):
+    """Each column's squared norm in float64, a slab of columns at a time.
+
+    Parameters
+    ----------
+    a : array of shape (m, n)
+        NumPy or CuPy.
+    width : int
+        Columns per slab.
+
+    Returns
+    -------
+    array of shape (n,), float64
+        In ``a``'s namespace.
+
+    Examples
+    --------
+    >>> column_sums_of_squares(np.array([[3.0, 1.0], [4.0, 0.0]]))
+    array([25.,  1.])
+    """
+    xp = namespace(a)
+    return xp.concatenate([xp.sum(xp.square(a[:, j:j + width]), axis=0, dtype=xp.float64)
+                           for j in range(0, a.shape[1], width)])
 
 
 def orthonormal_basis(a):
@@ -126,6 +153,43 @@ def subspace_sine(prev, new) -> float:
     return min(1.0, max(top, 0.0) ** 0.5)
 
 
+def ritz_sine(prev_vectors, cross, vectors) -> float:
+    """sin of the largest principal angle between ``span(Q0 A)`` and ``span(Q1 B)``, from small matrices only.
+
+    With orthonormal ``Q0``, ``Q1`` (m x c) and orthonormal ``A``, ``B`` (c x w), the cosines of the principal
+    angles are the singular values of ``A^T (Q0^T Q1) B`` (w x w), so the check needs one m x c x c product
+    (``cross = Q0^T Q1``) instead of forming the m x w bases. The sine comes from the smallest cosine as
+    ``sqrt((1 - cos)(1 + cos))``: it resolves sines down to about ``sqrt(eps)`` (1e-8 in float64), well below
+    any useful stopping tolerance.
+
+    Parameters
+    ----------
+    prev_vectors : numpy.ndarray of shape (c, w)
+        ``A``: the earlier subspace's Ritz vectors in its basis ``Q0``.
+    cross : numpy.ndarray of shape (c, c)
+        ``Q0^T Q1``.
+    vectors : numpy.ndarray of shape (c, w)
+        ``B``: the later subspace's Ritz vectors in its basis ``Q1``.
+
+    Returns
+    -------
+    float
+        The sine, in [0, 1].
+
+    Examples
+    --------
+    Two planes of R^3 at 30 degrees (both bases the identity's columns):
+
+    >>> c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    >>> cross = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    >>> round(ritz_sine(np.eye(3)[:, :2], cross, np.eye(3)[:, :2]), 12)
+    0.5
+    """
+    g = np.asarray(prev_vectors).T @ np.asarray(cross) @ np.asarray(vectors)
+    cos = min(1.0, float(np.linalg.svd(g, compute_uv=False)[-1]))
+    return min(1.0, math.sqrt(max((1.0 - cos) * (1.0 + cos), 0.0)))
+
+
 def _texel_start(s: int, c: int, seed: int, block_index: int, xp):
     """The seeded s x c Gaussian test matrix of the randomized range finder (Halko et al. 2011, alg. 4.4)."""
     return random_start(s, c, seed, block_index, xp)
@@ -192,8 +256,9 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
     range finder's QR-normalized power iteration; the two differ only in their start. The last basis Q is
     rotated by the SVD of the projection P = Q^T A (Rayleigh-Ritz), as in the seed paper. The stopping rule
     needs the Ritz vectors of every iterate: they come from the R factor of X^T that the E step's QR already
-    computes (a c x c SVD and an m x c x k product per iteration, no extra pass over the block), and when it
-    fires, the E step just taken is the final projection. Large products run in the block's dtype;
+    computes (a c x c SVD on the host), and the angle between successive Ritz subspaces from ``Q_prev^T Q``
+    (:func:`ritz_sine`: one m x c x c product per iteration, no extra pass over the block); when it fires, the
+    E step just taken is the final projection. Large products run in the block's dtype;
     everything of size c x c, c x s or m x c in float64.
     """
     check_matrix(block, "block")
@@ -240,11 +305,13 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
             break
         qx, r = xp.linalg.qr(x.T.astype(xp.float64))   # rows of X orthonormal: s x c
         if tol:
-            ur, _, _ = xp.linalg.svd(r.T)              # x = ur diag(.) (..): Ritz vectors of q are q ur
-            ritz = q @ ur[:, :watch]
-            if previous is not None and subspace_sine(previous, ritz) <= tol:
+            # x = ur diag(.) (..): the Ritz vectors of q are q ur. The check works on c x c matrices on the host
+            # (a GPU's solver is slow at that size and each result would be waited for anyway): one m x c x c
+            # product per iteration (ritz_sine), no m x k basis formed.
+            ur = np.linalg.svd(to_numpy(r).T)[0][:, :watch]
+            if previous is not None and ritz_sine(previous[1], to_numpy(previous[0].T @ q), ur) <= tol:
                 break
-            previous = ritz
+            previous = (q, ur)
         q = orthonormal_basis(a @ qx.astype(dtype))    # M step, X X^T = I:    m x c
         used += 1
     up, sp = left_singular(x)                          # x is the projection Q^T A

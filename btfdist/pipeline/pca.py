@@ -14,13 +14,14 @@ from dataclasses import dataclass, field
 import dask.array as da
 import numpy as np
 
-from ..graph import build_fit, build_projection, plan_blocks, rotate_store
-from ..graph.blocks import HOST_COPIES, auto_block_columns
+from ..graph import build_fit, build_projection, build_reads, plan_blocks, rotate_store
+from ..graph.blocks import HOST_COPIES, KEEP_DEVICE_FRACTION, auto_block_columns, keep_block_columns, plan_keep
 from ..linalg import finish_pca, leading_basis, products
 from ..linalg.project import one_pass_projections, r_factor, rotate, stack_r
 from ..runtime import progress as _progress
 from ..runtime.checkpoint import DiscardOnBadInput, source_fingerprint
-from ..runtime.resources import worker_resources
+from ..runtime.writes import stop_futures
+from ..runtime.resources import keep_fraction, worker_resources
 from . import targets
 
 __all__ = ["Factorization", "run_pca"]
@@ -122,6 +123,7 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     dtype = np.dtype(options.dtype)
     ckpt = inputs.checkpoint
 
+    gpu_setup = _prepare_gpus(client, options)
     res = worker_resources(client)
     backend = options.backend or ("cupy" if res.gpu_memory else "numpy")
     block_cols = options.block_cols or auto_block_columns(
@@ -134,6 +136,8 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
                     dtype=dtype.name, backend=backend, tf32=options.tf32, tol=options.tol,
                     oversample=options.oversample, solver=options.solver)
     resumed = ckpt is not None and ckpt.exists()
+    if not resumed and not options.block_cols:
+        block_cols = _one_read_columns(cube, m, n, k, dtype, res, backend, options, block_cols)
     if resumed:   # the blocks of the run it continues, whatever the workers would choose now
         block_cols = options.block_cols or ckpt.identity().get("block_cols", block_cols)
         ckpt.check({**identity, "block_cols": block_cols})
@@ -141,21 +145,49 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
         ckpt.start({**identity, "block_cols": block_cols})
     guard.watch(ckpt, created=not resumed)
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], block_cols)
+    keep_plan = _keep_plan(blocks, m, dtype, res, backend, options)
     largest = max(b.n_columns for b in blocks)
     res.check_fits(HOST_COPIES * m * largest * dtype.itemsize,
                    f"a block of {largest} texels x {m} rows ({dtype.name}, {HOST_COPIES} copies)")
     params = {**options.parameters(), "block_cols": block_cols, "n_blocks": len(blocks),
               "largest_block_cols": largest, "backend": backend,
-              "reader": "chunks" if store is not None else "zarr"}
+              "reader": "chunks" if store is not None else "zarr", "one_read": keep_plan.record(),
+              "gpu_setup": gpu_setup}
     one_pass = options.v == "one-pass"
     run = dict(n_blocks=len(blocks), block_bytes=n * m * cube.dtype.itemsize / len(blocks), show=progress,
                pause_timeout=pause_timeout)
 
     t0 = time.perf_counter()
+    held = {}
+    try:
+        return _passes(inputs, options, client, blocks, keep_plan, held, params, backend, dtype, ckpt, resumed, run, t0,
+                       scratch)
+    finally:
+        if held:   # the kept blocks: freed once pass 2 is done (or failed)
+            stop_futures(client, list(held.values()))
+            for future in held.values():
+                future.release()
+
+
+def _passes(inputs, options, client, blocks, keep_plan, held, params, backend, dtype, ckpt, resumed, run, t0,
+            scratch):
+    """Pass 1 and pass 2 (or V in one pass) of :func:`run_pca`; kept blocks are added to ``held``."""
+    cube, store, ds, crop = inputs.cube, inputs.store, inputs.ds, inputs.crop
+    m, ny, nx = cube.shape
+    n = ny * nx
+    k, keep = options.k, options.keep
+    one_pass = options.v == "one-pass"
+    if keep_plan.keep:
+        saved = set(ckpt.names()) if ckpt is not None else set()
+        reads = build_reads(cube, [b for b in blocks if f"block-{b.index}" not in saved], backend=backend,
+                            dtype=dtype, store=store)
+        futures = client.compute(list(reads.values()), optimize_graph=False)
+        held.update(zip(reads, futures))
     fit = build_fit(cube, blocks, inputs.row_shape, k=k, iters=options.iters, keep=keep,
                     split_every=options.split_every, seed=options.seed, backend=backend, dtype=dtype,
                     store=store, tf32=options.tf32, oversample=options.oversample, tol=options.tol,
-                    solver=options.solver, merge=options.merge, coordinates=one_pass, checkpoint=ckpt)
+                    solver=options.solver, merge=options.merge, coordinates=one_pass, checkpoint=ckpt,
+                    kept=held)
     from dask.utils import key_split
 
     tasks = [key_split(key) for key in _progress.graph_of([fit])]
@@ -163,6 +195,7 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
                             "merges_loaded": tasks.count("checkpoint-merge")} if ckpt is not None else None
     (root,), t_fit = _progress.compute(client, [fit], label="pass 1", prefix="empca-block",
                                        **{**run, "n_blocks": tasks.count("empca-block")})
+    t_fit = time.perf_counter() - t0   # the reads of kept blocks were submitted before the pass's compute
     if one_pass:
         root, kept = root
     params["block_iterations"] = [int(i) for i in root.iterations]
@@ -179,7 +212,7 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     # is then recomputed from the graph instead of failing the pass ("already forgotten").
     W, R, terms, resid = build_projection(cube, blocks, root.mean, basis, split_every=options.split_every,
                                           backend=backend, dtype=dtype, n_components=k_project, store=store,
-                                          tf32=options.tf32, residuals=True)
+                                          tf32=options.tf32, residuals=True, kept=held)
     if scratch is None:
         # W comes to this process with R and the terms, from the same project tasks (one graph: a
         # persisted W could release the project results before a second compute asks for them).
@@ -198,9 +231,74 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     report = choice.report
     report["computed_in"] = "pass 2 (residual of the projection on U, per block)"
     bytes_read = int(cube.nbytes) if crop is None else crop.bytes_read(store, blocks, ds)
+    # A kept block was read once (by pass 1, or by pass 2 where a checkpoint gave its eigenspace).
+    kept_share = sum(b.n_columns for b in blocks if b.index in held) / n
     return Factorization(U=final.U, S=final.S, V=rotate_store(W, final.rotation), mean=root.mean,
                          timings={"pass1_fit": t_fit, "pass2_project": t_proj}, passes=2,
-                         bytes_read=2 * bytes_read, report=report, rank_selection=choice.record, **common)
+                         bytes_read=int(round((2 - kept_share) * bytes_read)), report=report,
+                         rank_selection=choice.record, **common)
+
+
+def _keep_memory(res, backend):
+    """The memory one worker's kept blocks live in: its share of its GPU, or its memory limit."""
+    return res.gpu_memory if backend == "cupy" else res.memory_limit
+
+
+def _one_read_columns(cube, m, n, k, dtype, res, backend, options, block_cols):
+    """``block_cols``, or narrower blocks where the planned ones would be read twice but narrower ones
+    would all stay in memory (the data itself must fit; never below a quarter of the planned width)."""
+    if options.keep_blocks != "auto" or options.v != "projection":
+        return block_cols
+    if _keep_plan(plan_blocks(cube.chunks[1], cube.chunks[2], block_cols), m, dtype, res, backend, options).keep:
+        return block_cols
+    device = backend == "cupy"
+    memory = _keep_memory(res, backend)
+    if not memory:
+        return block_cols
+    narrower = keep_block_columns(n * m * dtype.itemsize, m * dtype.itemsize, workers=res.workers,
+                                  threads=res.threads, memory=memory, device=device,
+                                  fraction=KEEP_DEVICE_FRACTION if device else keep_fraction())
+    if not max(2 * k, block_cols // 4) <= narrower < block_cols:
+        return block_cols
+    trial = plan_blocks(cube.chunks[1], cube.chunks[2], narrower)
+    return narrower if _keep_plan(trial, m, dtype, res, backend, options).keep else block_cols
+
+
+def _keep_plan(blocks, m, dtype, res, backend, options):
+    """The one-read rule (:func:`btfdist.graph.blocks.plan_keep`) for this run's blocks and workers."""
+    from ..graph.blocks import KeepPlan
+
+    device = backend == "cupy"
+    if options.v == "one-pass":
+        return KeepPlan(False, "device" if device else "host", 0, 0, 0, options.keep_blocks,
+                        "read once: V in one pass keeps what it needs of each block, not the block")
+    return plan_keep([b.n_columns * m * dtype.itemsize for b in blocks], workers=res.workers, threads=res.threads,
+                     memory=_keep_memory(res, backend), device=device,
+                     fraction=KEEP_DEVICE_FRACTION if device else keep_fraction(), mode=options.keep_blocks)
+
+
+def _prepare_gpus(client, options):
+    """GPU workers capped and warmed up (:func:`btfdist.runtime.gpu.prepare_workers`); their reports, or None
+    (no GPU worker, or NumPy blocks asked for)."""
+    import dask
+
+    if options.backend == "numpy":
+        return None
+    from ..runtime.gpu import prepare_workers
+
+    t = time.perf_counter()
+    found = prepare_workers(client, warmup=bool(dask.config.get("btfdist.cluster.gpu-warmup", True)),
+                            memory_limit=dask.config.get("btfdist.cluster.gpu-memory-limit", None),
+                            dtypes=(options.dtype,))
+    found = {addr: r for addr, r in found.items() if r}
+    if not found:
+        return None
+    warm = [r["warmup"] for r in found.values() if r.get("warmup")]
+    return {"seconds": time.perf_counter() - t, "workers": len(found),
+            "memory_limit": next(iter(found.values()))["memory_limit"],
+            "kernels_compiled": max((w["kernels_compiled"] for w in warm), default=0),
+            "warmed_before": all(w.get("warmed_before", False) for w in warm) if warm else None,
+            "errors": sorted({e for w in warm for e in w.get("errors", {}).values()})}
 
 
 def _one_pass(inputs, blocks, kept, root, basis, t_fit, common) -> Factorization:

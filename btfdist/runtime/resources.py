@@ -10,13 +10,54 @@ from ..errors import ClusterError, WorkerMemoryError
 
 
 def _gpu_memory():
-    """Total memory of this worker's GPU, or None if the worker has no CuPy or no GPU."""
+    """``(bytes, device id)`` of this worker's GPU, or None if the worker has no CuPy or no GPU.
+
+    The bytes are the device's total memory, or the limit set on CuPy's default memory pool when that is
+    smaller (``cluster.gpu-memory-limit``, :class:`btfdist.runtime.gpu.GPUWorkerSetup`); the id is the
+    device's PCI bus id, so that workers sharing one card are found and share its memory.
+    """
     try:
         import cupy
 
-        return int(cupy.cuda.runtime.memGetInfo()[1]) if cupy.cuda.runtime.getDeviceCount() else None
+        if not cupy.cuda.runtime.getDeviceCount():
+            return None
+        total = int(cupy.cuda.runtime.memGetInfo()[1])
+        limit = int(cupy.get_default_memory_pool().get_limit())
+        device = cupy.cuda.Device()
+        try:
+            ident = str(device.pci_bus_id)
+        except Exception:  # an old driver without the attribute: the ordinal is the best we have
+            ident = f"device {device.id}"
+        return (min(total, limit) if limit else total), ident
     except Exception:  # no cupy, no driver: a CPU worker
         return None
+
+
+def gpu_shares(found: dict) -> dict:
+    """Each worker's share of its GPU's memory: workers that report the same device split it evenly.
+
+    Parameters
+    ----------
+    found : dict
+        Worker address to ``(bytes, device id)`` or None, as :func:`_gpu_memory` answers ``client.run``.
+
+    Returns
+    -------
+    dict
+        Worker address to bytes (workers without a GPU left out).
+
+    Examples
+    --------
+    Two workers on one 80 GB card and one on another:
+
+    >>> gpu_shares({"a": (80e9, "0000:01"), "b": (80e9, "0000:01"), "c": (80e9, "0000:02"), "d": None})
+    {'a': 40000000000.0, 'b': 40000000000.0, 'c': 80000000000.0}
+    """
+    counts: dict = {}
+    for value in found.values():
+        if value:
+            counts[value[1]] = counts.get(value[1], 0) + 1
+    return {addr: value[0] / counts[value[1]] for addr, value in found.items() if value}
 
 
 def pause_fraction() -> float:
@@ -39,6 +80,26 @@ def pause_fraction() -> float:
     return 1.0
 
 
+def keep_fraction() -> float:
+    """Share of a host worker's memory limit that kept blocks and working copies may fill (one read).
+
+    distributed's ``target`` threshold, where a worker starts moving its data to disk, else ``spill``, else
+    :func:`pause_fraction`: kept blocks below it stay in memory.
+
+    Returns
+    -------
+    float
+        A fraction in (0, 1], e.g. 0.6 with distributed's defaults.
+    """
+    import dask
+
+    for key in ("distributed.worker.memory.target", "distributed.worker.memory.spill"):
+        value = dask.config.get(key, False)
+        if value:
+            return float(value)
+    return pause_fraction()
+
+
 @dataclass(frozen=True)
 class WorkerResources:
     """What the workers can give a run, as sizing and the memory check need it.
@@ -57,11 +118,16 @@ class WorkerResources:
     total_threads : int
         Threads of all workers.
     gpu_memory : int or None
-        Smallest total GPU memory of a worker (None: NumPy workers).
+        Smallest GPU memory of a worker: its card's memory (or the pool limit set on it) over the workers that
+        share the card (None: NumPy workers).
     fraction : float
         :func:`pause_fraction`.
     tightest : str
         Address of the worker with least available memory.
+    workers : int, default 1
+        Number of workers.
+    gpus : int, default 0
+        Distinct GPUs the workers use.
     """
 
     memory_limit: int | None
@@ -72,6 +138,8 @@ class WorkerResources:
     gpu_memory: int | None
     fraction: float
     tightest: str
+    workers: int = 1
+    gpus: int = 0
 
     def check_fits(self, task_bytes: float, what: str) -> None:
         """Raise unless ``threads`` tasks of ``task_bytes`` each fit in :attr:`available`.
@@ -142,16 +210,19 @@ def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
     # A worker already past its pause threshold runs nothing, client.run included: the caller's
     # check_fits fails on it, so do not ask it for its GPU.
     starved = limited and room[tightest] <= 0
-    gpus = [] if starved else [g for g in client.run(_gpu_memory).values() if g]
+    found = {} if starved else client.run(_gpu_memory)
+    shares = gpu_shares(found)
     return WorkerResources(
         memory_limit=min(limits) if all(limits) else None,
         available=room[tightest] if limited else None,
         in_use=in_use,
         threads=max((w.get("nthreads") or 1) for w in info.values()),
         total_threads=sum((w.get("nthreads") or 1) for w in info.values()),
-        gpu_memory=min(gpus) if gpus else None,
+        gpu_memory=int(min(shares.values())) if shares else None,
         fraction=fraction,
         tightest=tightest,
+        workers=len(info),
+        gpus=len({value[1] for value in found.values() if value}),
     )
 
 

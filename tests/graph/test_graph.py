@@ -150,7 +150,8 @@ def test_pass_two_runs_each_projection_once(tmp_path, rng, to_disk):
     assert n_blocks == 4
     assert stages["EM-PCA"]["count"] == n_blocks
     assert stages["projection"]["count"] == n_blocks
-    assert stages["read block"]["count"] == 2 * n_blocks     # the data is read twice in all, not three times
+    reads = 1 if out.attrs["parameters"]["one_read"]["kept"] else 2   # blocks kept in memory: read once
+    assert stages["read block"]["count"] == reads * n_blocks     # the data is read twice at most, not three times
 
 
 def test_profiling_is_off_by_default():
