@@ -58,8 +58,13 @@ class Plan:
         -------
         xarray.Dataset
         """
-        return self.method.run(self.inputs, self.options, client, progress=progress,
-                               pause_timeout=self.cluster["pause-timeout"])
+        import dask
+
+        # The GPU workers' setup is read at call time by the pipeline (btfdist.runtime.gpu.prepare_workers).
+        gpu = {f"btfdist.cluster.{key}": self.cluster[key] for key in ("gpu-warmup", "gpu-memory-limit")}
+        with dask.config.set(gpu):
+            return self.method.run(self.inputs, self.options, client, progress=progress,
+                                   pause_timeout=self.cluster["pause-timeout"])
 
 
 def check_compress_inputs(source, out=None, *, config_file=None, cluster=None, **options) -> Plan:

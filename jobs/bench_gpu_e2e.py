@@ -50,29 +50,33 @@ def free_gpu():
     cupy.get_default_pinned_memory_pool().free_all_blocks()
 
 
-def abrdf_rmse(raw, mean, basis, coeffs, block_cols: int = 32768) -> float:
-    """ABRDF RMSE of ``mean + basis @ coeffs`` (m, m x k, k x n; host arrays) against the store, on the GPU."""
-    import cupy
-
+def abrdf_rmse(raw, mean, basis, coeffs, block_cols: int = 32768, device: bool = True) -> float:
+    """ABRDF RMSE of ``mean + basis @ coeffs`` (m, m x k, k x n; host arrays) against the store, on the GPU
+    (NumPy on the host with ``device=False``: the CPU dry runs)."""
+    if device:
+        import cupy as xp
+    else:
+        xp = np
     store = ChunkStore.open(raw)
     ny, nx = store.shape[3:]
     ty = store.chunk_shape[3]
     rows = max(ty, (block_cols // nx) // ty * ty)
     m = store.n_rows
-    mean_d = cupy.asarray(np.asarray(mean, dtype=np.float32).reshape(m))
-    basis_d = cupy.asarray(np.asarray(basis, dtype=np.float32))
+    mean_d = xp.asarray(np.asarray(mean, dtype=np.float32).reshape(m))
+    basis_d = xp.asarray(np.asarray(basis, dtype=np.float32))
     total, n = 0.0, 0
     for y0 in range(0, ny, rows):
         ys = slice(y0, min(ny, y0 + rows))
-        block = store.read_block(ys, slice(0, nx), device=True)
-        c = cupy.asarray(np.ascontiguousarray(coeffs[:, y0 * nx: ys.stop * nx], dtype=np.float32))
+        block = store.read_block(ys, slice(0, nx), device=device).astype(np.float32, copy=False)
+        c = xp.asarray(np.ascontiguousarray(coeffs[:, y0 * nx: ys.stop * nx], dtype=np.float32))
         block -= mean_d[:, None]
         block -= basis_d @ c
-        col = cupy.sum(cupy.square(block), axis=0, dtype=cupy.float64)
-        total += float(cupy.sum(cupy.sqrt(col / m)))
+        col = xp.sum(xp.square(block), axis=0, dtype=xp.float64)
+        total += float(xp.sum(xp.sqrt(col / m)))
         n += block.shape[1]
         del block, c, col
-    free_gpu()
+    if device:
+        free_gpu()
     return total / n
 
 
@@ -118,8 +122,9 @@ def run_btfdist(raw, out, k, iters, client, label, profile=False, check=True, tf
     return row
 
 
-def run_svd_compressed(raw, k, threads, check=True):
-    import cupy
+def run_svd_compressed(raw, k, threads, check=True, device=True):
+    """dask's svd_compressed (n_power_iter=2, QR) on the store with CuPy chunks (NumPy ones with
+    ``device=False``), threads scheduler, in this process."""
     import dask
     import dask.array as da
 
@@ -127,20 +132,28 @@ def run_svd_compressed(raw, k, threads, check=True):
     from btfdist.io.stores import open_btf
 
     M = as_matrix(open_btf(raw))
-    M = M.map_blocks(cupy.asarray, dtype=M.dtype, meta=cupy.empty((0, 0), dtype=M.dtype))
-    seed = da.random.RandomState(RandomState=cupy.random.RandomState)
+    if device:
+        import cupy
+
+        M = M.map_blocks(cupy.asarray, dtype=M.dtype, meta=cupy.empty((0, 0), dtype=M.dtype))
+        seed = da.random.RandomState(RandomState=cupy.random.RandomState)
+    else:
+        M = M.astype(np.float32)
+        seed = 0
     u, s, v = da.linalg.svd_compressed(M, k, n_power_iter=2, iterator="QR", seed=seed)
     t = time.perf_counter()
     with dask.config.set(scheduler="threads", num_workers=threads):
         u, s, v = dask.compute(u, s, v)
-    cupy.cuda.Device().synchronize()
+    if device:
+        cupy.cuda.Device().synchronize()
+        u, s, v = (cupy.asnumpy(x) for x in (u, s, v))
+        free_gpu()
     seconds = time.perf_counter() - t
-    u, s, v = (cupy.asnumpy(x) for x in (u, s, v))
-    free_gpu()
-    row = {"method": f"dask svd_compressed (n_power_iter=2, QR, CuPy chunks, {threads} threads)",
+    chunks = "CuPy" if device else "NumPy"
+    row = {"method": f"dask svd_compressed (n_power_iter=2, QR, {chunks} chunks, {threads} threads)",
            "seconds": seconds, "k": k}
     if check:
-        row["abrdf_rmse"] = abrdf_rmse(raw, np.zeros(u.shape[0]), u, s[:, None] * v)
+        row["abrdf_rmse"] = abrdf_rmse(raw, np.zeros(u.shape[0]), u, s[:, None] * v, device=device)
     return row
 
 

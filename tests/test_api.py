@@ -53,7 +53,8 @@ def test_compress_equals_in_memory_block_pca(client, raw_store, tmp_path):
     assert np.abs(M - approx).max() <= bound * 4
     attrs = out.attrs
     assert attrs["parameters"]["k"] == 6 and attrs["parameters"]["n_blocks"] == 3
-    assert attrs["passes_over_data"] == 2 and attrs["bytes_read"] == 2 * M.nbytes
+    reads = 1 if attrs["parameters"]["one_read"]["kept"] else 2   # blocks kept between the passes: one read
+    assert attrs["passes_over_data"] == 2 and attrs["bytes_read"] == reads * M.nbytes
     assert set(attrs["timings_s"]) >= {"pass1_fit", "pass2_project", "total"}
     assert attrs["error_report"]["abrdf_rmse"] == pytest.approx(abrdf_rmse(M, approx), rel=0.05, abs=1e-6)
     assert out.U.dims == ("view", "light", "channel", "component") and out.V.dims == ("y", "x", "component")

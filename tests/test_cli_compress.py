@@ -58,8 +58,9 @@ def test_compress_on_a_running_scheduler_and_evaluate(raw, tmp_path, scheduler):
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     nv, nl, nc, ny, nx = LOW_RANK_SHAPE
-    # two passes over the float32 store
-    assert summary["parameters"]["k"] == 5 and summary["bytes_read"] == 2 * nv * nl * nc * ny * nx * 4
+    # two passes over the float32 store, one read of it when the blocks stay in the workers' memory
+    reads = 1 if summary["parameters"]["one_read"]["kept"] else 2
+    assert summary["parameters"]["k"] == 5 and summary["bytes_read"] == reads * nv * nl * nc * ny * nx * 4
     ds = xr.open_zarr(out, consolidated=False)
     assert ds["S"].shape == (5,) and ds["V"].shape == (24, 20, 5)
     r = run_cli("evaluate", raw, out, "--scheduler-file", scheduler, "--json")

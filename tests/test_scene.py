@@ -247,8 +247,9 @@ def test_crop_reads_only_the_chunks_it_needs(thread_client, tiled_raw, tmp_path,
                            views=views, lights=lights, block_cols=8)
     chunk_bytes = int(np.prod(CROP_SHAPE[:3])) * TILE[0] * TILE[1] * 8   # float64 store, uncompressed
     assert len({p for p, _ in reads}) == chunks
-    assert sum(n for _, n in reads) == 2 * chunks * chunk_bytes, "two passes, each chunk read once per pass"
-    assert out.attrs["bytes_read"] == 2 * chunks * chunk_bytes
+    passes = 1 if out.attrs["parameters"]["one_read"]["kept"] else 2   # kept blocks: one read in all
+    assert sum(n for _, n in reads) == passes * chunks * chunk_bytes, "each chunk read once per reading pass"
+    assert out.attrs["bytes_read"] == passes * chunks * chunk_bytes
     assert out.attrs["crop"]["raw_bytes"] == raw5.nbytes
 
 

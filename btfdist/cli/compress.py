@@ -29,6 +29,7 @@ _COMPRESS_OPTIONS = [
     option("compress", "seed"),
     option("compress", "dtype"),
     option("compress", "tf32"),
+    option("compress", "keep-blocks"),
     option("compress", "reader"),
     option("compress", "target-rmse", metavar="X"),
     option("compress", "energy", metavar="F"),

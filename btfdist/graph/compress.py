@@ -11,6 +11,7 @@ import dask
 import dask.array as da
 import numpy as np
 from dask.base import tokenize
+from dask.sizeof import sizeof
 
 from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_measure, r_factor, reconstruct, rotate,
                       stack_r, tree_reduce)
@@ -24,6 +25,13 @@ from .blocks import Block, block_grid
 from ..linalg import defaults
 
 BACKENDS = ("numpy", "cupy")
+
+
+@sizeof.register(Eigenspace)
+def _sizeof_eigenspace(space) -> int:
+    """Bytes of an eigenspace's arrays (NumPy or CuPy): what the scheduler and the transfer logs count, not
+    the 56 bytes of the dataclass object."""
+    return int(sum(getattr(a, "nbytes", 8) for a in (space.mean, space.U, space.S, space.energy))) + 64
 
 
 def _check_backend(backend: str, tf32: bool) -> None:

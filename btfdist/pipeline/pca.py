@@ -153,7 +153,6 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
               "largest_block_cols": largest, "backend": backend,
               "reader": "chunks" if store is not None else "zarr", "one_read": keep_plan.record(),
               "gpu_setup": gpu_setup}
-    one_pass = options.v == "one-pass"
     run = dict(n_blocks=len(blocks), block_bytes=n * m * cube.dtype.itemsize / len(blocks), show=progress,
                pause_timeout=pause_timeout)
 
