@@ -4,9 +4,11 @@
 # on disk, the capped GPU, several workers on one GPU, LocalPCA, the layouts, the 2/4/8-GPU model).
 # Run from the repo root with .whl carried (../shared/tools/device-wheels); everything lands in $OUT:
 #   log, gpu-command.json, gpu-command.md, pytest-gpu.log
-# Knobs (environment): DEADLINE (seconds for the benchmark, default 400), PARTS (bench_gpu_command.py
-# --parts), PYTEST_ARGS (default: this issue's GPU tests; "none" skips them), DRY=1 (this CPU machine: no
-# wheels, NumPy workers, a small store; the same script end to end).
+# Knobs (environment): DEADLINE (seconds for the benchmark, default 380; it is killed 60 s after, its JSON
+# is saved after every row), PARTS (bench_gpu_command.py --parts), PYTEST_ARGS (default: this issue's GPU
+# tests; "none" skips them), TRADEOFF=1 (also the GPU trade-off sweep, configs/tradeoff-gpu.yaml: several
+# minutes of host references, so a call of its own), DRY=1 (this CPU machine: no wheels, NumPy workers, a
+# small store; the same script end to end).
 set -o pipefail
 export PYTHONUNBUFFERED=1
 if [ -z "${DRY:-}" ]; then
@@ -34,14 +36,20 @@ export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVL
     tc=$(date +%s%N); $PY -m compileall -q -j 16 /tmp/site "$PWD/btfdist" > /dev/null 2>&1
     echo "bytecode compiled in $(( ($(date +%s%N) - tc) / 1000000 )) ms"
   fi
-  BENCH=(--out "$OUT/gpu-command" --deadline "${DEADLINE:-400}")
+  DEADLINE=${DEADLINE:-380}
+  BENCH=(--out "$OUT/gpu-command" --deadline "$DEADLINE")
   [ -n "${DRY:-}" ] && BENCH+=(--dry --workdir /tmp/btfdist-gpu-command-dry)
   [ -n "${PARTS:-}" ] && BENCH+=(--parts "$PARTS")
-  $PY jobs/bench_gpu_command.py "${BENCH[@]}"
-  echo "benchmark done at $(( $(date +%s) - t0 )) s"
+  timeout $(( ${DEADLINE%.*} + 60 )) $PY jobs/bench_gpu_command.py "${BENCH[@]}"
+  rc=$?
+  echo "benchmark done at $(( $(date +%s) - t0 )) s (exit $rc)"
+  if [ -n "${TRADEOFF:-}" ]; then
+    timeout "${TRADEOFF_TIMEOUT:-420}" $PY jobs/tradeoff.py --backend "$([ -n "${DRY:-}" ] && echo numpy || echo cupy)" \
+      --config configs/tradeoff-gpu.yaml --out "$OUT/tradeoff-gpu"
+  fi
   PYTEST_ARGS=${PYTEST_ARGS:--m gpu tests/test_one_read.py tests/test_gpu_warmup.py tests/test_gpu_cluster.py}
   if [ "$PYTEST_ARGS" != "none" ]; then
-    timeout "${PYTEST_TIMEOUT:-120}" $PY -m pytest -q -p no:cacheprovider -p no:logging $PYTEST_ARGS 2>&1 \
+    timeout "${PYTEST_TIMEOUT:-100}" $PY -m pytest -q -p no:cacheprovider -p no:logging $PYTEST_ARGS 2>&1 \
       | tail -n 30 > "$OUT/pytest-gpu.log"
     cat "$OUT/pytest-gpu.log"
   fi

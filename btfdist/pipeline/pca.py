@@ -161,11 +161,13 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     try:
         return _passes(inputs, options, client, blocks, keep_plan, held, params, backend, dtype, ckpt, resumed, run, t0,
                        scratch)
-    finally:
-        if held:   # the kept blocks: freed once pass 2 is done (or failed)
+    except BaseException:
+        if held:   # reads still running are cancelled (and waited for) before the error goes up
             stop_futures(client, list(held.values()))
-            for future in held.values():
-                future.release()
+        raise
+    finally:
+        for future in held.values():   # the kept blocks: freed once pass 2 is done (or failed)
+            future.release()
 
 
 def _passes(inputs, options, client, blocks, keep_plan, held, params, backend, dtype, ckpt, resumed, run, t0,

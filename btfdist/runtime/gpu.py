@@ -236,7 +236,10 @@ def prepare_here(warmup: bool = True, memory_limit=None, dtypes=("float32",)) ->
         limit = None
         if memory_limit not in (None, "auto"):
             limit = int(parse_bytes(memory_limit))
-            cupy.get_default_memory_pool().set_limit(size=limit)
+            pool = cupy.get_default_memory_pool()
+            if pool.get_limit() != limit:
+                pool.free_all_blocks()   # cached buffers beyond the new cap would count against it
+                pool.set_limit(size=limit)
         out = {"memory_limit": limit}
         if warmup:
             todo = tuple(d for d in dtypes if d not in _DONE)
