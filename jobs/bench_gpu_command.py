@@ -93,6 +93,8 @@ class Run:
         return row
 
     def save(self) -> None:
+        if "model" in self.a.parts.split(","):
+            self.result["model"] = model_rows(self.result)
         Path(self.a.out + ".json").write_text(json.dumps(self.result, indent=2, default=str))
         Path(self.a.out + ".md").write_text(markdown(self.result))
 
@@ -112,11 +114,19 @@ def command_row(run: Run, raw, label: str, *, cache: Path, args=(), env=None) ->
         cmd[4:4] = ["--workers", "1", "--threads-per-worker", str(run.a.cpu_threads)]
     environ = {**os.environ, "CUPY_CACHE_DIR": str(cache), **(env or {})}
     t = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=environ, timeout=max(60, run.left()))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=environ,
+                            start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=max(30, run.left()))
+    except subprocess.TimeoutExpired:   # the whole process group: the command and its cluster's workers
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        return run.add({"method": label, "part": "command", "seconds": time.perf_counter() - t,
+                        "error": f"stopped at the call's deadline ({run.a.deadline:.0f} s)"})
     seconds = time.perf_counter() - t
     if proc.returncode != 0:
-        return run.add({"method": label, "part": "command", "seconds": seconds, "error": proc.stderr.strip()[-800:]})
-    summary = json.loads(proc.stdout)
+        return run.add({"method": label, "part": "command", "seconds": seconds, "error": stderr.strip()[-800:]})
+    summary = json.loads(stdout)
     t_s, p = summary["timings_s"], summary["parameters"]
     inside = t_s.get("total") or 0.0
     return run.add({"method": label, "part": "command", "seconds": seconds,
@@ -364,7 +374,9 @@ def shared_cluster(run: Run, workers: int, protocol: str, logs: Path):
                                str(port), "--no-dashboard"], stdout=subprocess.DEVNULL,
                               stderr=open(logs / "scheduler.log", "w"), env=env, start_new_session=True)]
     kind = ["cuda", "worker"] if run.gpu else ["worker"]
-    threads = 2 if run.gpu else 1
+    # One thread each: four workers of two threads would hold eight of the one-worker run's blocks at once
+    # on one card (and those blocks are kept equal, so that the results can be compared bit for bit).
+    threads = 1
     for i in range(workers):
         procs.append(subprocess.Popen([str(DASK), *kind, address, "--nthreads", str(threads), "--no-dashboard",
                                        "--memory-limit", run.a.worker_memory, "--name", f"shared-{i}"],

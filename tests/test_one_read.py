@@ -161,3 +161,20 @@ def test_one_read_on_a_gpu_is_bit_identical(tmp_path, raw_store):
     assert reads_two == 2 * reads_one
     for name in FIELDS:
         np.testing.assert_array_equal(one[name].values, two[name].values, err_msg=name)
+
+
+def test_keep_blocks_on_the_command_line(tmp_path, raw_store):
+    import json
+
+    from _helpers import error_lines, run_cli
+
+    bad = run_cli("compress", raw_store, tmp_path / "bad.zarr", "-k", 3, "--keep-blocks", "sometimes")
+    assert bad.returncode == 2 and "'sometimes' is not one of 'auto', 'always', 'never'" in bad.stderr
+    assert not (tmp_path / "bad.zarr").exists()
+    r = run_cli("compress", raw_store, tmp_path / "c.zarr", "-k", 3, "--block-cols", 160, "--workers", 1,
+                "--keep-blocks", "never", "--json")
+    assert r.returncode == 0, r.stderr
+    assert not error_lines(r.stderr)
+    summary = json.loads(r.stdout)
+    assert summary["parameters"]["one_read"] == {**summary["parameters"]["one_read"], "kept": False, "mode": "never"}
+    assert summary["parameters"]["keep_blocks"] == "never"

@@ -43,10 +43,13 @@ def test_transfers_by_prefix_on_two_workers(tmp_path):
     # A kept block may move at this size (19 KB: the scheduler balances load instead); each counts its bytes.
     if "read-block" in found:
         assert found["read-block"]["bytes"] == found["read-block"]["keys"] * m * 80 * 4
-    space_bytes = 8 * (m + m * 6 + 6 + 1) + 64           # an eigenspace of k + oversample = 6 columns
-    for prefix in ("empca-block", "merge-one"):
+    def space_bytes(c):
+        return 8 * (m + m * c + c + 1) + 64
+
+    # a block hands k + oversample = 6 components to the merges, a merge keeps 2k = 8
+    for prefix, columns in (("empca-block", 6), ("merge-one", 8), ("merge-two", 8)):
         if prefix in found:
-            assert found[prefix]["bytes"] == found[prefix]["keys"] * space_bytes
+            assert found[prefix]["bytes"] == found[prefix]["keys"] * space_bytes(columns)
     if "merged-basis" in found:
         assert found["merged-basis"]["bytes"] == found["merged-basis"]["keys"] * m * 4 * 8
     assert all(t["bytes"] > 0 and t["keys"] > 0 and t["seconds"] >= 0 for t in found.values())

@@ -136,7 +136,8 @@ def warm_up_pieces(xp, dtype="float32", folder: Path | None = None) -> dict:
         "EM-PCA, stopping rule": em(tol=1e-3),
         "randomized": em(solver="randomized"),
         "exact, wide": em(solver="exact"),
-        "exact, tall": lambda: block_eigenspace(block()[:, :8].copy(), k, 3, 0, 0, oversample=p, check_finite=False),
+        # fewer columns than k + p: the block's whole column space, by an SVD of the tall block
+        "exact, tall": lambda: block_eigenspace(block()[:, :4].copy(), k, 3, 0, 0, oversample=p, check_finite=False),
         "V in one pass": one_pass,
         "finiteness scan": finite,
         "projection": projection,
