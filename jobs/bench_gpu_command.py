@@ -346,7 +346,7 @@ def part_layouts(run: Run, client, raw) -> None:
         path = run.work / f"layout-{dtype}-{compressor}.zarr"
         t = time.perf_counter()
         write_lowrank(path, size=run.a.size, directions=run.a.directions, rank=200, noise=0.01, dtype=dtype,
-                      compressor=compressor, overwrite=True)
+                      compressor=compressor, overwrite=True, tile=run.a.tile)
         run.result.setdefault("layout_writes", {})[f"{dtype} {compressor}"] = time.perf_counter() - t
         settle()
         disk_rows(run, client, path, f"{dtype} {compressor}")
@@ -542,14 +542,16 @@ def main():
     a.size = a.size or (64 if a.dry else 512)
     a.directions = a.directions or (12 if a.dry else 95)
     a.k = a.k or (16 if a.dry else 120)
+    a.tile = None
     if a.dry and a.block_cols is None:
-        a.block_cols = 1024    # several blocks, so that the merges and the transfers between workers happen
+        # several blocks, so that the merges and the transfers between workers happen
+        a.block_cols, a.tile = 1024, (16, a.size)
     parts = set(a.parts.split(","))
     run = Run(a)
 
     raw = run.work / f"lowrank-{a.size}-{a.directions}.zarr"
     t = time.perf_counter()
-    write_lowrank(raw, size=a.size, directions=a.directions, rank=200, noise=0.01, overwrite=True)
+    write_lowrank(raw, size=a.size, directions=a.directions, rank=200, noise=0.01, overwrite=True, tile=a.tile)
     synth_s = time.perf_counter() - t
     settle()
     from btfdist.io.chunks import ChunkStore

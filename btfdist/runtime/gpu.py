@@ -275,9 +275,14 @@ def prepare_workers(client, *, warmup: bool = True, memory_limit=None, dtypes=("
     Returns
     -------
     dict
-        Worker address to its answer (None for a worker without a GPU).
+        Worker address to its answer (None for a worker without a GPU). A worker paused on memory runs
+        nothing, ``client.run`` included: it is not asked (the run's memory check reports it).
     """
-    return client.run(_prepare_worker, warmup, memory_limit, tuple(dtypes))
+    info = client.scheduler_info(n_workers=-1)["workers"]
+    ready = [addr for addr, w in info.items() if w.get("status", "running") == "running"]
+    if not ready:
+        return {}
+    return client.run(_prepare_worker, warmup, memory_limit, tuple(dtypes), workers=ready)
 
 
 def _main() -> None:   # python -m btfdist.runtime.gpu: compile once, at install
