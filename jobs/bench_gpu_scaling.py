@@ -86,7 +86,7 @@ def model_rows(result: dict, gpus=(1, 2, 4, 8), *, link_gb_s: float | None = Non
         t = r["transfers"].get("empca-block")
         if t and t["keys"]:
             space_bytes = t["bytes"] / t["keys"]
-            if link is None and t["seconds"] > 0:
+            if link is None and t["seconds"] > 0 and t["bytes"] > 1e7:   # small transfers measure latency
                 link = t["bytes"] / t["seconds"] / GB
     link = link or 5.0
     m = (result.get("store", {}).get("shape") or [1, 1, 1])[:3]
