@@ -289,6 +289,31 @@ def part_ooc(run: Run, client, raw) -> None:
     run.save()
 
 
+def part_pinned(run: Run) -> None:
+    """What keeping the blocks in pinned host memory would cost instead of a second read: pinning (page-locked
+    allocation) and the device-to-host copy, per GB."""
+    import cupy
+    import cupyx
+
+    nbytes = 4 << 30
+    t = time.perf_counter()
+    host = cupyx.empty_pinned(nbytes, dtype=np.uint8)
+    pin_s = time.perf_counter() - t
+    run.add({"method": "pinned host allocation, 4 GiB (cudaHostAlloc)", "part": "pinned", "seconds": pin_s,
+             "bytes": nbytes, "gb_s": nbytes / pin_s / GB})
+    dev = cupy.ones(nbytes, dtype=np.uint8)
+    cupy.cuda.Device().synchronize()
+    t = time.perf_counter()
+    dev.get(out=host)
+    cupy.cuda.Device().synchronize()
+    copy_s = time.perf_counter() - t
+    run.add({"method": "device to pinned host copy, 4 GiB", "part": "pinned", "seconds": copy_s, "bytes": nbytes,
+             "gb_s": nbytes / copy_s / GB})
+    del host, dev
+    cupy.get_default_memory_pool().free_all_blocks()
+    cupy.get_default_pinned_memory_pool().free_all_blocks()
+
+
 # ---- data on disk ------------------------------------------------------------------------------------------
 
 
@@ -535,7 +560,7 @@ def main():
     p.add_argument("--worker-memory", default="auto", help="memory limit of the shared-GPU workers")
     p.add_argument("--clusters", type=int, default=32)
     p.add_argument("--cluster-k", type=int, default=8)
-    p.add_argument("--parts", default="command,compute,peers,ooc,disk,shared,localpca,layouts,model")
+    p.add_argument("--parts", default="command,compute,peers,ooc,pinned,disk,shared,localpca,layouts,model")
     p.add_argument("--deadline", type=float, default=480.0, help="seconds from the start for the whole call")
     p.add_argument("--workdir", default="/tmp/btfdist-gpu-command")
     a = p.parse_args()
@@ -581,6 +606,7 @@ def main():
         ("peers", 30, lambda: part_peers(run, raw)),
         ("disk", 40, lambda: disk_rows(run, client(), raw, "float32 none")),
         ("ooc", 25, lambda: part_ooc(run, client(), raw)),
+        ("pinned", 10, lambda: run.gpu and part_pinned(run)),
         ("command", 60, lambda: part_command_variants(run, raw)),
         ("compute", 30, lambda: part_compute_extras(run, client(), raw)),
         ("shared", 45, lambda: (close(), part_shared(run, raw, reference, 2))),
