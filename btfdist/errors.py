@@ -71,3 +71,8 @@ class ImageImportError(ValueError):
 
 class TargetWarning(UserWarning):
     """A rank chosen by target that does not meet it, or a pass 1 estimate that pass 2 had to correct."""
+
+
+class QueryError(ValueError):
+    """A decode or render query btfdist cannot answer: a direction that is not a unit vector or lies below
+    the horizon, a NaN coordinate, an out-of-range texel; the message names the first offending entry."""

@@ -66,6 +66,12 @@ class CompressedKind:
     decode : callable, optional
         ``decode(ds, view=, light=, channel=, y=, x=) -> xarray.DataArray``: the kind's reconstruction on
         the selected indices (:func:`btfdist.model.decode.decode` dispatches to it).
+    sampler : callable, optional
+        ``sampler(ds) -> btfdist.model.sampling.Sampler``: interpolated decoding at texture points and
+        directions (:func:`btfdist.model.sampling.sampler_for` dispatches to it).
+    derive : object, optional
+        The kind's compressed-domain operations (:class:`btfdist.model.derive.Derivations`: texel maps and
+        rank prefixes that return a store of the same kind).
     """
 
     name: str
@@ -73,6 +79,8 @@ class CompressedKind:
     check: Callable | None = None
     description: str = ""
     decode: Callable | None = None
+    sampler: Callable | None = None
+    derive: object | None = None
 
 
 #: The known kinds, by name. Add one with :func:`register_kind`.

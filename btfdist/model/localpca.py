@@ -23,6 +23,7 @@ from .compressed import KIND_ATTR, RAW_COORDS, CompressedKind, kind_of, register
 from ..errors import BTFFormatError
 from .decode import decoded_array, selection
 from .layout import ROW_DIMS
+from .sampling import LocalPCASampler
 
 __all__ = ["KIND_LOCALPCA", "check_localpca", "decode_localpca", "is_localpca", "localpca_dataset"]
 
@@ -163,6 +164,6 @@ def decode_localpca(compressed: xr.Dataset, *, view=None, light=None, channel=No
 
 
 register_kind(CompressedKind(
-    KIND_LOCALPCA, variables=VARIABLES, check=_check_labels, decode=decode_localpca,
+    KIND_LOCALPCA, variables=VARIABLES, check=_check_labels, decode=decode_localpca, sampler=LocalPCASampler,
     description="LocalPCA: " + MODEL,
 ))

@@ -8,6 +8,7 @@ import xarray as xr
 from .compressed import KIND_PCA, CompressedKind, register_kind
 from .decode import decoded_array, selection
 from .layout import ROW_DIMS
+from .sampling import PCASampler
 
 VARIABLES = {"U": ROW_DIMS + ("component",), "S": ("component",), "V": ("y", "x", "component"), "mean": ROW_DIMS}
 
@@ -39,6 +40,6 @@ def decode_pca(compressed: xr.Dataset, *, view=None, light=None, channel=None, y
 
 
 PCA = register_kind(CompressedKind(
-    KIND_PCA, variables=VARIABLES, decode=decode_pca,
+    KIND_PCA, variables=VARIABLES, decode=decode_pca, sampler=PCASampler,
     description="one factorization of the whole matrix: btf = mean + sum_c U[..., c] * S[c] * V[y, x, c]",
 ))

@@ -22,6 +22,7 @@ import xarray as xr
 from .compressed import KIND_ATTR, CompressedKind, kind_of, register_kind
 from ..errors import BTFFormatError
 from .pca import decode_pca
+from .sampling import PCASampler
 
 __all__ = ["COLOR_MODELS", "KIND_PER_CHANNEL", "as_joint", "is_per_channel", "storage_values", "to_color",
            "per_channel_dataset"]
@@ -261,7 +262,23 @@ def decode_per_channel(compressed: xr.Dataset, **selection) -> xr.DataArray:
     return decode_pca(as_joint(compressed), **selection)
 
 
+def sampler_per_channel(compressed: xr.Dataset) -> PCASampler:
+    """Interpolated decoding of a per-channel store, through its exactly equal joint RGB form (:func:`as_joint`).
+
+    Parameters
+    ----------
+    compressed : xarray.Dataset
+        A per-channel compressed BTF.
+
+    Returns
+    -------
+    btfdist.model.sampling.PCASampler
+    """
+    return PCASampler(as_joint(compressed))
+
+
 register_kind(CompressedKind(
     KIND_PER_CHANNEL, variables={}, check=_check_per_channel, decode=decode_per_channel,
+    sampler=sampler_per_channel,
     description="per-channel ranks after a colour decorrelation: rgb = to_rgb @ [mean_c + U_c S_c V_c^T]",
 ))
