@@ -3,7 +3,7 @@
 from ._version import __version__
 from .linalg import block_pca
 
-__all__ = ["__version__", "block_pca", "BlockPCA", "compress", "evaluate", "open_btf"]
+__all__ = ["__version__", "block_pca", "BlockPCA", "compress", "decode", "evaluate", "open_btf"]
 
 
 def __getattr__(name):
@@ -16,7 +16,7 @@ def __getattr__(name):
         from .io.stores import open_btf
 
         return open_btf
-    if name in ("compress", "evaluate"):
+    if name in ("compress", "decode", "evaluate"):
         from . import api
 
         return getattr(api, name)

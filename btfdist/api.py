@@ -19,7 +19,7 @@ from .pipeline.evaluate import open_evaluate_inputs
 from .pipeline.inputs import Inputs, open_inputs
 from .runtime.client import use_client
 
-__all__ = ["Plan", "check_compress_inputs", "check_evaluate_inputs", "compress", "evaluate", "open_btf"]
+__all__ = ["Plan", "check_compress_inputs", "check_evaluate_inputs", "compress", "decode", "evaluate", "open_btf"]
 
 #: The ``compress`` options :func:`compress` takes as keyword arguments (every key of the section).
 COMPRESS_KEYWORDS = tuple(key.replace("-", "_") for key in OPTIONS["compress"])
@@ -245,3 +245,73 @@ def evaluate(raw, compressed, *, client=None, cluster: dict | None = None, block
     cluster_opts = resolve("cluster", cluster)
     with use_client(client, cluster_opts) as cl:
         return job.run(cl, block_cols=block_cols, progress=progress, pause_timeout=cluster_opts["pause-timeout"])
+
+
+def decode(source, uv, light_dirs, view_dirs, *, address: str = "wrap", horizon: str = "error", rank=None,
+           dtype="float32", strategy: str = "auto"):
+    """Decode a compressed (or raw) BTF at texture points and directions, with interpolation.
+
+    Spatially bilinear over 4 texels (the texture wraps), angularly barycentric over 3 sampled views and 3
+    sampled lights on a Delaunay triangulation of each direction set in parabolic coordinates
+    (:mod:`btfdist.model.mesh`): 36 products of the factors per query. Only the chunks of V that hold the
+    texels asked for are read; nothing the size of the BTF is built.
+
+    Parameters
+    ----------
+    source : str, path-like, xarray.Dataset or btfdist.model.sampling.Sampler
+        A compressed store of any kind (pca, localpca, per-channel), a raw BTF store, a Dataset of either,
+        or a sampler of one (:func:`btfdist.model.sampling.sampler_for`: keeps what it read between calls).
+    uv : array-like of shape (..., 2)
+        Texture coordinates (u along x, v along y); texel (y, x) has its centre at ``((x + 0.5) / nx,
+        (y + 0.5) / ny)``. A CuPy array decodes on its GPU.
+    light_dirs, view_dirs : array-like of shape (..., 3)
+        Unit vectors in the surface frame (z the normal, x along the texture's x axis), broadcast against
+        ``uv``.
+    address : {"wrap", "clamp"}, default "wrap"
+        Outside [0, 1): tiled, or clamped to the edge.
+    horizon : {"error", "clamp"}, default "error"
+        A direction below the horizon: an error, or moved onto it.
+    rank : int, optional
+        Decode with the first ``rank`` components.
+    dtype : str or numpy dtype, default "float32"
+        Of the products and the result.
+    strategy : {"auto", "grouped", "gather"}
+        See :meth:`btfdist.model.sampling.Sampler.evaluate`.
+
+    Returns
+    -------
+    array of shape ``(..., n_channel)``
+        Linear radiance, NumPy or CuPy as ``uv``.
+
+    Raises
+    ------
+    QueryError
+        A NaN coordinate, a non-unit or below-horizon direction (one line naming the first).
+    FileNotFoundError, BTFFormatError
+        A path that is no BTF store.
+
+    See Also
+    --------
+    btfdist.model.decode.decode : the stored values on index selections, without interpolation.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from btfdist.model.directions import UBO2003
+    >>> from btfdist.model.layout import make_dataset
+    >>> ds = make_dataset(np.full((81, 81, 1, 2, 2), 0.5, np.float32), UBO2003.theta, UBO2003.phi,
+    ...                   UBO2003.theta, UBO2003.phi, ["Y"])
+    >>> decode(ds, [[0.1, 0.2], [0.7, 0.9]], [0.0, 0.0, 1.0], [0.6, 0.0, 0.8]).tolist()
+    [[0.5], [0.5]]
+    """
+    import os
+
+    import numpy as np
+
+    from .io.compressed import open_any
+    from .model.sampling import decode_at
+
+    if isinstance(source, (str, os.PathLike)):
+        source = open_any(source)
+    return decode_at(source, uv, light_dirs, view_dirs, address=address, horizon=horizon, rank=rank,
+                     dtype=np.dtype(dtype), strategy=strategy)

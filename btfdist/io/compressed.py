@@ -13,6 +13,8 @@ from .output import write_store
 from ..errors import WrittenDataError
 from ..model.compressed import validate_compressed
 
+__all__ = ["check_written_v", "open_any", "open_compressed", "v_norm_tolerance", "write_compressed"]
+
 
 def open_compressed(path) -> xr.Dataset:
     """Open a compressed BTF store lazily (read-only) and validate it.
@@ -46,6 +48,35 @@ def open_compressed(path) -> xr.Dataset:
     except BTFFormatError as err:
         raise BTFFormatError(f"{path}: {err}") from None
     return ds
+
+
+def open_any(path) -> xr.Dataset:
+    """Open a raw BTF store or a compressed one, whichever ``path`` holds (lazily, validated).
+
+    Parameters
+    ----------
+    path : str or path-like
+
+    Returns
+    -------
+    xarray.Dataset
+        A raw BTF (with ``btf``) or a compressed BTF of any kind.
+
+    Raises
+    ------
+    FileNotFoundError, BTFFormatError
+        As :func:`open_compressed` and :func:`btfdist.io.stores.open_btf`.
+    """
+    from .stores import open_btf
+
+    path = absolute(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    if not is_zarr_store(path):
+        raise BTFFormatError(f"{path} is not a Zarr store; expected a raw or compressed BTF store")
+    if (path / "btf").is_dir():
+        return open_btf(path)
+    return open_compressed(path)
 
 
 def write_compressed(ds: xr.Dataset, out, *, overwrite: bool = False, before_commit=None, inputs=(),

@@ -24,6 +24,7 @@ from ..errors import BTFFormatError
 from .decode import decoded_array, selection
 from .layout import ROW_DIMS
 from .sampling import LocalPCASampler
+from .derive import Derivations, TexelMap, _check_k, _derived
 
 __all__ = ["KIND_LOCALPCA", "check_localpca", "decode_localpca", "is_localpca", "localpca_dataset"]
 
@@ -163,7 +164,78 @@ def decode_localpca(compressed: xr.Dataset, *, view=None, light=None, channel=No
     return decoded_array(values, compressed, sel)
 
 
+def remap_localpca(ds: xr.Dataset, tmap: TexelMap) -> xr.Dataset:
+    """The LocalPCA store of the mapped texels (:mod:`btfdist.model.derive`): weights and labels mapped, the
+    clusters no texel uses dropped.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A LocalPCA compressed BTF.
+    tmap : btfdist.model.derive.TexelMap
+
+    Returns
+    -------
+    xarray.Dataset
+
+    Raises
+    ------
+    BTFFormatError
+        If a new texel averages texels of different clusters (a mip box across a cluster border).
+    """
+    var = {name: ds[name].transpose(*dims) for name, dims in VARIABLES.items()}
+    src_labels = tmap.apply(var["cluster"].data[..., None], dtype=np.float64)[..., 0]   # the mean label
+    q = tmap.source.shape[2]
+    if q > 1:
+        from .sampling import TexelRows
+
+        labels_q = TexelRows(var["cluster"].data, np).take(tmap.source.reshape(-1)).reshape(tmap.source.shape)
+        mixed = int(np.sum(labels_q.min(axis=2) != labels_q.max(axis=2)))
+        if mixed:
+            raise BTFFormatError(f"{mixed} of {labels_q.shape[0] * labels_q.shape[1]} boxes of this {tmap.record['op']} "
+                                 "mix LocalPCA clusters; a LocalPCA texel has one cluster, so their mean is not a "
+                                 "LocalPCA texel (use a pca store for mip levels, or crop within clusters)")
+    labels = np.rint(src_labels).astype(np.int64)
+    weights = tmap.apply(var["weights"].data, dtype=np.float64)
+    used, new_labels = np.unique(labels, return_inverse=True)
+    new_labels = new_labels.reshape(labels.shape)
+    counts = np.bincount(new_labels.ravel(), minlength=used.size)
+    dtype = ds["weights"].dtype
+    coords = {name: ds[name] for name in RAW_COORDS if name in ds.coords and name not in ("y", "x")}
+    return xr.Dataset(
+        {"cluster_mean": var["cluster_mean"].isel(cluster_id=used).variable,
+         "cluster_U": var["cluster_U"].isel(cluster_id=used).variable,
+         "cluster_S": var["cluster_S"].isel(cluster_id=used).variable,
+         "cluster_size": (("cluster_id",), counts.astype(np.int64)),
+         "weights": (("y", "x", "component"), weights.astype(dtype)),
+         "cluster": (("y", "x"), new_labels.astype(np.int32)),
+         "mean": var["mean"].variable},
+        coords={**coords, "y": tmap.y, "x": tmap.x, "cluster_id": np.arange(used.size),
+                "component": np.arange(var["weights"].shape[2])},
+        attrs=_derived(ds, tmap.record))
+
+
+def prefix_localpca(ds: xr.Dataset, k) -> xr.Dataset:
+    """The first ``k`` components of every cluster of a LocalPCA store.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+    k : int
+
+    Returns
+    -------
+    xarray.Dataset
+    """
+    k = _check_k(k, int(ds.sizes["component"]), "components per cluster")
+    out = ds.isel(component=slice(0, k))
+    out.attrs = _derived(ds, {"op": "prefix", "k": k})
+    out.encoding = {}
+    return out
+
+
 register_kind(CompressedKind(
     KIND_LOCALPCA, variables=VARIABLES, check=_check_labels, decode=decode_localpca, sampler=LocalPCASampler,
+    derive=Derivations(remap_localpca, prefix_localpca),
     description="LocalPCA: " + MODEL,
 ))

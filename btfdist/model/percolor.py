@@ -23,6 +23,7 @@ from .compressed import KIND_ATTR, CompressedKind, kind_of, register_kind
 from ..errors import BTFFormatError
 from .pca import decode_pca
 from .sampling import PCASampler
+from .derive import Derivations, TexelMap, _check_k, _derived, refactor
 
 __all__ = ["COLOR_MODELS", "KIND_PER_CHANNEL", "as_joint", "is_per_channel", "storage_values", "to_color",
            "per_channel_dataset"]
@@ -277,8 +278,72 @@ def sampler_per_channel(compressed: xr.Dataset) -> PCASampler:
     return PCASampler(as_joint(compressed))
 
 
+def remap_per_channel(ds: xr.Dataset, tmap: TexelMap) -> xr.Dataset:
+    """The per-channel store of the mapped texels (:mod:`btfdist.model.derive`): each channel refactored.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A per-channel compressed BTF.
+    tmap : btfdist.model.derive.TexelMap
+
+    Returns
+    -------
+    xarray.Dataset
+    """
+    data_vars, coords, ranks = {}, {}, {}
+    for name in ds.attrs["color_channels"]:
+        comp = f"component_{name}"
+        U = np.asarray(ds[f"U_{name}"].values, dtype=np.float64)              # (view, light, k)
+        n_view, n_light, k = U.shape
+        us = U.reshape(-1, k) * np.asarray(ds[f"S_{name}"].values, dtype=np.float64)
+        U2, S2, V2 = refactor(us, tmap.apply(ds[f"V_{name}"].transpose("y", "x", comp).data).reshape(-1, k))
+        r = S2.shape[0]
+        data_vars[f"U_{name}"] = (("view", "light", comp), U2.reshape(n_view, n_light, r).astype(ds[f"U_{name}"].dtype))
+        data_vars[f"S_{name}"] = ((comp,), S2.astype(ds[f"S_{name}"].dtype))
+        data_vars[f"V_{name}"] = (("y", "x", comp), V2.reshape(*tmap.shape, r).astype(ds[f"V_{name}"].dtype))
+        data_vars[f"mean_{name}"] = ds[f"mean_{name}"].variable
+        coords[comp] = np.arange(r)
+        ranks[name] = r
+    for name in ("view_theta", "view_phi", "light_theta", "light_phi"):
+        if name in ds.coords:
+            coords[name] = ds[name]
+    attrs = _derived(ds, tmap.record)
+    attrs["channel_ranks"] = ranks
+    return xr.Dataset(data_vars, coords={**coords, "y": tmap.y, "x": tmap.x}, attrs=attrs)
+
+
+def prefix_per_channel(ds: xr.Dataset, k) -> xr.Dataset:
+    """The first components of each channel: ``min(k, k_c)`` for an int, ``k[c]`` for a dict.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+    k : int or dict of str to int
+
+    Returns
+    -------
+    xarray.Dataset
+    """
+    names = list(ds.attrs["color_channels"])
+    sizes = {name: int(ds.sizes[f"component_{name}"]) for name in names}
+    if isinstance(k, dict):
+        unknown = sorted(set(k) - set(names))
+        if unknown:
+            raise ValueError(f"k names channels {unknown}; this store has {names}")
+        keep = {name: _check_k(k.get(name, sizes[name]), sizes[name], f"components of {name}") for name in names}
+    else:
+        _check_k(k, max(sizes.values()))
+        keep = {name: min(int(k), sizes[name]) for name in names}
+    out = ds.isel({f"component_{name}": slice(0, keep[name]) for name in names})
+    out.attrs = _derived(ds, {"op": "prefix", "k": keep})
+    out.attrs["channel_ranks"] = keep
+    out.encoding = {}
+    return out
+
+
 register_kind(CompressedKind(
     KIND_PER_CHANNEL, variables={}, check=_check_per_channel, decode=decode_per_channel,
-    sampler=sampler_per_channel,
+    sampler=sampler_per_channel, derive=Derivations(remap_per_channel, prefix_per_channel),
     description="per-channel ranks after a colour decorrelation: rgb = to_rgb @ [mean_c + U_c S_c V_c^T]",
 ))
