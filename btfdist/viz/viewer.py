@@ -193,8 +193,12 @@ def make_app(data: ViewerData):
             self.set_header("Content-Type", "image/png")
             self.write(png)
 
+    class NoIcon(tornado.web.RequestHandler):
+        def get(self):
+            self.set_status(204)
+
     return tornado.web.Application([
-        (r"/", Page), (r"/(index\.html|viewer\.js)", Page), (r"/meta\.json", Meta),
+        (r"/favicon\.ico", NoIcon), (r"/", Page), (r"/(index\.html|viewer\.js)", Page), (r"/meta\.json", Meta),
         (r"/data/([a-z0-9.]+)", Blob), (r"/render/(raw|compressed)\.png", Render),
     ])
 

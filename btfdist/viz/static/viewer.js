@@ -293,7 +293,7 @@ class Viewer {
     gl.uniform3fv(this.uniform("u_light"), toVector(s.light[0], s.light[1]));
     const t0 = performance.now();
     gl.drawArrays(gl.TRIANGLES, 0, 3);
-    gl.finish();
+    gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array(4));   // waits for the frame
     this.lastMs = performance.now() - t0;
   }
 
