@@ -110,7 +110,7 @@ def check_directions(dirs, what: str = "directions", *, horizon: str = "error"):
     def first(mask) -> tuple[int, str]:
         i = int(xp.argmax(mask))
         index = np.unravel_index(i, d.shape[:-1]) if d.ndim > 1 else ()
-        label = f"{what}[{', '.join(str(int(j)) for j in index)}]"
+        label = f"{what}[{', '.join(str(int(j)) for j in index)}]" if index else what
         return i, label
 
     bad = ~xp.isfinite(flat).all(axis=1)

@@ -488,33 +488,34 @@ class PCASampler(Sampler):
     def _arrays(self, xp, dtype, rank):
         key = (xp.__name__, np.dtype(dtype).str)
         if key not in self._state:
-            self._state[key] = (xp.asarray(self._basis_host.astype(dtype)), TexelRows(self._V, xp, dtype))
-        basis, rows = self._state[key]
+            self._state[key] = xp.asarray(self._basis_host.astype(dtype))
+        if xp.__name__ not in self._state:   # the V chunks, once per namespace, in their stored dtype
+            self._state[xp.__name__] = TexelRows(self._V, xp)
+        basis, rows = self._state[key], self._state[xp.__name__]
         if rank is not None and rank < self.rank:
             basis = xp.concatenate([basis[..., :rank], basis[..., -1:]], axis=3)
         return basis, rows
 
-    def rows(self, xp=np, dtype=np.float32) -> TexelRows:
+    def rows(self, xp=np) -> TexelRows:
         """The V rows reader for namespace ``xp`` (for counting or preloading chunks).
 
         Parameters
         ----------
         xp : module
-        dtype : numpy dtype
 
         Returns
         -------
         TexelRows
         """
-        return self._arrays(xp, dtype, None)[1]
+        return self._arrays(xp, np.float32, None)[1]
 
     def _evaluate(self, query, rank, dtype, strategy, xp):
         basis, V = self._arrays(xp, dtype, rank)
         k = self.rank if rank is None else rank
         tw = query.texel_weights.astype(dtype)
-        Vi = tw[:, 0, None] * V.take(query.texels[:, 0])[:, :k]
+        Vi = tw[:, 0, None] * V.take(query.texels[:, 0])[:, :k].astype(dtype, copy=False)
         for t in range(1, 4):
-            Vi += tw[:, t, None] * V.take(query.texels[:, t])[:, :k]
+            Vi += tw[:, t, None] * V.take(query.texels[:, t])[:, :k].astype(dtype, copy=False)
         X = xp.concatenate([Vi, xp.ones((Vi.shape[0], 1), dtype=dtype)], axis=1)
         return _contract(basis, None, X, query, self.n_light, self.light_mesh.n_triangles + 1, strategy, dtype, xp)
 
@@ -549,15 +550,17 @@ class LocalPCASampler(Sampler):
     def _evaluate(self, query, rank, dtype, strategy, xp):
         key = (xp.__name__, np.dtype(dtype).str)
         if key not in self._state:
-            self._state[key] = (xp.asarray(self._basis_host.astype(dtype)), TexelRows(self._W, xp, dtype),
-                                TexelRows(self._labels, xp))
-        basis, W, labels = self._state[key]
+            self._state[key] = xp.asarray(self._basis_host.astype(dtype))
+        if xp.__name__ not in self._state:
+            self._state[xp.__name__] = (TexelRows(self._W, xp), TexelRows(self._labels, xp))
+        basis, (W, labels) = self._state[key], self._state[xp.__name__]
         k = self.rank if rank is None else rank
         if k < self.rank:
             basis = xp.concatenate([basis[..., :k], basis[..., -1:]], axis=3)
         P = query.size
         flat = query.texels.reshape(-1)                                       # (4P,) entries: point-major
-        X = xp.concatenate([W.take(flat)[:, :k], xp.ones((flat.shape[0], 1), dtype=dtype)], axis=1)
+        X = xp.concatenate([W.take(flat)[:, :k].astype(dtype, copy=False), xp.ones((flat.shape[0], 1), dtype=dtype)],
+                           axis=1)
         which = labels.take(flat).astype(xp.int64)
         rep = Query((4 * P,), query.texels.reshape(-1, 1), query.texel_weights.reshape(-1, 1),
                     *(xp.repeat(getattr(query, f), 4, axis=0) for f in (

@@ -65,7 +65,7 @@ class ViewerData:
         from ..model.sampling import TexelRows
 
         if isinstance(s, PCASampler):
-            V = np.asarray(s.rows(np, np.float32).load()._full)   # (n, k)
+            V = np.asarray(s.rows(np).load()._full, dtype=np.float32)   # (n, k)
             labels = np.zeros(V.shape[0], dtype=np.int32)
         else:
             V = np.asarray(TexelRows(s._W, np, np.float32).load()._full)
