@@ -32,6 +32,7 @@ import xarray as xr
 
 from ..errors import BTFFormatError
 from .compressed import KINDS, validate_compressed
+from .texels import TexelRows
 
 __all__ = ["Derivations", "TexelMap", "crop", "mip", "mip_levels", "prefix", "tile"]
 
@@ -78,8 +79,6 @@ class TexelMap:
         -------
         numpy.ndarray of shape (ny', nx', ...)
         """
-        from .sampling import TexelRows
-
         rows = TexelRows(data, np, dtype).take(self.source.reshape(-1))       # (n' q, ...)
         q = self.source.shape[2]
         rows = rows.reshape((-1, q) + rows.shape[1:])

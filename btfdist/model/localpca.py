@@ -23,10 +23,10 @@ from .compressed import KIND_ATTR, RAW_COORDS, CompressedKind, kind_of, register
 from ..errors import BTFFormatError
 from .decode import decoded_array, selection
 from .layout import ROW_DIMS
-from .sampling import LocalPCASampler
+from .sampling import Query, Sampler, TexelRows, contract
 from .derive import Derivations, TexelMap, _check_k, _derived
 
-__all__ = ["KIND_LOCALPCA", "check_localpca", "decode_localpca", "is_localpca", "localpca_dataset"]
+__all__ = ["KIND_LOCALPCA", "LocalPCASampler", "check_localpca", "decode_localpca", "is_localpca", "localpca_dataset"]
 
 KIND_LOCALPCA = METHOD = "localpca"
 VARIABLES = {
@@ -164,6 +164,54 @@ def decode_localpca(compressed: xr.Dataset, *, view=None, light=None, channel=No
     return decoded_array(values, compressed, sel)
 
 
+class LocalPCASampler(Sampler):
+    """Sampler of a LocalPCA store: each of the 4 texels is decoded with its own cluster's basis.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A LocalPCA compressed BTF (weights and labels may stay lazy).
+    """
+
+    def __init__(self, ds: xr.Dataset):
+        self._setup_directions(ds)
+        var = {name: ds[name].transpose(*dims) for name, dims in VARIABLES.items()}
+        self.channels = [str(c) for c in (ds["channel"].values.tolist() if "channel" in ds.coords
+                                          else range(var["mean"].shape[2]))]
+        self.ny, self.nx = int(var["cluster"].shape[0]), int(var["cluster"].shape[1])
+        U = np.asarray(var["cluster_U"].values, dtype=np.float64)              # (L, v, l, c, k)
+        mu = np.asarray(var["cluster_mean"].values, dtype=np.float64)          # (L, v, l, c)
+        L = U.shape[0]
+        self.rank = int(U.shape[-1])
+        self._basis_host = np.concatenate([U, mu[..., None]], axis=-1).reshape(
+            L, self.n_view * self.n_light, len(self.channels), self.rank + 1)
+        self._W = var["weights"].data
+        self._labels = var["cluster"].data
+        self._state: dict = {}
+
+    def _evaluate(self, query, rank, dtype, strategy, xp):
+        key = (xp.__name__, np.dtype(dtype).str)
+        if key not in self._state:
+            self._state[key] = xp.asarray(self._basis_host.astype(dtype))
+        if xp.__name__ not in self._state:
+            self._state[xp.__name__] = (TexelRows(self._W, xp), TexelRows(self._labels, xp))
+        basis, (W, labels) = self._state[key], self._state[xp.__name__]
+        k = self.rank if rank is None else rank
+        if k < self.rank:
+            basis = xp.concatenate([basis[..., :k], basis[..., -1:]], axis=3)
+        P = query.size
+        flat = query.texels.reshape(-1)                                       # (4P,) entries: point-major
+        X = xp.concatenate([W.take(flat)[:, :k].astype(dtype, copy=False), xp.ones((flat.shape[0], 1), dtype=dtype)],
+                           axis=1)
+        which = labels.take(flat).astype(xp.int64)
+        rep = Query((4 * P,), query.texels.reshape(-1, 1), query.texel_weights.reshape(-1, 1),
+                    *(xp.repeat(getattr(query, f), 4, axis=0) for f in (
+                        "view_triangles", "views", "view_weights", "light_triangles", "lights", "light_weights")))
+        values = contract(basis, which, X, rep, self.n_light, self.light_mesh.n_triangles + 1, strategy, dtype, xp,
+                           n_basis=basis.shape[0])
+        return (values.reshape(P, 4, -1) * query.texel_weights.astype(dtype)[:, :, None]).sum(axis=1)
+
+
 def remap_localpca(ds: xr.Dataset, tmap: TexelMap) -> xr.Dataset:
     """The LocalPCA store of the mapped texels (:mod:`btfdist.model.derive`): weights and labels mapped, the
     clusters no texel uses dropped.
@@ -187,8 +235,6 @@ def remap_localpca(ds: xr.Dataset, tmap: TexelMap) -> xr.Dataset:
     src_labels = tmap.apply(var["cluster"].data[..., None], dtype=np.float64)[..., 0]   # the mean label
     q = tmap.source.shape[2]
     if q > 1:
-        from .sampling import TexelRows
-
         labels_q = TexelRows(var["cluster"].data, np).take(tmap.source.reshape(-1)).reshape(tmap.source.shape)
         mixed = int(np.sum(labels_q.min(axis=2) != labels_q.max(axis=2)))
         if mixed:

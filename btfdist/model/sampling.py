@@ -31,73 +31,13 @@ import xarray as xr
 from ..errors import BTFFormatError, QueryError
 from .compressed import KINDS, validate_compressed
 from .mesh import check_directions, mesh_for, namespace_of
+from .texels import ADDRESS_MODES, TexelRows, texel_weights
 
-__all__ = ["ADDRESS_MODES", "Query", "RawSampler", "Sampler", "cosine_in_data", "decode_at", "make_query",
-           "sampler_for", "texel_weights"]
+__all__ = ["ADDRESS_MODES", "PCASampler", "Query", "RawSampler", "Sampler", "TexelRows", "cosine_in_data",
+           "decode_at", "make_query", "sampler_for", "texel_weights"]
 
-#: How a texture coordinate outside [0, 1) is read: ``"wrap"`` (tiling) or ``"clamp"`` (to the edge).
-ADDRESS_MODES = ("wrap", "clamp")
-#: A bilinear weight within this of 0 or 1 is snapped to it (texel centres decode exactly).
-TEXEL_SNAP = 1e-9
 #: Queries per piece of the work (bounds the temporaries).
 PIECE = 1 << 17
-
-
-def texel_weights(uv, ny: int, nx: int, address: str = "wrap"):
-    """The 4 texels and bilinear weights of each texture point.
-
-    Parameters
-    ----------
-    uv : array of shape (P, 2)
-        Texture coordinates (u along x, v along y), NumPy or CuPy; finite.
-    ny, nx : int
-        The texture's size in texels.
-    address : {"wrap", "clamp"}
-        ``"wrap"``: the texture tiles the plane (coordinates are taken modulo 1, and the texels next to an
-        edge blend with the opposite edge); ``"clamp"``: coordinates are clamped to the texel centres of the
-        edge.
-
-    Returns
-    -------
-    texels : array of int64, shape (P, 4)
-        Flat texel indices ``y * nx + x`` of (y0, x0), (y0, x1), (y1, x0), (y1, x1).
-    weights : array of float64, shape (P, 4)
-        Non-negative, summing to 1.
-
-    Examples
-    --------
-    >>> t, w = texel_weights(np.array([[0.5 / 4, 0.5 / 2], [0.0, 0.25]]), 2, 4)
-    >>> t.tolist(), w.tolist()
-    ([[0, 1, 4, 5], [3, 0, 7, 4]], [[1.0, 0.0, 0.0, 0.0], [0.5, 0.5, 0.0, 0.0]])
-    """
-    if address not in ADDRESS_MODES:
-        raise ValueError(f"address must be one of {ADDRESS_MODES}, got {address!r}")
-    xp = namespace_of(uv)
-    uv = xp.asarray(uv, dtype=xp.float64)
-
-    def axis(coord, size):
-        pos = coord * size - 0.5
-        if address == "clamp":
-            pos = xp.clip(pos, 0.0, size - 1.0)
-        i0 = xp.floor(pos)
-        f = pos - i0
-        up = f > 1.0 - TEXEL_SNAP
-        i0 = xp.where(up, i0 + 1, i0)
-        f = xp.where(up | (f < TEXEL_SNAP), 0.0, f)
-        i0 = i0.astype(xp.int64)
-        if address == "wrap":
-            i0 = i0 % size
-            i1 = (i0 + 1) % size
-        else:
-            i0 = xp.minimum(i0, size - 1)
-            i1 = xp.minimum(i0 + 1, size - 1)
-        return i0, i1, f
-
-    x0, x1, fx = axis(uv[:, 0], nx)
-    y0, y1, fy = axis(uv[:, 1], ny)
-    texels = xp.stack([y0 * nx + x0, y0 * nx + x1, y1 * nx + x0, y1 * nx + x1], axis=1)
-    weights = xp.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], axis=1)
-    return texels, weights
 
 
 @dataclass(frozen=True)
@@ -110,10 +50,14 @@ class Query:
         The queries' shape (the leading dims of ``uv``).
     texels, texel_weights : array of shape (P, 4)
         :func:`texel_weights`.
-    view_triangles, light_triangles : array of int, shape (P,)
-        The triangle of each direction in its mesh.
-    views, view_weights, lights, light_weights : array of shape (P, 3)
+    view_triangles : array of int, shape (P,)
+        The triangle of each view direction in its mesh.
+    views, view_weights : array of shape (P, 3)
         Sample indices and barycentric weights (:meth:`btfdist.model.mesh.DirectionMesh.weights`).
+    light_triangles : array of int, shape (P,)
+        The triangle of each light direction.
+    lights, light_weights : array of shape (P, 3)
+        As for the views.
     """
 
     shape: tuple
@@ -218,108 +162,6 @@ def cosine_in_data(ds: xr.Dataset) -> bool:
 
 
 # --------------------------------------------------------------------------------------------------------
-# texel rows, read chunk by chunk
-
-
-class TexelRows:
-    """Rows of a per-texel array ``A[y, x, ...]`` (NumPy, CuPy or dask), read only where asked, each chunk once.
-
-    Parameters
-    ----------
-    data : array of shape (ny, nx, ...)
-        V, weights or labels; a dask array is read chunk by chunk as queries touch its chunks.
-    xp : module
-        The namespace the rows are returned in.
-    dtype : numpy dtype, optional
-        Cast the rows to it.
-    """
-
-    def __init__(self, data, xp, dtype=None):
-        self.ny, self.nx = int(data.shape[0]), int(data.shape[1])
-        self.tail = tuple(int(s) for s in data.shape[2:])
-        self.xp, self.dtype = xp, dtype
-        self._data = data
-        self._full = None
-        self._cache: dict = {}
-        if not hasattr(data, "dask"):
-            self._full = self._convert(data).reshape((self.ny * self.nx,) + self.tail)
-        else:
-            self._ybounds = np.cumsum((0,) + tuple(data.chunks[0]))
-            self._xbounds = np.cumsum((0,) + tuple(data.chunks[1]))
-        self.chunks_read = 0
-
-    def _convert(self, block):
-        block = self.xp.asarray(block)
-        return block if self.dtype is None else block.astype(self.dtype, copy=False)
-
-    @property
-    def loaded(self) -> bool:
-        """Whether every chunk is in memory."""
-        return self._full is not None
-
-    def load(self) -> TexelRows:
-        """Read every chunk now (a render that covers the whole texture does).
-
-        Returns
-        -------
-        TexelRows
-            ``self``.
-        """
-        if self._full is None:
-            self.take(self.xp.arange(self.ny * self.nx))
-        return self
-
-    def take(self, flat):
-        """The rows of the flat texel indices ``flat`` (any shape), reading the chunks they need.
-
-        Parameters
-        ----------
-        flat : array of int
-            ``y * nx + x``.
-
-        Returns
-        -------
-        array of shape ``flat.shape + tail``
-        """
-        xp = self.xp
-        if self._full is not None:
-            return self._full[flat]
-        import dask
-
-        host = np.asarray(flat.get() if hasattr(flat, "get") else flat).ravel()
-        iy = np.searchsorted(self._ybounds, host // self.nx, side="right") - 1
-        ix = np.searchsorted(self._xbounds, host % self.nx, side="right") - 1
-        n_x = len(self._xbounds) - 1
-        touched = np.unique(iy * n_x + ix)
-        missing = [int(c) for c in touched if int(c) not in self._cache]
-        if missing:
-            blocks = [self._data.blocks[c // n_x, c % n_x] for c in missing]
-            for c, block in zip(missing, dask.compute(*blocks)):
-                self._cache[c] = self._convert(block)
-            self.chunks_read += len(missing)
-        n_chunks = (len(self._ybounds) - 1) * n_x
-        if len(self._cache) == n_chunks:       # everything read: one array, and no more bookkeeping
-            rows = [xp.concatenate([self._cache[i * n_x + j] for j in range(n_x)], axis=1)
-                    for i in range(len(self._ybounds) - 1)]
-            self._full = xp.concatenate(rows, axis=0).reshape((self.ny * self.nx,) + self.tail)
-            self._cache.clear()
-            return self._full[flat]
-        offsets, parts, start = {}, [], 0
-        for c in touched.tolist():
-            block = self._cache[c]
-            offsets[c] = start
-            parts.append(block.reshape((-1,) + self.tail))
-            start += parts[-1].shape[0]
-        compact = xp.concatenate(parts, axis=0)
-        base = np.array([offsets[int(c)] for c in touched])
-        chunk = iy * n_x + ix
-        pos = np.searchsorted(touched, chunk)
-        width = (self._xbounds[ix + 1] - self._xbounds[ix])
-        local = base[pos] + (host // self.nx - self._ybounds[iy]) * width + (host % self.nx - self._xbounds[ix])
-        return compact[xp.asarray(local.reshape(np.shape(flat)))]
-
-
-# --------------------------------------------------------------------------------------------------------
 # samplers
 
 
@@ -421,11 +263,11 @@ def _pair_rows(query: Query, n_light: int):
     return (query.views[:, :, None] * n_light + query.lights[:, None, :]).reshape(-1, 9)
 
 
-def _contract(basis, which, X, query: Query, n_light: int, n_light_tris: int, strategy: str, dtype, xp,
+def contract(basis, which, X, query: Query, n_light: int, n_light_tris: int, strategy: str, dtype, xp,
               n_basis: int = 1):
     """``sum_ab w_a w_b basis[which, r_ab] . X`` per entry: the (view, light) interpolation of a factor model.
 
-    ``basis`` is (n_basis, n_view * n_light, C, K), ``X`` (E, K) one coefficient row per entry, ``which`` (E,)
+    (Shared by the samplers of the factor kinds.) ``basis`` is (n_basis, n_view * n_light, C, K), ``X`` (E, K) one coefficient row per entry, ``which`` (E,)
     the basis of each entry (None: basis 0) and ``query`` the entries' directions (E rows). Returns (E, C).
     """
     E = X.shape[0]
@@ -517,57 +359,7 @@ class PCASampler(Sampler):
         for t in range(1, 4):
             Vi += tw[:, t, None] * V.take(query.texels[:, t])[:, :k].astype(dtype, copy=False)
         X = xp.concatenate([Vi, xp.ones((Vi.shape[0], 1), dtype=dtype)], axis=1)
-        return _contract(basis, None, X, query, self.n_light, self.light_mesh.n_triangles + 1, strategy, dtype, xp)
-
-
-class LocalPCASampler(Sampler):
-    """Sampler of a LocalPCA store: each of the 4 texels is decoded with its own cluster's basis.
-
-    Parameters
-    ----------
-    ds : xarray.Dataset
-        A LocalPCA compressed BTF (weights and labels may stay lazy).
-    """
-
-    def __init__(self, ds: xr.Dataset):
-        from .localpca import VARIABLES
-
-        self._setup_directions(ds)
-        var = {name: ds[name].transpose(*dims) for name, dims in VARIABLES.items()}
-        self.channels = [str(c) for c in (ds["channel"].values.tolist() if "channel" in ds.coords
-                                          else range(var["mean"].shape[2]))]
-        self.ny, self.nx = int(var["cluster"].shape[0]), int(var["cluster"].shape[1])
-        U = np.asarray(var["cluster_U"].values, dtype=np.float64)              # (L, v, l, c, k)
-        mu = np.asarray(var["cluster_mean"].values, dtype=np.float64)          # (L, v, l, c)
-        L = U.shape[0]
-        self.rank = int(U.shape[-1])
-        self._basis_host = np.concatenate([U, mu[..., None]], axis=-1).reshape(
-            L, self.n_view * self.n_light, len(self.channels), self.rank + 1)
-        self._W = var["weights"].data
-        self._labels = var["cluster"].data
-        self._state: dict = {}
-
-    def _evaluate(self, query, rank, dtype, strategy, xp):
-        key = (xp.__name__, np.dtype(dtype).str)
-        if key not in self._state:
-            self._state[key] = xp.asarray(self._basis_host.astype(dtype))
-        if xp.__name__ not in self._state:
-            self._state[xp.__name__] = (TexelRows(self._W, xp), TexelRows(self._labels, xp))
-        basis, (W, labels) = self._state[key], self._state[xp.__name__]
-        k = self.rank if rank is None else rank
-        if k < self.rank:
-            basis = xp.concatenate([basis[..., :k], basis[..., -1:]], axis=3)
-        P = query.size
-        flat = query.texels.reshape(-1)                                       # (4P,) entries: point-major
-        X = xp.concatenate([W.take(flat)[:, :k].astype(dtype, copy=False), xp.ones((flat.shape[0], 1), dtype=dtype)],
-                           axis=1)
-        which = labels.take(flat).astype(xp.int64)
-        rep = Query((4 * P,), query.texels.reshape(-1, 1), query.texel_weights.reshape(-1, 1),
-                    *(xp.repeat(getattr(query, f), 4, axis=0) for f in (
-                        "view_triangles", "views", "view_weights", "light_triangles", "lights", "light_weights")))
-        values = _contract(basis, which, X, rep, self.n_light, self.light_mesh.n_triangles + 1, strategy, dtype, xp,
-                           n_basis=basis.shape[0])
-        return (values.reshape(P, 4, -1) * query.texel_weights.astype(dtype)[:, :, None]).sum(axis=1)
+        return contract(basis, None, X, query, self.n_light, self.light_mesh.n_triangles + 1, strategy, dtype, xp)
 
 
 class RawSampler(Sampler):

@@ -197,7 +197,13 @@ class Rendering:
     view: tuple
 
     def rgb(self) -> np.ndarray:
-        """The image as (size, size, 3) NumPy float (a single channel is repeated)."""
+        """The image as RGB on the host.
+
+        Returns
+        -------
+        numpy.ndarray of float64, shape (size, size, 3)
+            The first three channels (a single channel is repeated).
+        """
         hdr = self.hdr.get() if hasattr(self.hdr, "get") else np.asarray(self.hdr)
         if hdr.shape[-1] >= 3:
             return hdr[..., :3].astype(np.float64)

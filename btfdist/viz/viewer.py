@@ -26,7 +26,8 @@ from importlib import resources
 import numpy as np
 
 from ..model.compressed import kind_of
-from ..model.sampling import LocalPCASampler, PCASampler, sampler_for
+from ..model.localpca import LocalPCASampler
+from ..model.sampling import PCASampler, TexelRows, sampler_for
 from .render import EXTENT, REPEAT, SHAPES, render
 
 __all__ = ["ViewerData", "make_app", "serve"]
@@ -62,8 +63,6 @@ class ViewerData:
         packed = np.zeros((n_basis, rows, C, self.groups * 4), dtype=np.float32)
         packed[..., :K] = basis
         self.basis = packed
-        from ..model.sampling import TexelRows
-
         if isinstance(s, PCASampler):
             V = np.asarray(s.rows(np).load()._full, dtype=np.float32)   # (n, k)
             labels = np.zeros(V.shape[0], dtype=np.int32)
