@@ -201,14 +201,20 @@ class LocalPCASampler(Sampler):
             basis = xp.concatenate([basis[..., :k], basis[..., -1:]], axis=3)
         P = query.size
         flat = query.texels.reshape(-1)                                       # (4P,) entries: point-major
-        X = xp.concatenate([W.take(flat)[:, :k].astype(dtype, copy=False), xp.ones((flat.shape[0], 1), dtype=dtype)],
-                           axis=1)
         which = labels.take(flat).astype(xp.int64)
+
+        def make_X(order):
+            t = flat if order is None else flat[order]
+            X = xp.empty((t.shape[0], k + 1), dtype=dtype)
+            X[:, :k] = W.take(t)[:, :k]
+            X[:, k] = 1
+            return X
+
         rep = Query((4 * P,), query.texels.reshape(-1, 1), query.texel_weights.reshape(-1, 1),
                     *(xp.repeat(getattr(query, f), 4, axis=0) for f in (
                         "view_triangles", "views", "view_weights", "light_triangles", "lights", "light_weights")))
-        values = contract(basis, which, X, rep, self.n_light, self.light_mesh.n_triangles + 1, strategy, dtype, xp,
-                           n_basis=basis.shape[0])
+        values = contract(basis, which, make_X, rep, self.n_light, self.light_mesh.n_triangles + 1, strategy, dtype,
+                          xp, auto=getattr(self, "_auto", False))
         return (values.reshape(P, 4, -1) * query.texel_weights.astype(dtype)[:, :, None]).sum(axis=1)
 
 

@@ -36,8 +36,12 @@ from .texels import ADDRESS_MODES, TexelRows, texel_weights
 __all__ = ["ADDRESS_MODES", "PCASampler", "Query", "RawSampler", "Sampler", "TexelRows", "cosine_in_data",
            "decode_at", "make_query", "sampler_for", "texel_weights"]
 
-#: Queries per piece of the work (bounds the temporaries).
-PIECE = 1 << 17
+#: Queries per piece of the work (bounds the temporaries): NumPy groups a piece's queries by triangle pair,
+#: so its pieces are large; CuPy gathers per query.
+PIECE = {"numpy": 1 << 20, "cupy": 1 << 18}
+#: Grouped products pay a Python step per (view triangle, light triangle) group: below this many queries per
+#: group on average the plain gather is faster.
+MIN_GROUP = 6
 
 
 @dataclass(frozen=True)
@@ -74,6 +78,21 @@ class Query:
     def size(self) -> int:
         """Number of queries."""
         return int(self.texels.shape[0])
+
+    def take(self, order) -> Query:
+        """The queries in ``order`` (an index array).
+
+        Parameters
+        ----------
+        order : array of int
+
+        Returns
+        -------
+        Query
+        """
+        return Query((len(order),), *(getattr(self, f)[order] for f in (
+            "texels", "texel_weights", "view_triangles", "views", "view_weights", "light_triangles", "lights",
+            "light_weights")))
 
     def piece(self, start: int, stop: int) -> Query:
         """The queries ``start:stop`` (flat).
@@ -226,13 +245,16 @@ class Sampler:
             Of the products and the result (float32, or float64 for exact comparisons).
         strategy : {"auto", "grouped", "gather"}
             ``"grouped"`` (NumPy's default): one matrix product per (view triangle, light triangle) pair;
-            ``"gather"`` (CuPy's): every query gathers its 9 rows. Both give the same values.
+            ``"gather"`` (CuPy's): every query gathers its 9 rows. Both give the same values. ``"auto"`` also
+            gathers on NumPy where the queries are so scattered that groups would hold fewer than
+            :data:`MIN_GROUP` queries on average.
 
         Returns
         -------
         array of shape ``query.shape + (n_channel,)``, in the query's namespace
         """
         xp = namespace_of(query.texels)
+        self._auto = strategy == "auto"
         if strategy == "auto":
             strategy = "grouped" if xp is np else "gather"
         if strategy not in ("grouped", "gather"):
@@ -244,8 +266,9 @@ class Sampler:
             if not 0 <= rank <= self.rank:
                 raise ValueError(f"rank must be in [0, {self.rank}], got {rank}")
         out = xp.empty((query.size, len(self.channels)), dtype=dtype)
-        for start in range(0, query.size, PIECE):
-            stop = min(query.size, start + PIECE)
+        piece = PIECE.get(xp.__name__, PIECE["cupy"])
+        for start in range(0, query.size, piece):
+            stop = min(query.size, start + piece)
             out[start:stop] = self._evaluate(query.piece(start, stop), rank, np.dtype(dtype), strategy, xp)
         return out.reshape(tuple(query.shape) + (len(self.channels),))
 
@@ -263,18 +286,21 @@ def _pair_rows(query: Query, n_light: int):
     return (query.views[:, :, None] * n_light + query.lights[:, None, :]).reshape(-1, 9)
 
 
-def contract(basis, which, X, query: Query, n_light: int, n_light_tris: int, strategy: str, dtype, xp,
-              n_basis: int = 1):
+def contract(basis, which, make_X, query: Query, n_light: int, n_light_tris: int, strategy: str, dtype, xp,
+             auto: bool = False):
     """``sum_ab w_a w_b basis[which, r_ab] . X`` per entry: the (view, light) interpolation of a factor model.
 
-    (Shared by the samplers of the factor kinds.) ``basis`` is (n_basis, n_view * n_light, C, K), ``X`` (E, K) one coefficient row per entry, ``which`` (E,)
-    the basis of each entry (None: basis 0) and ``query`` the entries' directions (E rows). Returns (E, C).
+    Shared by the samplers of the factor kinds. ``basis`` is (n_basis, n_view * n_light, C, K); ``make_X(order)``
+    returns the entries' coefficient rows (E, K) in ``order`` (None: as given), so that the grouped products
+    gather them once, already sorted; ``which`` (E,) is each entry's basis (None: basis 0) and ``query`` the
+    entries' directions (E rows). Returns (E, C).
     """
-    E = X.shape[0]
+    E = query.size
     C = basis.shape[2]
-    w9 = _pair_weights(query, xp).astype(dtype)
-    rows = _pair_rows(query, n_light)
     if strategy == "gather":
+        X = make_X(None)
+        w9 = _pair_weights(query, xp).astype(dtype)
+        rows = _pair_rows(query, n_light)
         acc = xp.zeros((E, C, basis.shape[3]), dtype=dtype)
         for a in range(9):
             g = basis[0][rows[:, a]] if which is None else basis[which, rows[:, a]]
@@ -287,17 +313,20 @@ def contract(basis, which, X, query: Query, n_light: int, n_light_tris: int, str
     order = np.argsort(key, kind="stable")
     sorted_key = key[order]
     starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]]) if E else np.zeros(0, int)
+    if auto and starts.size * MIN_GROUP > E:     # scattered queries: one group each, gather instead
+        return contract(basis, which, make_X, query, n_light, n_light_tris, "gather", dtype, xp)
     ends = np.r_[starts[1:], E]
-    Xs = X[order]
-    rows_s = rows[order]
+    sorted_query = query.take(order)
+    Xs = make_X(order)
+    rows_s = _pair_rows(sorted_query, n_light)
     which_s = None if which is None else which[order]
     D = np.empty((E, 9, C), dtype=dtype)
     for s, e in zip(starts.tolist(), ends.tolist()):
         b = 0 if which_s is None else int(which_s[s])
         g = basis[b][rows_s[s]]                              # (9, C, K)
-        D[s:e] = (Xs[s:e] @ g.reshape(9 * C, -1).T).reshape(e - s, 9, C)
+        np.matmul(Xs[s:e], g.reshape(9 * C, -1).T, out=D[s:e].reshape(e - s, 9 * C))
     out = np.empty((E, C), dtype=dtype)
-    out[order] = np.einsum("ea,eac->ec", w9[order], D)
+    out[order] = np.einsum("ea,eac->ec", _pair_weights(sorted_query, xp).astype(dtype), D)
     return out
 
 
@@ -354,12 +383,20 @@ class PCASampler(Sampler):
     def _evaluate(self, query, rank, dtype, strategy, xp):
         basis, V = self._arrays(xp, dtype, rank)
         k = self.rank if rank is None else rank
-        tw = query.texel_weights.astype(dtype)
-        Vi = tw[:, 0, None] * V.take(query.texels[:, 0])[:, :k].astype(dtype, copy=False)
-        for t in range(1, 4):
-            Vi += tw[:, t, None] * V.take(query.texels[:, t])[:, :k].astype(dtype, copy=False)
-        X = xp.concatenate([Vi, xp.ones((Vi.shape[0], 1), dtype=dtype)], axis=1)
-        return contract(basis, None, X, query, self.n_light, self.light_mesh.n_triangles + 1, strategy, dtype, xp)
+
+        def make_X(order):   # the bilinear blend of the 4 texels' V rows, and 1 for the mean
+            texels = query.texels if order is None else query.texels[order]
+            tw = (query.texel_weights if order is None else query.texel_weights[order]).astype(dtype)
+            X = xp.empty((texels.shape[0], k + 1), dtype=dtype)
+            X[:, k] = 1
+            Vi = X[:, :k]
+            xp.multiply(V.take(texels[:, 0])[:, :k], tw[:, 0, None], out=Vi)
+            for t in range(1, 4):
+                Vi += V.take(texels[:, t])[:, :k] * tw[:, t, None]
+            return X
+
+        return contract(basis, None, make_X, query, self.n_light, self.light_mesh.n_triangles + 1, strategy, dtype,
+                        xp, auto=self._auto)
 
 
 class RawSampler(Sampler):
