@@ -14,7 +14,7 @@ md("""
 # A worked example: model only what a scene requires
 
 This notebook synthesizes a small BTF, compresses it on a Dask `LocalCluster`, evaluates it (with figures),
-picks a rank by a target error and plots the trade between storage and error. It runs in about a minute on
+picks a rank by a target error, plots the trade between storage and error and renders the material. It runs in about a minute on
 a laptop; the test suite executes it end to end (`tests/test_notebooks.py`).
 
 Change `SIZE`, `SAMPLING` and `K` below for a larger example.
@@ -133,6 +133,32 @@ ax.set_title(f"storage against error, brick {SIZE}x{SIZE}, {SAMPLING}")
 fig.tight_layout()
 fig.savefig(WORKDIR / "trade.png")
 display(Image(filename=str(WORKDIR / "trade.png"), width=520))
+""")
+md("""
+## 7. Look at the material: render it
+
+A compressed BTF exists to be rendered. `btfdist.decode` answers queries anywhere: a texture point and a
+light and a view direction, interpolated bilinearly over 4 texels and barycentrically over 3 sampled views
+and 3 sampled lights (a Delaunay triangulation of each direction set in parabolic coordinates). Below, the
+k = 16 model on a sphere under a light that was never measured (theta 50, phi 20: between the samples),
+beside the raw BTF rendered the same way, and their difference with its colour scale. `btfdist render
+k16.zarr out.png --raw raw.zarr` draws the same figure from the command line; `btfdist view k16.zarr` opens a
+relighting viewer in the browser.
+""")
+code("""
+from btfdist.io.compressed import open_compressed
+from btfdist.viz.pictures import comparison_figure, default_exposure
+from btfdist.viz.render import render
+
+light, view = (50.0, 20.0), (20.0, -30.0)
+print("decode at one point:", btfdist.decode(WORKDIR / "k16.zarr", [0.3, 0.7], [0.6, 0.3, 0.742], [0, 0, 1.0]))
+compressed = render(open_compressed(WORKDIR / "k16.zarr"), shape="sphere", size=256,
+                    light=light, view=view)
+reference = render(btfdist.open_btf(raw), shape="sphere", size=256, light=light, view=view)
+stats = comparison_figure(WORKDIR / "render.png", compressed.rgb(), reference.rgb(), reference.mask,
+                          default_exposure(reference.rgb()), f"sphere, light {light}, view {view}, k = {K}")
+print(f"rendered: RMSE {stats['rmse']:.4g} ({100 * stats['relative_rmse']:.2f} % of the raw RMS), max {stats['max']:.4g}")
+display(Image(filename=str(WORKDIR / "render.png"), width=780))
 """)
 code("""
 client.close()

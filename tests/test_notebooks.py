@@ -33,9 +33,10 @@ def test_notebook_runs_end_to_end(path, tmp_path, monkeypatch):
     client.execute()   # raises CellExecutionError, with the cell and its traceback, if any cell fails
     outputs = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.outputs]
     images = [o for o in outputs if "image/png" in o.get("data", {})]
-    assert len(images) == 5, "the four evaluation figures and the trade plot"
+    assert len(images) == 6, "the four evaluation figures, the trade plot and the rendering"
     for name in ("spectrum.png", "error_vs_rank.png", "texel_error.png", "direction_error.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 0
     assert (tmp_path / "trade.png").stat().st_size > 0
+    assert (tmp_path / "render.png").stat().st_size > 0
     text = "".join(o.get("text", "") for o in outputs)
     assert "met: True" in text
