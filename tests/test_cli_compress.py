@@ -120,6 +120,7 @@ def test_config_file_sets_options(raw, tmp_path):
 def test_demo_runs_end_to_end(tmp_path):
     r = run_cli("demo", "--dir", tmp_path / "demo", "--size", 8, "-k", 4, "--workers", 1, timeout=300)
     assert r.returncode == 0, r.stderr
-    for word in ("ABRDF RMSE", "compression ratio", "compressed store"):
+    for word in ("ABRDF RMSE", "compression ratio", "compressed store", "render"):
         assert word in r.stdout
     assert (tmp_path / "demo" / "compressed.zarr" / "zarr.json").is_file()
+    assert (tmp_path / "demo" / "render.png").read_bytes().startswith(b"\x89PNG")

@@ -1,4 +1,4 @@
-"""``btfdist demo``: synthesize a small BTF, compress it on a LocalCluster with NumPy, evaluate, report."""
+"""``btfdist demo``: synthesize a small BTF, compress it on a LocalCluster with NumPy, evaluate, render, report."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ def run_demo(workdir="btfdist-demo", *, material: str = "brick", size: int = 32,
     """Run the whole pipeline once on built-in synthetic data and return (and print) a short summary.
 
     Writes ``raw.zarr`` and ``compressed.zarr`` under ``workdir`` (replacing earlier demo stores there), on a
-    LocalCluster started for the run and closed after it.
+    LocalCluster started for the run and closed after it, and ``render.png``: the compressed BTF on a sphere
+    under an unmeasured light beside the raw one and their difference (``btfdist render --raw``).
 
     Parameters
     ----------
@@ -41,7 +42,8 @@ def run_demo(workdir="btfdist-demo", *, material: str = "brick", size: int = 32,
     dict
         ``material``, ``sampling``, ``matrix`` ("m x n"), ``raw_mb`` (float32 MB), ``k``, ``synth_s`` and
         ``compress_s`` (seconds), ``abrdf_rmse``, ``relative_frobenius_error``, ``psnr_db`` (None when
-        exact), ``compression_ratio`` (raw values over stored values), ``raw`` and ``compressed`` (paths).
+        exact), ``compression_ratio`` (raw values over stored values), ``render_rmse`` (linear radiance, over the
+        sphere's pixels), ``raw``, ``compressed`` and ``render`` (paths).
     """
     from ..api import compress, evaluate
     from ..synth.materials import write_synthetic
@@ -67,6 +69,18 @@ def run_demo(workdir="btfdist-demo", *, material: str = "brick", size: int = 32,
         client.close()
         if cluster is not None:
             cluster.close()
+    from ..io.stores import open_btf
+    from ..viz.pictures import comparison_figure, default_exposure
+    from ..viz.render import render
+
+    t2 = time.perf_counter()
+    light, view = (50.0, 20.0), (20.0, -30.0)    # a light between the sampled ones
+    shaded = render(ds, shape="sphere", size=256, light=light, view=view)
+    reference = render(open_btf(raw), shape="sphere", size=256, light=light, view=view)
+    picture = workdir / "render.png"
+    stats = comparison_figure(picture, shaded.rgb(), reference.rgb(), reference.mask, default_exposure(reference.rgb()),
+                              f"{material} on a sphere, light {light}, view {view}, k = {k}", [raw, out])
+    t_render = time.perf_counter() - t2
     n_view, n_light, n_channel = ds["U"].shape[:3]
     ny, nx = ds["V"].shape[:2]
     m, n = n_view * n_light * n_channel, ny * nx
@@ -76,7 +90,8 @@ def run_demo(workdir="btfdist-demo", *, material: str = "brick", size: int = 32,
         "material": material, "sampling": sampling, "matrix": f"{m} x {n}", "raw_mb": raw_values * 4 / 1e6,
         "k": k, "synth_s": t_synth, "compress_s": t_compress, "abrdf_rmse": report["abrdf_rmse"],
         "relative_frobenius_error": report["relative_frobenius_error"], "psnr_db": report["psnr_db"],
-        "compression_ratio": raw_values / stored_values, "raw": str(raw), "compressed": str(out),
+        "compression_ratio": raw_values / stored_values, "render_rmse": stats["rmse"], "raw": str(raw),
+        "compressed": str(out), "render": str(picture),
     }
     rows = [
         ("BTF", f"{material}, {size}x{size} texels, {sampling} ({n_view} views x {n_light} lights x {n_channel})"),
@@ -88,6 +103,8 @@ def run_demo(workdir="btfdist-demo", *, material: str = "brick", size: int = 32,
         ("relative Frobenius error", f"{report['relative_frobenius_error']:.4g}"),
         ("PSNR", "infinite (exact)" if report["psnr_db"] is None else f"{report['psnr_db']:.1f} dB"),
         ("compression ratio", f"{summary['compression_ratio']:.1f} : 1"),
+        ("render", f"{picture} (sphere, compressed | raw | difference; RMSE {stats['rmse']:.3g} = "
+                   f"{100 * stats['relative_rmse']:.2f} % of the raw RMS, {t_render:.1f} s)"),
         ("raw store", str(raw)),
         ("compressed store", str(out)),
     ]
@@ -106,5 +123,5 @@ def run_demo(workdir="btfdist-demo", *, material: str = "brick", size: int = 32,
 @click.option("-k", "--components", "k", type=click.IntRange(min=1), default=16, show_default=True)
 @click.option("--workers", type=click.IntRange(min=1), default=None, help="LocalCluster workers.")
 def demo(workdir, material, size, sampling, k, workers):
-    """Synthesize a small BTF, compress it on a LocalCluster with NumPy, evaluate it, print a summary."""
+    """Synthesize a small BTF, compress it on a LocalCluster with NumPy, evaluate and render it, print a summary."""
     run_demo(workdir, material=material, size=size, sampling=sampling, k=k, workers=workers, echo=click.echo)
