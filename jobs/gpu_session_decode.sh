@@ -14,3 +14,6 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 timeout 150 python3 -m pytest -q -p no:cacheprovider -m gpu tests/test_interpolation.py 2>&1 | tail -n 15 \
   | tee "$OUT/pytest-gpu-decode.log"
 timeout 240 python3 jobs/bench_decode.py --device cupy --out "$OUT/decode-gpu" 2>&1 | tee "$OUT/bench-decode.log"
+# The CPU target is for a 2-core machine: the same benchmark on two of this host's cores, without other load.
+OMP_NUM_THREADS=2 OPENBLAS_NUM_THREADS=2 MKL_NUM_THREADS=2 timeout 200 taskset -c 0,1 \
+  python3 jobs/bench_decode.py --device numpy --out "$OUT/decode-cpu-2cores" 2>&1 | tee "$OUT/bench-decode-cpu.log"
