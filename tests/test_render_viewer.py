@@ -124,3 +124,75 @@ def test_dragging_moves_the_light(viewer):
     assert light[1] == pytest.approx(20.0) and light[0] == pytest.approx(36.0)   # 0.5 deg/px in phi, 0.3 in theta
     assert np.abs(_canvas(page).astype(int) - before.astype(int)).mean() > 1
     assert errors == []
+
+
+def _factor_store(kind, path):
+    """A LocalPCA or per-channel store of random factors (16 x 16 texels, UBO2003), written as btfdist writes."""
+    from btfdist.io.compressed import write_compressed
+    from btfdist.model.compressed import build_compressed
+    from btfdist.model.directions import UBO2003
+    from btfdist.model.layout import make_dataset
+    from btfdist.model.localpca import localpca_dataset
+    from btfdist.model.percolor import per_channel_dataset
+
+    rng = np.random.default_rng(21)
+    n = len(UBO2003)
+    ny = nx = 16
+    attrs = {"raw_attrs": {"cosine_in_data": True}}
+
+    def raw(channels):
+        return make_dataset(np.zeros((n, n, len(channels), ny, nx), np.float32), UBO2003.theta, UBO2003.phi,
+                            UBO2003.theta, UBO2003.phi, channels)
+
+    if kind == "localpca":
+        m, c, L = n * n * 3, 4, 3
+        bases = np.stack([np.linalg.qr(rng.standard_normal((m, c)))[0] for _ in range(L)])
+        means = rng.uniform(0.05, 0.15, (L, m))
+        labels = (np.arange(ny)[:, None] // 6 + np.arange(nx)[None, :] // 6) % L
+        ds = localpca_dataset(raw(["R", "G", "B"]), means, bases * 0.3, rng.uniform(1, 2, (L, c)),
+                              np.bincount(labels.ravel(), minlength=L), rng.standard_normal((ny, nx, c)) * 0.1,
+                              labels, means.mean(0), (n, n, 3), np.float32, attrs)
+    else:
+        parts = {}
+        for name, k, level in (("Y", 4, 0.1), ("Co", 2, 0.0), ("Cg", 1, 0.0)):
+            U = np.linalg.qr(rng.standard_normal((n * n, k)))[0]
+            V = np.linalg.qr(rng.standard_normal((ny * nx, k)))[0].reshape(ny, nx, k)
+            parts[name] = build_compressed(raw([name]), U, np.linspace(3, 1, k), V, np.full(n * n, level),
+                                           np.float32, {})
+        ds = per_channel_dataset(parts, "ycocg", attrs)
+    return write_compressed(ds, path)
+
+
+@pytest.mark.parametrize("kind", ["localpca", "per-channel"])
+def test_other_kinds_in_the_viewer_match_btfdist_render(kind, tmp_path):
+    pytest.importorskip("playwright", reason="playwright is in the test extra: pip install -e '.[test]'")
+    import imageio.v3 as iio
+    from playwright.sync_api import sync_playwright
+
+    store = _factor_store(kind, tmp_path / f"{kind}.zarr")
+    proc = subprocess.Popen([str(BIN), "view", str(store), "--port", "0", "--size", str(SIZE), "--exposure", "4"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        url = re.search(r"http://127\.0\.0\.1:\d+/", proc.stdout.readline())
+        assert url, proc.stderr.read() if proc.poll() is not None else "no URL"
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
+            page = browser.new_page(viewport={"width": 900, "height": 700}, device_scale_factor=1)
+            errors = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(url.group(0))
+            page.evaluate("window.btfViewer.ready")
+            page.evaluate("s => window.btfViewer.set(s)", {"shape": "sphere", "light": [40, 60], "view": [25, 10],
+                                                             "exposure": 4.0, "size": SIZE})
+            shot = _canvas(page)
+            browser.close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=60)
+    out = tmp_path / "lib.png"
+    r = run_cli("render", store, out, "--size", SIZE, "--light", "40,60", "--view", "25,10", "--exposure", 4)
+    assert r.returncode == 0, r.stderr
+    lib = iio.imread(out)
+    diff = np.abs(shot.astype(int) - lib.astype(int)).max(axis=-1)
+    assert lib.max() > 50 and errors == []
+    assert (diff > 1).mean() <= 0.003, f"{(diff > 1).sum()} pixels differ by more than 1 level (max {diff.max()})"
