@@ -124,6 +124,7 @@ def test_turntable(stores, tmp_path, suffix, magic):
     (["--shape", "torus"], r"'torus' is not one of"),
     (["--rank", "99"], r"--rank.*99 is above the store's 12 components"),
     (["--turntable", "3"], r"the output must end in .gif or .mp4"),
+    (["--mip", "5"], r"mip level 5 boxes 32 x 32 texels, which does not divide the texture's 16 x 16"),
 ])
 def test_render_bad_input_is_one_line_and_writes_nothing(stores, tmp_path, args, pattern):
     _, _, comp = stores
@@ -132,6 +133,22 @@ def test_render_bad_input_is_one_line_and_writes_nothing(stores, tmp_path, args,
     assert r.returncode != 0
     assert_one_error_line(r.stderr, pattern)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_render_mip_level_is_the_box_filtered_store(stores, tmp_path):
+    import imageio.v3 as iio
+
+    from btfdist.io.compressed import open_compressed
+    from btfdist.model.derive import mip
+    from btfdist.viz.pictures import pixels
+    from btfdist.viz.render import render
+
+    _, _, comp = stores
+    out = tmp_path / "far.png"
+    r = run_cli("render", comp, out, "--mip", 2, "--size", 32, "--exposure", 6)
+    assert r.returncode == 0, r.stderr
+    ref = pixels(render(mip(open_compressed(comp), 2), size=32).rgb(), 6.0)
+    assert np.array_equal(iio.imread(out), ref)
 
 
 def test_render_refuses_an_output_inside_the_store_and_a_missing_store(stores, tmp_path):

@@ -67,10 +67,13 @@ def _scene_options(func):
               help="What goes round in a turntable.")
 @click.option("--fps", type=click.FloatRange(min=0.1, max=120), default=12.0, show_default=True,
               help="Turntable frames per second.")
+@click.option("--mip", type=click.IntRange(min=0), default=0, show_default=True, metavar="LEVEL",
+              help="Render mip level LEVEL of the compressed store (texels box-filtered 2^LEVEL x 2^LEVEL: for a "
+                   "material seen from afar).")
 @click.option("--gpu", is_flag=True, help="Decode with CuPy on the GPU.")
 @click.option("--json", "as_json", is_flag=True, help="Print what was written and the numbers as JSON.")
-def render(compressed, out, raw, light, view, shape, size, exposure, rank, repeat, exr, turntable, orbit, fps, gpu,
-           as_json):
+def render(compressed, out, raw, light, view, shape, size, exposure, rank, repeat, exr, turntable, orbit, fps, mip,
+           gpu, as_json):
     """Render the compressed (or raw) BTF store COMPRESSED on a shape into OUT (.png; .gif or .mp4 with
     --turntable): a directional light, an orthographic camera, tone-mapped sRGB."""
     import numpy as np
@@ -90,7 +93,15 @@ def render(compressed, out, raw, light, view, shape, size, exposure, rank, repea
     pictures.check_picture_output(out, suffixes, inputs)            # before any work
     if exr:
         pictures.check_picture_output(exr, {".exr"}, inputs)
+    if mip and raw:
+        raise click.UsageError("--mip renders a mip level of the compressed store; the raw store has none to compare")
     ds = open_any(compressed)
+    if mip:
+        if "btf" in ds.data_vars:
+            raise click.UsageError("--mip applies to compressed stores (COMPRESSED is a raw store)")
+        from ..model.derive import mip as mip_level
+
+        ds = mip_level(ds, mip)
     sampler = sampler_for(ds)
     reference = None
     if raw:
