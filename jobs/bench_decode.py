@@ -159,6 +159,14 @@ def run(device: str, points: int, size: int, k: int, render_size: int, peers: bo
     target = "target <= 0.5 s on one H100" if device == "cupy" else "target <= 15 s on the 2-core CI machine"
     row(f"decode {points:,} random queries, warm ({device})", warm, gathered, err_of(out), target)
     if peers and device == "numpy":
+        import btfdist.model.sampling as sampling
+
+        threads, sampling.THREADS = sampling.THREADS, 1
+        t = time.perf_counter()
+        out = decode_at(sampler, *q)
+        row(f"  the same, one thread ({device})", time.perf_counter() - t, gathered, err_of(out),
+            f"the default uses {threads} threads")
+        sampling.THREADS = threads
         t = time.perf_counter()
         out = decode_at(sampler, *q, strategy="gather")
         row(f"  peer: per-query gather ({device})", time.perf_counter() - t, gathered, err_of(out),

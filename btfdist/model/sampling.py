@@ -23,6 +23,8 @@ each group is one matrix product; on CuPy every query gathers its rows directly.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +41,9 @@ __all__ = ["ADDRESS_MODES", "PCASampler", "Query", "RawSampler", "Sampler", "Tex
 #: Queries per piece of the work (bounds the temporaries): NumPy groups a piece's queries by triangle pair,
 #: so its pieces are large; CuPy gathers per query.
 PIECE = {"numpy": 1 << 20, "cupy": 1 << 18}
+#: Threads of a NumPy decode of at least THREADED queries (the machine's cores, at most 4).
+THREADS = max(1, min(4, os.cpu_count() or 1))
+THREADED = 1 << 16
 #: Grouped products pay a Python step per (view triangle, light triangle) group: below this many queries per
 #: group on average the plain gather is faster.
 MIN_GROUP = 6
@@ -157,8 +162,14 @@ def make_query(sampler, uv, light_dirs, view_dirs, *, address: str = "wrap", hor
         _, _, _, triangles, source = mesh._device(xp)
         return tri, source[triangles[tri]].astype(xp.int64), w
 
-    vt, vs, vw = locate(sampler.view_mesh, view)
-    lt, ls, lw = locate(sampler.light_mesh, light)
+    if xp is np and texels.shape[0] >= THREADED:   # NumPy releases the GIL in these array operations
+        with ThreadPoolExecutor(2) as pool:
+            views = pool.submit(locate, sampler.view_mesh, view)
+            vt, vs, vw = locate(sampler.light_mesh, light)
+            (vt, vs, vw), (lt, ls, lw) = views.result(), (vt, vs, vw)
+    else:
+        vt, vs, vw = locate(sampler.view_mesh, view)
+        lt, ls, lw = locate(sampler.light_mesh, light)
     return Query(shape, texels, tw, vt, vs, vw, lt, ls, lw)
 
 
@@ -267,9 +278,22 @@ class Sampler:
                 raise ValueError(f"rank must be in [0, {self.rank}], got {rank}")
         out = xp.empty((query.size, len(self.channels)), dtype=dtype)
         piece = PIECE.get(xp.__name__, PIECE["cupy"])
-        for start in range(0, query.size, piece):
-            stop = min(query.size, start + piece)
+        pieces = [(start, min(query.size, start + piece)) for start in range(0, query.size, piece)]
+        workers = THREADS if xp is np and query.size >= THREADED else 1
+        if workers > 1:   # NumPy: pieces side by side in threads (its array operations release the GIL)
+            step = min(piece, -(-query.size // workers))
+            pieces = [(start, min(query.size, start + step)) for start in range(0, query.size, step)]
+
+        def run(bounds):
+            start, stop = bounds
             out[start:stop] = self._evaluate(query.piece(start, stop), rank, np.dtype(dtype), strategy, xp)
+
+        if workers > 1:
+            with ThreadPoolExecutor(workers) as pool:
+                list(pool.map(run, pieces))
+        else:
+            for bounds in pieces:
+                run(bounds)
         return out.reshape(tuple(query.shape) + (len(self.channels),))
 
     def _evaluate(self, query, rank, dtype, strategy, xp):  # pragma: no cover - every sampler overrides it

@@ -3,6 +3,8 @@ per-texel array read chunk by chunk (:class:`TexelRows`)."""
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from .mesh import namespace_of
@@ -92,6 +94,7 @@ class TexelRows:
         self._data = data
         self._full = None
         self._cache: dict = {}
+        self._lock = threading.Lock()   # threads of one decode may ask for chunks at once
         if not hasattr(data, "dask"):
             self._full = self._convert(data).reshape((self.ny * self.nx,) + self.tail)
         else:
@@ -132,6 +135,13 @@ class TexelRows:
         -------
         array of shape ``flat.shape + tail``
         """
+        xp = self.xp
+        if self._full is not None:
+            return self._full[flat]
+        with self._lock:
+            return self._take_chunked(flat)
+
+    def _take_chunked(self, flat):
         xp = self.xp
         if self._full is not None:
             return self._full[flat]
