@@ -14,13 +14,12 @@ import math
 import dask.array as da
 import numpy as np
 import pytest
-import xarray as xr
 
 from _reference import random_orthonormal, tol
 from btfdist.errors import BTFFormatError, QueryError
 from btfdist.model import derive
 from btfdist.model.compressed import build_compressed
-from btfdist.model.directions import UBO2003, UBO2014, DirectionSet, to_parabolic, to_vectors
+from btfdist.model.directions import UBO2003, UBO2014, DirectionSet, to_vectors
 from btfdist.model.layout import make_dataset
 from btfdist.model.localpca import localpca_dataset
 from btfdist.model.mesh import mesh_for
@@ -172,7 +171,6 @@ def localpca_store(rng, ny=6, nx=5, clusters=3, c=3, dirs=UBO2003, labels=None):
 
 
 def per_channel_store(rng, ny=6, nx=5, ranks=(4, 2, 1), dirs=UBO2003):
-    nv = nl = len(dirs)
     parts = {}
     for name, k in zip(("Y", "Co", "Cg"), ranks):
         M, raw = _raw(rng, ny, nx, dirs, channels=(name,))

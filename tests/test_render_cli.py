@@ -9,7 +9,6 @@ import json
 import re
 import signal
 import subprocess
-import time
 import urllib.request
 
 import numpy as np

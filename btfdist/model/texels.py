@@ -135,7 +135,6 @@ class TexelRows:
         -------
         array of shape ``flat.shape + tail``
         """
-        xp = self.xp
         if self._full is not None:
             return self._full[flat]
         with self._lock:
