@@ -41,6 +41,8 @@ __all__ = ["ADDRESS_MODES", "PCASampler", "Query", "RawSampler", "Sampler", "Tex
 #: Queries per piece of the work (bounds the temporaries): NumPy groups a piece's queries by triangle pair,
 #: so its pieces are large; CuPy gathers per query.
 PIECE = {"numpy": 1 << 20, "cupy": 1 << 18}
+#: A raw BTF of at most this many bytes is kept in memory by its sampler once read.
+RAW_IN_MEMORY = 1 << 30
 #: Threads of a NumPy decode of at least THREADED queries (the machine's cores, at most 4).
 THREADS = max(1, min(4, os.cpu_count() or 1))
 THREADED = 1 << 16
@@ -425,7 +427,8 @@ class PCASampler(Sampler):
 
 class RawSampler(Sampler):
     """Sampler of a raw BTF ``btf[view, light, channel, y, x]``: the reference that compressed renders are
-    compared with. Reads the raw chunks holding the texels asked for, one at a time (NumPy only).
+    compared with. Reads the raw chunks holding the texels asked for, one at a time (NumPy only); a raw BTF
+    of at most :data:`RAW_IN_MEMORY` bytes is read once, on first use, and kept (turntables of small stores).
 
     Parameters
     ----------
@@ -447,6 +450,9 @@ class RawSampler(Sampler):
     def _evaluate(self, query, rank, dtype, strategy, xp):
         if xp is not np:
             raise QueryError("a raw BTF is sampled on the host: pass NumPy queries")
+        if hasattr(self._btf, "dask") and self._btf.nbytes <= RAW_IN_MEMORY:
+            self._btf = np.asarray(self._btf)      # small: read once, keep
+            self._ybounds, self._xbounds = np.array([0, self.ny]), np.array([0, self.nx])
         P = query.size
         w9 = _pair_weights(query, xp)
         rows = _pair_rows(query, self.n_light)
