@@ -91,6 +91,7 @@ def test_demo_runs_end_to_end(tmp_path):
     """The demo command in a real process."""
     r = run_cli("demo", "--dir", tmp_path / "demo", "--size", 8, "-k", 4, "--workers", 1, timeout=300)
     assert r.returncode == 0, r.stderr
-    for word in ("ABRDF RMSE", "compression ratio", "compressed store"):
+    for word in ("ABRDF RMSE", "compression ratio", "compressed store", "render"):
         assert word in r.stdout
     assert (tmp_path / "demo" / "compressed.zarr" / "zarr.json").is_file()
+    assert (tmp_path / "demo" / "render.png").read_bytes().startswith(b"\x89PNG")
