@@ -17,6 +17,7 @@ from collections import defaultdict
 _ENABLED = False
 _TOTALS: dict[str, float] = defaultdict(float)
 _COUNTS: dict[str, int] = defaultdict(int)
+_BLAS: dict[str, int] = {}
 _LOCK = threading.Lock()
 
 
@@ -51,7 +52,7 @@ def _sync(device: bool) -> None:
 
 
 @contextlib.contextmanager
-def stage(name: str, *, device: bool = False):
+def stage(name: str, *, device: bool = False, blas: bool = False):
     """Charge the wall time of the ``with`` body to ``name`` (GPU synchronized around it when ``device``).
 
     Does nothing while timing is off (:func:`enable`).
@@ -62,6 +63,9 @@ def stage(name: str, *, device: bool = False):
         The stage.
     device : bool
         Synchronize the current GPU before and after, so its queued work is charged too.
+    blas : bool
+        Also record the BLAS threads in force as the body starts (asked of threadpoolctl from inside the
+        task; the largest seen is the stage's ``blas_threads`` in :func:`snapshot`).
 
     Yields
     ------
@@ -70,6 +74,12 @@ def stage(name: str, *, device: bool = False):
     if not _ENABLED:
         yield
         return
+    if blas:
+        from threadpoolctl import threadpool_info
+
+        threads = max([lib["num_threads"] for lib in threadpool_info() if lib.get("user_api") == "blas"] or [1])
+        with _LOCK:
+            _BLAS[name] = max(_BLAS.get(name, 0), threads)
     _sync(device)
     start = time.perf_counter()
     try:
@@ -82,7 +92,8 @@ def stage(name: str, *, device: bool = False):
 
 
 def snapshot(reset: bool = False) -> dict[str, dict[str, float]]:
-    """``{stage: {"seconds": s, "count": n}}`` of this process (and clear it with ``reset``).
+    """``{stage: {"seconds": s, "count": n}}`` of this process (and clear it with ``reset``); stages timed with
+    ``blas=True`` also hold ``"blas_threads"``, the most BLAS threads in force at their start.
 
     Parameters
     ----------
@@ -96,7 +107,10 @@ def snapshot(reset: bool = False) -> dict[str, dict[str, float]]:
     """
     with _LOCK:
         out = {k: {"seconds": _TOTALS[k], "count": _COUNTS[k]} for k in _TOTALS}
+        for k, threads in _BLAS.items():
+            out.setdefault(k, {"seconds": 0.0, "count": 0})["blas_threads"] = threads
         if reset:
             _TOTALS.clear()
             _COUNTS.clear()
+            _BLAS.clear()
     return out

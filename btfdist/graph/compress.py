@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import itertools
-from functools import reduce
+from functools import partial, reduce
 from operator import add, itemgetter
 
 import dask
@@ -16,6 +16,7 @@ from ..linalg import (block_eigenspace, error_terms, merge_all, project_and_meas
 from ..io.chunks import ChunkStore
 from ..linalg._backend import is_cupy, namespace, set_tf32, to_numpy
 from ..linalg._validation import first_non_finite
+from ..linalg.threads import limit_blas
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
 from ..linalg.empca import sum_of_squares
@@ -83,22 +84,32 @@ def check_block_finite(data, block: Block, row_shape) -> None:
 
 
 def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf32, oversample, tol, solver,
-                     coordinates):
+                     coordinates, blas_threads=None):
+    with limit_blas(blas_threads), stage("task", blas=True):
+        return _eigenspace(data, block, row_shape, k, iters, seed, backend, dtype, tf32, oversample, tol, solver,
+                           coordinates)
+
+
+def _eigenspace(data, block, row_shape, k, iters, seed, backend, dtype, tf32, oversample, tol, solver, coordinates):
     if backend == "cupy":
         set_tf32(tf32)
     with stage("read block"):
         matrix, owned = _load(data, block, backend, dtype)
-    with stage("EM-PCA", device=backend == "cupy"):
+    device = backend == "cupy"
+    with stage("finite check", device=device):
         check_block_finite(matrix, block, row_shape)   # on the device: a host pass would cost more than EM-PCA
+    timer = partial(stage, device=device)
+    with stage("EM-PCA", device=device):
         if not coordinates:
             return block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
-                                    solver=solver, check_finite=False, overwrite_block=owned)
+                                    solver=solver, check_finite=False, overwrite_block=owned, timer=timer)
         # V in one pass: what the end needs of this block, taken while it is in memory (before centring).
         xp = namespace(matrix)
         data_sq = float(sum_of_squares(matrix))
         peak = float(xp.max(xp.abs(matrix)))
         space, coords = block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
-                                         solver=solver, coordinates=True, check_finite=False, overwrite_block=owned)
+                                         solver=solver, coordinates=True, check_finite=False, overwrite_block=owned,
+                                         timer=timer)
         centred = matrix if owned else matrix - space.mean.astype(matrix.dtype)[:, None]
         column_sq = xp.concatenate([xp.sum(xp.square(centred[:, j:j + 4096]), axis=0, dtype=xp.float64)
                                     for j in range(0, centred.shape[1], 4096)])
@@ -113,8 +124,8 @@ def _kept_of(output):
     return output[1]
 
 
-def _merge_task(group, keep):
-    with stage("merge", device=any(is_cupy(space.U) for space in group)):
+def _merge_task(group, keep, blas_threads=None):
+    with limit_blas(blas_threads), stage("merge", device=any(is_cupy(space.U) for space in group), blas=True):
         return merge_all(group, keep)
 
 
@@ -203,7 +214,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defa
               split_every: int = defaults.SPLIT_EVERY, seed: int = defaults.SEED, backend: str = "numpy",
               dtype=np.float32, store: ChunkStore | None = None, tf32: bool = False,
               oversample: int = defaults.OVERSAMPLE, tol: float | None = defaults.TOL, solver: str = defaults.SOLVER,
-              merge: str = defaults.MERGE, coordinates: bool = False, checkpoint=None):
+              merge: str = defaults.MERGE, coordinates: bool = False, checkpoint=None, blas_threads: int | None = None):
     """Pass 1: one ``empca-block`` task per block and a tree of merges over them (task prefixes
     ``merge-one``, ``merge-two``, ... by level; ``merge-chain`` in the sequential order).
 
@@ -251,6 +262,9 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defa
     checkpoint : btfdist.runtime.checkpoint.Checkpoint, optional
         Where block eigenspaces and tree nodes are saved, and loaded from when an earlier run saved them
         (the tree merge order and V by projection only: a one-pass run keeps block coordinates in memory).
+    blas_threads : int, optional
+        BLAS threads of every task (:func:`btfdist.linalg.threads.limit_blas`): its share of its host's cores.
+        None leaves the workers' setting as it is.
 
     Returns
     -------
@@ -278,7 +292,7 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defa
         task = _eigenspace_task if checkpoint is None else checkpoint.saving(_eigenspace_task, name)
         spaces.append(dask.delayed(task, pure=True)(
             _block_data(cube, store, b), b, tuple(row_shape), k, iters, seed, backend, np.dtype(dtype), tf32,
-            oversample, tol, solver, coordinates, dask_key_name=f"empca-block-{token}-{b.index}"))
+            oversample, tol, solver, coordinates, blas_threads, dask_key_name=f"empca-block-{token}-{b.index}"))
     kept = None
     if coordinates:
         outputs = spaces
@@ -289,17 +303,22 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defa
     if merge == "sequential":
         root = spaces[0]
         for j, other in enumerate(spaces[1:]):
-            root = dask.delayed(_merge_task, pure=True)([root, other], keep,
+            root = dask.delayed(_merge_task, pure=True)([root, other], keep, blas_threads,
                                                         dask_key_name=f"merge-chain-{token}-{j}")
     else:
         ranges = {space.key: (b.index, b.index) for space, b in zip(spaces, blocks)}
-        root = _named_tree(spaces, _merge_task, "merge", token, split_every, keep, checkpoint=checkpoint,
+        root = _named_tree(spaces, _merge_task, "merge", token, split_every, keep, blas_threads, checkpoint=checkpoint,
                            ranges=ranges, backend=backend)
     root = dask.delayed(_to_host, pure=True)(root, dask_key_name=f"eigenspace-{token}")
     return root if kept is None else (root, kept)
 
 
-def _project_task(data, block, mean, U, backend, dtype, tf32=False, residuals=False):
+def _project_task(data, block, mean, U, backend, dtype, tf32=False, residuals=False, blas_threads=None):
+    with limit_blas(blas_threads), stage("task", blas=True):
+        return _project(data, block, mean, U, backend, dtype, tf32, residuals)
+
+
+def _project(data, block, mean, U, backend, dtype, tf32, residuals):
     if backend == "cupy":
         set_tf32(tf32)
     with stage("read block"):
@@ -326,7 +345,7 @@ def _shared(value, name):
 def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = defaults.SPLIT_EVERY,
                      backend: str = "numpy",
                      dtype=np.float32, n_components: int | None = None, store: ChunkStore | None = None,
-                     tf32: bool = False, residuals: bool = False):
+                     tf32: bool = False, residuals: bool = False, blas_threads: int | None = None):
     """Pass 2: one ``project`` task per block against the shared ``mean`` and ``U``.
 
     Compute the three results together so each block is read once.
@@ -356,6 +375,8 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = d
         As in :func:`build_fit`.
     residuals : bool, default False
         Also return each texel's squared residual (a fourth value).
+    blas_threads : int, optional
+        As in :func:`build_fit`.
 
     Returns
     -------
@@ -378,7 +399,7 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = d
     u_d = _shared(U, f"merged-basis-{token}")
     outputs = {
         b.index: dask.delayed(_project_task, pure=True, nout=4 if residuals else 3)(
-            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32, residuals,
+            _block_data(cube, store, b), b, mean_d, u_d, backend, np.dtype(dtype), tf32, residuals, blas_threads,
             dask_key_name=f"project-{token}-{b.index}")
         for b in blocks
     }
@@ -388,7 +409,7 @@ def build_projection(cube, blocks: list[Block], mean, U, *, split_every: int = d
               for b in row] for row in block_grid(blocks)]
     W = da.block(tiles)
     rs = [dask.delayed(itemgetter(1))(outputs[b.index], dask_key_name=f"r-{token}-{b.index}") for b in blocks]
-    R = _named_tree(rs, stack_r, "r-merge", token, split_every)
+    R = _named_tree(rs, partial(_limited, stack_r, blas_threads), "r-merge", token, split_every)
     terms = [dask.delayed(itemgetter(2))(outputs[b.index], dask_key_name=f"terms-{token}-{b.index}") for b in blocks]
     total = dask.delayed(lambda ts: reduce(add, ts), pure=True)(terms, dask_key_name=f"error-terms-{token}")
     if not residuals:
@@ -408,7 +429,13 @@ def _residual_map(tiles, places, shape):
     return out
 
 
-def rotate_store(W, rotation):
+def _limited(func, blas_threads, *args):
+    """``func(*args)`` with at most ``blas_threads`` BLAS threads (a small task's body)."""
+    with limit_blas(blas_threads):
+        return func(*args)
+
+
+def rotate_store(W, rotation, blas_threads: int | None = None):
     """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data), one
     ``rotate-v`` task per block of W.
 
@@ -422,6 +449,8 @@ def rotate_store(W, rotation):
         The projections of pass 2.
     rotation : array of shape (k, k)
         :attr:`btfdist.linalg.Projection.rotation`.
+    blas_threads : int, optional
+        As in :func:`build_fit`.
 
     Returns
     -------
@@ -435,19 +464,26 @@ def rotate_store(W, rotation):
     # The rotation may keep fewer columns than W has (a rank chosen by target keeps a prefix).
     # A name of its own per W and rotation: two runs on one client must not share keys.
     name = f"rotate-v-{tokenize(W, rotation)}"
-    layer = {(name, *index): (rotate, (W.name, *index), rotation) for index in np.ndindex(*W.numblocks)}
+    layer = {(name, *index): (_limited, rotate, blas_threads, (W.name, *index), rotation)
+             for index in np.ndindex(*W.numblocks)}
     graph = HighLevelGraph.from_collections(name, layer, dependencies=[W])
     chunks = (*W.chunks[:-1], (rotation.shape[1],))
     return da.Array(graph, name, chunks, meta=W._meta)
 
 
-def _evaluate_task(data, V, mean, U, S, block):
+def _evaluate_task(data, V, mean, U, S, block, blas_threads=None):
+    with limit_blas(blas_threads):
+        return _evaluate(data, V, mean, U, S, block)
+
+
+def _evaluate(data, V, mean, U, S, block):
     m, _ = _load(data, block, "numpy", np.promote_types(data.dtype, np.float32))
     approx = reconstruct(mean, U, S, V.reshape(-1, V.shape[-1]))
     return error_terms(m, approx, mean)
 
 
-def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStore | None = None):
+def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStore | None = None,
+                   blas_threads: int | None = None):
     """The error of ``mean + U diag(S) V^T`` (:func:`btfdist.linalg.reconstruct`) against the cube, one
     ``evaluate-block`` task per block.
 
@@ -467,6 +503,8 @@ def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStor
         The compressed BTF's V.
     store : ChunkStore, optional
         As in :func:`build_fit`.
+    blas_threads : int, optional
+        As in :func:`build_fit`.
 
     Returns
     -------
@@ -479,6 +517,7 @@ def build_evaluate(cube, blocks: list[Block], mean, U, S, V, *, store: ChunkStor
     s_d = _shared(S, f"eval-s-{token}")
     terms = [
         dask.delayed(_evaluate_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, u_d, s_d, b,
+                                                blas_threads,
                                                 dask_key_name=f"evaluate-block-{token}-{b.index}")
         for b in blocks
     ]

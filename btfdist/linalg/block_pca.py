@@ -14,6 +14,7 @@ from ._validation import check_iters, check_matrix, check_oversample, check_rank
 from .eigenspace import Eigenspace
 from .empca import block_eigenspace, products
 from .merge import merge_all, tree_reduce
+from .threads import default_share, limit_blas
 from .project import coordinates_in, finish_pca, project, r_factor, rotate, stack_r
 
 # The defaults and choices of every knob live in btfdist.linalg.defaults.
@@ -256,7 +257,7 @@ def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None 
               iters: int = DEFAULT_ITERS, tol: float | None = DEFAULT_TOL, oversample: int = DEFAULT_OVERSAMPLE,
               keep: int | None = None, merge: str = defaults.MERGE, split_every: int = defaults.SPLIT_EVERY,
               solver: str = defaults.SOLVER, v: str = defaults.V, dtype=None, tf32: bool = False,
-              seed: int = defaults.SEED) -> PCAResult:
+              seed: int = defaults.SEED, blas_threads: int | None = None) -> PCAResult:
     """Truncated PCA of the columns of ``M`` by the block method (EM-PCA per block, merge, project).
 
     Parameters
@@ -294,6 +295,10 @@ def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None 
         CuPy float32 only: the products on TF32 tensor cores.
     seed : int, default 0
         Seeds each block's random start together with the block index.
+    blas_threads : int, optional
+        BLAS threads of the computation (:func:`btfdist.linalg.threads.limit_blas`); default its share
+        (:func:`btfdist.linalg.threads.default_share`): the cores, or inside a task of threads that run at
+        once, the cores over those threads.
 
     Returns
     -------
@@ -312,29 +317,31 @@ def block_pca(M, k: int, *, n_blocks: int | None = None, block_cols: int | None 
     xp = namespace(M)
     if is_cupy(M):
         set_tf32(bool(tf32))
-    try:
-        def block(a, b):
-            return M[:, a:b].astype(compute, copy=False)
+    threads = default_share() if blas_threads is None else int(blas_threads)
+    with limit_blas(threads):
+        try:
+            def block(a, b):
+                return M[:, a:b].astype(compute, copy=False)
 
-        fits = [block_eigenspace(block(a, b), k, opts["iters"], seed, i, oversample=opts["oversample"],
-                                 tol=opts["tol"], solver=opts["solver"], coordinates=opts["v"] == "one-pass",
-                                 column_offset=a)
-                for i, (a, b) in enumerate(bounds)]
-        spaces = [f[0] for f in fits] if opts["v"] == "one-pass" else fits
-        root = reduce_eigenspaces(spaces, opts["keep"], opts["merge"], opts["split_every"])
-        u = leading_basis(root, k, seed)
-        if opts["v"] == "one-pass":
-            projections = [coordinates_in(sp.U, co, sp.mean, root.mean, u) for sp, co in fits]
-        else:
-            projections = [project(block(a, b), root.mean, u, block_index=i) for i, (a, b) in enumerate(bounds)]
-        final = finish_pca(root, u, stack_r([r_factor(w) for w in projections]), compute)
-        V = xp.concatenate([rotate(w, final.rotation) for w in projections], axis=0)
-    finally:
-        if is_cupy(M) and tf32:
-            set_tf32(False)
+            fits = [block_eigenspace(block(a, b), k, opts["iters"], seed, i, oversample=opts["oversample"],
+                                     tol=opts["tol"], solver=opts["solver"], coordinates=opts["v"] == "one-pass",
+                                     column_offset=a)
+                    for i, (a, b) in enumerate(bounds)]
+            spaces = [f[0] for f in fits] if opts["v"] == "one-pass" else fits
+            root = reduce_eigenspaces(spaces, opts["keep"], opts["merge"], opts["split_every"])
+            u = leading_basis(root, k, seed)
+            if opts["v"] == "one-pass":
+                projections = [coordinates_in(sp.U, co, sp.mean, root.mean, u) for sp, co in fits]
+            else:
+                projections = [project(block(a, b), root.mean, u, block_index=i) for i, (a, b) in enumerate(bounds)]
+            final = finish_pca(root, u, stack_r([r_factor(w) for w in projections]), compute)
+            V = xp.concatenate([rotate(w, final.rotation) for w in projections], axis=0)
+        finally:
+            if is_cupy(M) and tf32:
+                set_tf32(False)
     passes = 1 if opts["v"] == "one-pass" else 2
     n_products = sum(products(i, opts["solver"]) for i in root.iterations) / len(bounds) + (passes == 2)
-    opts.update(dtype=compute.name, tf32=bool(tf32), seed=int(seed), n_blocks=len(bounds))
+    opts.update(dtype=compute.name, tf32=bool(tf32), seed=int(seed), n_blocks=len(bounds), blas_threads=threads)
     return PCAResult(mean=root.mean.astype(compute), U=final.U.astype(compute), S=final.S.astype(compute),
                      V=V, energy=float(root.energy), iterations=tuple(root.iterations),
                      products=n_products, passes=passes, options=opts)

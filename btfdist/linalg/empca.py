@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 
 from ._backend import namespace
@@ -135,7 +137,7 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
                      *, oversample: int = defaults.OVERSAMPLE, tol: float | None = defaults.TOL,
                      solver: str = defaults.SOLVER,
                      coordinates: bool = False, column_offset: int = 0, check_finite: bool = True,
-                     overwrite_block: bool = False):
+                     overwrite_block: bool = False, timer=None):
     """Leading eigenspace of one column block, about the block's own mean.
 
     Parameters
@@ -173,6 +175,9 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
     overwrite_block : bool, default False
         Centre ``block`` in place instead of in a copy (saves a block of memory and a pass; the caller must
         own the buffer: it holds the centred block afterwards).
+    timer : callable, optional
+        ``timer(name)`` returns a context manager that times the steps by name ("centre", "E step", "M step",
+        "QR", "Rayleigh-Ritz"), e.g. :func:`btfdist.profiling.stage`; None times nothing.
 
     Returns
     -------
@@ -208,13 +213,15 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
     m, s = block.shape
     c = int(k) + oversample
 
-    mean = xp.mean(block, axis=1, dtype=xp.float64)
-    if overwrite_block:
-        block -= mean.astype(dtype)[:, None]
-        a = block
-    else:
-        a = block - mean.astype(dtype)[:, None]
-    energy = sum_of_squares(a)
+    timer = _no_timer if timer is None else timer
+    with timer("centre"):
+        mean = xp.mean(block, axis=1, dtype=xp.float64)
+        if overwrite_block:
+            block -= mean.astype(dtype)[:, None]
+            a = block
+        else:
+            a = block - mean.astype(dtype)[:, None]
+        energy = sum_of_squares(a)
 
     if min(m, s) <= c or solver == "exact":
         # The block's whole column space fits in c components, or an exact SVD is asked for.
@@ -228,28 +235,45 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
         return (space, u.T.astype(dtype) @ a) if coordinates else space
 
     if solver == "randomized":
-        q = orthonormal_basis(a @ _texel_start(s, c, seed, block_index, xp).astype(dtype))
+        with timer("M step"):
+            start = a @ _texel_start(s, c, seed, block_index, xp).astype(dtype)
     else:
-        q = orthonormal_basis(random_start(m, c, seed, block_index, xp))
+        start = random_start(m, c, seed, block_index, xp)
+    with timer("QR"):
+        q = orthonormal_basis(start)
     watch = min(int(k), c)
     previous = None
     used = 0
     while True:
-        x = q.astype(dtype).T @ a                      # E step, C^T C = I:    c x s
+        with timer("E step"):
+            x = q.astype(dtype).T @ a                  # E step, C^T C = I:    c x s
         if used == iters:
             break
-        qx, r = xp.linalg.qr(x.T.astype(xp.float64))   # rows of X orthonormal: s x c
+        with timer("QR"):
+            qx, r = xp.linalg.qr(x.T.astype(xp.float64))   # rows of X orthonormal: s x c
         if tol:
-            ur, _, _ = xp.linalg.svd(r.T)              # x = ur diag(.) (..): Ritz vectors of q are q ur
-            ritz = q @ ur[:, :watch]
-            if previous is not None and subspace_sine(previous, ritz) <= tol:
+            with timer("stopping rule"):
+                ur, _, _ = xp.linalg.svd(r.T)          # x = ur diag(.) (..): Ritz vectors of q are q ur
+                ritz = q @ ur[:, :watch]
+                stop = previous is not None and subspace_sine(previous, ritz) <= tol
+                previous = ritz
+            if stop:
                 break
-            previous = ritz
-        q = orthonormal_basis(a @ qx.astype(dtype))    # M step, X X^T = I:    m x c
+        with timer("M step"):
+            y = a @ qx.astype(dtype)                   # M step, X X^T = I:    m x c
+        with timer("QR"):
+            q = orthonormal_basis(y)
         used += 1
-    up, sp = left_singular(x)                          # x is the projection Q^T A
-    space = Eigenspace(n=s, mean=mean, U=q @ up, S=sp, energy=energy, iterations=(used,))
+    with timer("Rayleigh-Ritz"):
+        up, sp = left_singular(x)                      # x is the projection Q^T A
+        u = q @ up
+    space = Eigenspace(n=s, mean=mean, U=u, S=sp, energy=energy, iterations=(used,))
     return (space, up.T.astype(dtype) @ x) if coordinates else space
+
+
+@contextlib.contextmanager
+def _no_timer(name):
+    yield
 
 
 def products(iterations: int, solver: str = defaults.SOLVER) -> int:

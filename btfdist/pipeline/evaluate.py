@@ -201,7 +201,8 @@ def evaluate_pca(ds: xr.Dataset, comp: xr.Dataset, client, *, store=None, block_
                    f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
     # graph keys, as in compress: recomputed if the workers holding them die
     if plots is None:
-        terms, prefix = build_evaluate(cube, blocks, mean, U, S, V, store=store), "evaluate-block"
+        terms, prefix = build_evaluate(cube, blocks, mean, U, S, V, store=store,
+                                       blas_threads=res.blas_threads), "evaluate-block"
     else:
         terms, prefix = build_diagnostics(cube, blocks, mean, U, S, V, store=store), "diagnose-block"
     (total,), seconds = _progress.compute(client, [terms], label="evaluate", prefix=prefix, n_blocks=len(blocks),

@@ -146,7 +146,7 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
                    f"a block of {largest} texels x {m} rows ({dtype.name}, {HOST_COPIES} copies)")
     params = {**options.parameters(), "block_cols": block_cols, "n_blocks": len(blocks),
               "largest_block_cols": largest, "backend": backend,
-              "reader": "chunks" if store is not None else "zarr"}
+              "reader": "chunks" if store is not None else "zarr", "blas_threads": res.blas_threads}
     one_pass = options.v == "one-pass"
     run = dict(n_blocks=len(blocks), block_bytes=n * m * cube.dtype.itemsize / len(blocks), show=progress,
                pause_timeout=pause_timeout)
@@ -155,7 +155,8 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     fit = build_fit(cube, blocks, inputs.row_shape, k=k, iters=options.iters, keep=keep,
                     split_every=options.split_every, seed=options.seed, backend=backend, dtype=dtype,
                     store=store, tf32=options.tf32, oversample=options.oversample, tol=options.tol,
-                    solver=options.solver, merge=options.merge, coordinates=one_pass, checkpoint=ckpt)
+                    solver=options.solver, merge=options.merge, coordinates=one_pass, checkpoint=ckpt,
+                    blas_threads=res.blas_threads)
     from dask.utils import key_split
 
     tasks = [key_split(key) for key in _progress.graph_of([fit])]
@@ -179,7 +180,7 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     # is then recomputed from the graph instead of failing the pass ("already forgotten").
     W, R, terms, resid = build_projection(cube, blocks, root.mean, basis, split_every=options.split_every,
                                           backend=backend, dtype=dtype, n_components=k_project, store=store,
-                                          tf32=options.tf32, residuals=True)
+                                          tf32=options.tf32, residuals=True, blas_threads=res.blas_threads)
     if scratch is None:
         # W comes to this process with R and the terms, from the same project tasks (one graph: a
         # persisted W could release the project results before a second compute asks for them).
@@ -198,7 +199,7 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     report = choice.report
     report["computed_in"] = "pass 2 (residual of the projection on U, per block)"
     bytes_read = int(cube.nbytes) if crop is None else crop.bytes_read(store, blocks, ds)
-    return Factorization(U=final.U, S=final.S, V=rotate_store(W, final.rotation), mean=root.mean,
+    return Factorization(U=final.U, S=final.S, V=rotate_store(W, final.rotation, res.blas_threads), mean=root.mean,
                          timings={"pass1_fit": t_fit, "pass2_project": t_proj}, passes=2,
                          bytes_read=2 * bytes_read, report=report, rank_selection=choice.record, **common)
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 import math
+import os
+import socket
 import time
 from dataclasses import dataclass
 from distributed import Client
@@ -17,6 +19,53 @@ def _gpu_memory():
         return int(cupy.cuda.runtime.memGetInfo()[1]) if cupy.cuda.runtime.getDeviceCount() else None
     except Exception:  # no cupy, no driver: a CPU worker
         return None
+
+
+def _worker_facts():
+    """(GPU memory or None, cores this worker process may use, host name, process id): what a run asks of
+    each worker."""
+    from ..linalg.threads import available_cores
+
+    return _gpu_memory(), available_cores(), socket.gethostname(), os.getpid()
+
+
+def blas_share(info: dict, facts: dict) -> int:
+    """BLAS threads per task: the smallest, over hosts, of the host's cores over the worker threads it runs.
+
+    Parameters
+    ----------
+    info : dict
+        The scheduler's worker info (``client.scheduler_info()["workers"]``), by address.
+    facts : dict
+        ``(gpu_memory, cores, host, pid)`` of each worker, by address (workers missing here count as on a
+        host of their own with one core per thread).
+
+    Returns
+    -------
+    int
+        At least 1.
+
+    Examples
+    --------
+    Two single-threaded workers of a 2-core laptop, and one worker of 2 threads:
+
+    >>> two = {"tcp://a:1": {"nthreads": 1}, "tcp://a:2": {"nthreads": 1}}
+    >>> blas_share(two, {"tcp://a:1": (None, 2, "a", 7), "tcp://a:2": (None, 2, "a", 7)})
+    1
+    >>> blas_share({"tcp://a:1": {"nthreads": 1}}, {"tcp://a:1": (None, 2, "a", 7)})
+    2
+    """
+    from ..linalg.threads import share
+
+    hosts: dict[str, list] = {}
+    for addr, w in info.items():
+        fact = facts.get(addr)
+        host = fact[2] if fact else addr
+        cores = fact[1] if fact else (w.get("nthreads") or 1)
+        entry = hosts.setdefault(host, [0, 0])
+        entry[0] += w.get("nthreads") or 1
+        entry[1] = max(entry[1], cores)
+    return min(share(cores, threads) for threads, cores in hosts.values()) if hosts else 1
 
 
 def pause_fraction() -> float:
@@ -62,6 +111,10 @@ class WorkerResources:
         :func:`pause_fraction`.
     tightest : str
         Address of the worker with least available memory.
+    blas_threads : int
+        BLAS threads per task (:func:`blas_share`).
+    in_process : bool
+        Whether the workers run in this process (an in-process cluster: threads, no worker processes).
     """
 
     memory_limit: int | None
@@ -72,6 +125,8 @@ class WorkerResources:
     gpu_memory: int | None
     fraction: float
     tightest: str
+    blas_threads: int = 1
+    in_process: bool = False
 
     def check_fits(self, task_bytes: float, what: str) -> None:
         """Raise unless ``threads`` tasks of ``task_bytes`` each fit in :attr:`available`.
@@ -142,7 +197,8 @@ def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
     # A worker already past its pause threshold runs nothing, client.run included: the caller's
     # check_fits fails on it, so do not ask it for its GPU.
     starved = limited and room[tightest] <= 0
-    gpus = [] if starved else [g for g in client.run(_gpu_memory).values() if g]
+    facts = {} if starved else client.run(_worker_facts)
+    gpus = [fact[0] for fact in facts.values() if fact[0]]
     return WorkerResources(
         memory_limit=min(limits) if all(limits) else None,
         available=room[tightest] if limited else None,
@@ -152,6 +208,8 @@ def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
         gpu_memory=min(gpus) if gpus else None,
         fraction=fraction,
         tightest=tightest,
+        blas_threads=blas_share(info, facts),
+        in_process=bool(facts) and all(fact[2:] == (socket.gethostname(), os.getpid()) for fact in facts.values()),
     )
 
 
