@@ -46,6 +46,11 @@ class Plan:
     method: methods.Method
     cluster: dict
 
+    @property
+    def data_bytes(self) -> int:
+        """Bytes of raw data one pass reads (the cropped cube in the store's dtype)."""
+        return int(self.inputs.cube.nbytes)
+
     def run(self, client, *, progress: bool = False) -> xr.Dataset:
         """Run the method on ``client``.
 
@@ -150,7 +155,7 @@ def compress(source, out=None, *, client=None, cluster: dict | None = None, prog
     ...     ds = btfdist.compress("raw.zarr", "out.zarr", k=120)
     """
     plan = check_compress_inputs(source, out, config_file=config_file, cluster=cluster, **options)
-    with use_client(client, plan.cluster) as cl:
+    with use_client(client, plan.cluster, plan.data_bytes) as cl:
         return plan.run(cl, progress=progress)
 
 

@@ -31,7 +31,11 @@ import yaml
 from .errors import ConfigError
 from .linalg import defaults as numerics
 from .linalg._validation import ITERS_REASON
-from .model.percolor import COLOR_MODELS
+
+#: The colour models of ``compress.color``: the keys of :data:`btfdist.model.percolor.COLOR_MODELS` (a test
+#: keeps them equal), spelled here so that the options table, and with it every command's ``--help``,
+#: loads without the data model (xarray, dask.array).
+COLOR_MODEL_NAMES = ("ycocg", "ycbcr")
 
 ENV_PREFIX = "BTFDIST_"
 
@@ -172,7 +176,7 @@ OPTIONS: dict[str, dict[str, Option]] = {
                         help="Only these views, e.g. 0:10,20 (every chunk holds all directions: saves compute, "
                              "not reads)."),
         "lights": Option("selection", nullable=True, help="Only these lights, e.g. 0:40."),
-        "color": Option(str, nullable=True, choices=tuple(COLOR_MODELS),
+        "color": Option(str, nullable=True, choices=COLOR_MODEL_NAMES,
                         help="Decorrelate the colour first (the per-channel method); luma gets k components, "
                              "each chroma channel chroma-k."),
         "chroma-k": Option(int, nullable=True, minimum=1,
@@ -206,6 +210,10 @@ OPTIONS: dict[str, dict[str, Option]] = {
                       help="LocalCUDACluster: one worker per GPU, CuPy blocks (needs btfdist[gpu])."),
         "timeout": Option(float, minimum=0, exclusive=True, default=10.0,
                           help="Seconds to wait for a scheduler before failing."),
+        "local-workers": Option(str, choices=("auto", "threads", "processes"), default="auto",
+                                help="A LocalCluster of one in-process worker with a thread per core, or of worker "
+                                     "processes; auto: threads for data up to 1 GiB per core and a quarter of the "
+                                     "memory, else processes."),
         "progress": Option(bool, default=True, help="Text progress bars on stderr."),
         "host": Option(str, default="127.0.0.1",
                        help="Interface a LocalCluster's scheduler and workers listen on; 0.0.0.0: every "

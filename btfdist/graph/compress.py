@@ -19,7 +19,8 @@ from ..linalg._validation import first_non_finite
 from ..linalg.threads import limit_blas
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
-from ..linalg.empca import sum_of_squares
+from ..linalg.empca import column_sums_of_squares, sum_of_squares
+from ..linalg.empca import peak as largest_magnitude
 from .blocks import Block, block_grid
 from ..linalg import defaults
 
@@ -104,15 +105,13 @@ def _eigenspace(data, block, row_shape, k, iters, seed, backend, dtype, tf32, ov
             return block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
                                     solver=solver, check_finite=False, overwrite_block=owned, timer=timer)
         # V in one pass: what the end needs of this block, taken while it is in memory (before centring).
-        xp = namespace(matrix)
         data_sq = float(sum_of_squares(matrix))
-        peak = float(xp.max(xp.abs(matrix)))
+        peak = largest_magnitude(matrix)
         space, coords = block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
                                          solver=solver, coordinates=True, check_finite=False, overwrite_block=owned,
                                          timer=timer)
         centred = matrix if owned else matrix - space.mean.astype(matrix.dtype)[:, None]
-        column_sq = xp.concatenate([xp.sum(xp.square(centred[:, j:j + 4096]), axis=0, dtype=xp.float64)
-                                    for j in range(0, centred.shape[1], 4096)])
+        column_sq = column_sums_of_squares(centred)
         return space, (_to_host(space), to_numpy(coords), to_numpy(column_sq), data_sq, peak)
 
 

@@ -59,11 +59,58 @@ def sum_of_squares(a, width: int = 4096):
         The sum of squares, float64 (a 0-d array of ``a``'s namespace; 0 for no columns).
     """
     xp = namespace(a)
+    if xp is np:   # products summed in float64 as they are made: no squared copy of the slab
+        return sum(np.einsum("ij,ij->", a[:, j:j + width], a[:, j:j + width], dtype=np.float64)
+                   for j in range(0, a.shape[1], width))
     return sum(xp.sum(xp.square(a[:, j:j + width]), dtype=xp.float64) for j in range(0, a.shape[1], width))
 
 
+def column_sums_of_squares(a, width: int = 4096):
+    """||a_j||^2 of every column, float64, a slab of columns at a time.
+
+    Parameters
+    ----------
+    a : array of shape (m, n)
+        NumPy or CuPy.
+    width : int
+        Columns per slab.
+
+    Returns
+    -------
+    array of shape (n,)
+        float64, on ``a``'s device.
+    """
+    xp = namespace(a)
+    if xp is np:
+        return np.einsum("ij,ij->j", a, a, dtype=np.float64)
+    return xp.concatenate([xp.sum(xp.square(a[:, j:j + width]), axis=0, dtype=xp.float64)
+                           for j in range(0, a.shape[1], width)] or [xp.zeros(0)])
+
+
+def peak(a) -> float:
+    """``max |a|`` without an absolute-value copy of ``a`` (0 for an empty array).
+
+    Parameters
+    ----------
+    a : array
+        NumPy or CuPy.
+
+    Returns
+    -------
+    float
+    """
+    if a.size == 0:
+        return 0.0
+    return max(float(a.max()), -float(a.min()))
+
+
+#: Largest estimated condition number for which :func:`orthonormal_basis` uses CholeskyQR2.
+CHOLESKY_QR_COND = 1e4
+
+
 def orthonormal_basis(a):
-    """Orthonormal basis (Householder QR, float64) of the columns of a tall ``a``.
+    """Orthonormal basis (float64) of the columns of a tall ``a``: CholeskyQR2 where ``a`` is well
+    conditioned, else Householder QR.
 
     Never NaN, even for a rank-deficient or zero ``a`` (the extra columns are then arbitrary but orthonormal).
 
@@ -75,10 +122,45 @@ def orthonormal_basis(a):
     Returns
     -------
     array of shape (m, c)
-        Q of the reduced QR, float64.
+        Orthonormal columns spanning those of ``a``, float64.
+
+    Notes
+    -----
+    CholeskyQR2 (Fukaya et al. 2014; Yamamoto et al. 2015) orthonormalizes twice through the Cholesky factor
+    of the c x c Gram matrix: two matrix products over ``a`` instead of LAPACK's Householder panels, which for
+    the m x (k + p) bases of EM-PCA took twice as long. Its orthogonality is at rounding level when
+    ``8 cond(a)^2 (m c + c (c + 1)) eps <= 1``; the condition is estimated from the first Cholesky factor
+    (the ratio of its extreme diagonal entries, a lower bound), and a basis above :data:`CHOLESKY_QR_COND`
+    or whose Gram matrix is not positive definite in float64 is made by Householder QR instead, so the
+    result is orthonormal to rounding either way.
     """
     xp = namespace(a)
-    q, _ = xp.linalg.qr(a.astype(xp.float64, copy=False))
+    a = a.astype(xp.float64, copy=False)
+    m, c = a.shape
+    if c and m >= c:
+        q = _cholesky_qr2(a, xp)
+        if q is not None:
+            return q
+    q, _ = xp.linalg.qr(a)
+    return q
+
+
+def _cholesky_qr2(a, xp):
+    """CholeskyQR2 of a tall float64 ``a``, or None where it would not be orthonormal to rounding."""
+    m, c = a.shape
+    limit = min(CHOLESKY_QR_COND, (8 * (m * c + c * (c + 1)) * float(np.finfo(np.float64).eps)) ** -0.5)
+    q = a
+    for sweep in range(2):
+        gram = q.T @ q
+        try:
+            low = xp.linalg.cholesky(gram)
+        except Exception:   # numpy.linalg.LinAlgError; CuPy returns NaN instead
+            return None
+        diag = xp.abs(xp.diagonal(low))
+        top, bottom = float(diag.max()), float(diag.min())
+        if not (bottom > 0 and top / bottom <= limit):   # also catches NaN from CuPy
+            return None
+        q = q @ xp.linalg.inv(low).T
     return q
 
 

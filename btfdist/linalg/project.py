@@ -6,9 +6,12 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from ._backend import eps, namespace, svd_flip
 from ._validation import check_matrix
-from .empca import sum_of_squares
+from .empca import column_sums_of_squares, sum_of_squares
+from .empca import peak as largest_magnitude
 from .metrics import ErrorTerms
 
 
@@ -107,20 +110,19 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
     a = _centred(block, mean)
     u = U.astype(block.dtype)
     W = a.T @ u
-    # Slabs of columns keep the temporaries small (the block itself dominates a worker's memory).
-    col_sq = xp.empty(block.shape[1], dtype=xp.float64)
+    col_sq = column_sums_of_squares(a)
+    # Slabs of columns keep the temporary residual small (the block itself dominates a worker's memory).
+    slab = SLAB if xp is not np else RESIDUAL_SLAB
     resid = xp.empty(block.shape[1], dtype=xp.float64)
-    for j in range(0, block.shape[1], SLAB):
-        slab = a[:, j:j + SLAB]
-        col_sq[j:j + SLAB] = xp.sum(xp.square(slab), axis=0, dtype=xp.float64)
-        resid[j:j + SLAB] = xp.sum(xp.square(slab - u @ W[j:j + SLAB].T), axis=0, dtype=xp.float64)
+    for j in range(0, block.shape[1], slab):
+        resid[j:j + slab] = column_sums_of_squares(a[:, j:j + slab] - u @ W[j:j + slab].T)
     terms = ErrorTerms(
         n_columns=int(block.shape[1]), n_rows=int(block.shape[0]),
         sum_column_rmse=float(xp.sum(xp.sqrt(resid / block.shape[0]))),
         residual_sq=float(xp.sum(resid)),
         data_sq=float(sum_of_squares(block)),
         centred_sq=float(xp.sum(col_sq)),
-        peak=float(xp.max(xp.abs(block))),
+        peak=largest_magnitude(block),
     )
     if return_residuals:
         return W, terms, resid
@@ -164,6 +166,7 @@ def stack_r(factors):
 
 RANK_TOL = 8.0
 SLAB = 4096  # columns per slab when temporaries would otherwise be the size of a block
+RESIDUAL_SLAB = 512  # columns per slab of the residual on the host (its temporary stays in the caches)
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from ..model.compressed import KIND_PCA, build_compressed
 from ..pipeline.evaluate import evaluate_pca
 from ..pipeline.pca import run_pca
 from ..pipeline.record import output_attrs
+from ..profiling import stage
 from ..runtime.checkpoint import DiscardOnBadInput
 from ..runtime.writes import on_client
 from .registry import Method, register_method
@@ -98,11 +99,12 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
                 return result
 
             def before_commit(path):
-                check_written_v(path, np.asarray(fac.S), fac.dtype)
+                with stage("client: V read back and checked"):
+                    check_written_v(path, np.asarray(fac.S), fac.dtype)
                 finish_timings(path, t2, fac.started)
 
             # Unfused, V's tasks keep their rotate-v prefix on the dashboard (da.store fuses its sources).
-            with dask.config.set({"optimization.fuse.active": False}):
+            with dask.config.set({"optimization.fuse.active": False}), stage("client: output write (V, U, S, mean)"):
                 write_compressed(result, out, overwrite=options.overwrite, inputs=[inputs.source],
                                  before_commit=before_commit, compute_with=on_client(client))
             if fac.checkpoint is not None:   # committed: nothing left to resume

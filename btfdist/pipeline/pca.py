@@ -18,6 +18,7 @@ from ..graph import build_fit, build_projection, plan_blocks, rotate_store
 from ..graph.blocks import HOST_COPIES, auto_block_columns
 from ..linalg import finish_pca, leading_basis, products
 from ..linalg.project import one_pass_projections, r_factor, rotate, stack_r
+from ..profiling import stage
 from ..runtime import progress as _progress
 from ..runtime.checkpoint import DiscardOnBadInput, source_fingerprint
 from ..runtime.resources import worker_resources
@@ -79,6 +80,25 @@ class Factorization:
     started: float = 0.0
 
 
+def cluster_record(client, res) -> dict:
+    """What ran the tasks, for attrs: the shape a local cluster was started with (and why,
+    :mod:`btfdist.runtime.shape`) or "given client", with the workers and threads found.
+
+    Parameters
+    ----------
+    client : distributed.Client
+    res : btfdist.runtime.resources.WorkerResources
+
+    Returns
+    -------
+    dict
+    """
+    record = dict(getattr(client, "btfdist_cluster", None)
+                  or {"kind": "given client", "reason": "a client given, or the current one"})
+    record.update(n_workers=res.n_workers, total_threads=res.total_threads, in_process=res.in_process)
+    return record
+
+
 def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: float | None = None,
             scratch=None, guard=None) -> Factorization:
     """The block method on ``inputs`` with ``options`` on ``client``: passes 1 and 2 (or one pass).
@@ -122,7 +142,8 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     dtype = np.dtype(options.dtype)
     ckpt = inputs.checkpoint
 
-    res = worker_resources(client)
+    with stage("client: worker resources"):
+        res = worker_resources(client)
     backend = options.backend or ("cupy" if res.gpu_memory else "numpy")
     block_cols = options.block_cols or auto_block_columns(
         m, k, dtype.itemsize, res.memory_limit, res.threads, res.gpu_memory, n_columns=n,
@@ -146,17 +167,19 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
                    f"a block of {largest} texels x {m} rows ({dtype.name}, {HOST_COPIES} copies)")
     params = {**options.parameters(), "block_cols": block_cols, "n_blocks": len(blocks),
               "largest_block_cols": largest, "backend": backend,
-              "reader": "chunks" if store is not None else "zarr", "blas_threads": res.blas_threads}
+              "reader": "chunks" if store is not None else "zarr", "blas_threads": res.blas_threads,
+              "cluster": cluster_record(client, res)}
     one_pass = options.v == "one-pass"
     run = dict(n_blocks=len(blocks), block_bytes=n * m * cube.dtype.itemsize / len(blocks), show=progress,
                pause_timeout=pause_timeout)
 
     t0 = time.perf_counter()
-    fit = build_fit(cube, blocks, inputs.row_shape, k=k, iters=options.iters, keep=keep,
-                    split_every=options.split_every, seed=options.seed, backend=backend, dtype=dtype,
-                    store=store, tf32=options.tf32, oversample=options.oversample, tol=options.tol,
-                    solver=options.solver, merge=options.merge, coordinates=one_pass, checkpoint=ckpt,
-                    blas_threads=res.blas_threads)
+    with stage("client: build graphs"):
+        fit = build_fit(cube, blocks, inputs.row_shape, k=k, iters=options.iters, keep=keep,
+                        split_every=options.split_every, seed=options.seed, backend=backend, dtype=dtype,
+                        store=store, tf32=options.tf32, oversample=options.oversample, tol=options.tol,
+                        solver=options.solver, merge=options.merge, coordinates=one_pass, checkpoint=ckpt,
+                        blas_threads=res.blas_threads)
     from dask.utils import key_split
 
     tasks = [key_split(key) for key in _progress.graph_of([fit])]
@@ -192,9 +215,10 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
         (_, R_val, terms_val, resid_val), t_proj = _progress.compute(
             client, [w_write, R, terms, resid], label="pass 2", prefix="project", **run)
         W = da.from_zarr(str(scratch.path))
-    final = finish_pca(root, basis, R_val, dtype, data_norm=math.sqrt(terms_val.data_sq))
-    # Every prefix's error from W and each texel's residual (no data read), then the rank delivered.
-    choice = targets.rank_from_pass2(client, W, resid_val, final, terms_val, target, k_estimate, k)
+    with stage("client: finish (S, V rotation, every prefix's error)"):
+        final = finish_pca(root, basis, R_val, dtype, data_norm=math.sqrt(terms_val.data_sq))
+        # Every prefix's error from W and each texel's residual (no data read), then the rank delivered.
+        choice = targets.rank_from_pass2(client, W, resid_val, final, terms_val, target, k_estimate, k)
     final = targets.truncate(final, choice.k)
     report = choice.report
     report["computed_in"] = "pass 2 (residual of the projection on U, per block)"

@@ -146,6 +146,7 @@ class Checkpoint:
         space : btfdist.linalg.Eigenspace
         """
         from ..linalg._backend import to_numpy
+        from ..profiling import stage
 
         # A worker whose file system is not this process's makes its own folder: the run then fails where the
         # output is checked (btfdist.io.compressed.check_written_v), with the reason.
@@ -153,10 +154,11 @@ class Checkpoint:
         path = self.folder / f"{name}.npz"
         temporary = path.with_name(f"{name}.tmp-{uuid.uuid4().hex}.npz")
         try:
-            np.savez(temporary, n=np.asarray(space.n), mean=to_numpy(space.mean), U=to_numpy(space.U),
-                     S=to_numpy(space.S), energy=np.asarray(float(to_numpy(space.energy))),
-                     iterations=np.asarray(space.iterations, dtype=np.int64))
-            os.replace(temporary, path)
+            with stage("checkpoint write"):
+                np.savez(temporary, n=np.asarray(space.n), mean=to_numpy(space.mean), U=to_numpy(space.U),
+                         S=to_numpy(space.S), energy=np.asarray(float(to_numpy(space.energy))),
+                         iterations=np.asarray(space.iterations, dtype=np.int64))
+                os.replace(temporary, path)
         except BaseException:   # a full disk: no half file stays behind
             temporary.unlink(missing_ok=True)
             raise

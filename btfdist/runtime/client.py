@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import json
 import multiprocessing
-import os
 from pathlib import Path
 
 from distributed import Client, LocalCluster
@@ -49,7 +48,8 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
                 memory_limit="auto", scheduler: str | None = None, scheduler_file: str | None = None,
                 gpu: bool = False, timeout: float = 10, dashboard: bool = True, host: str = "127.0.0.1",
                 dashboard_address: str | None = None, jobqueue: dict | None = None,
-                tls_ca_file: str | None = None, tls_cert: str | None = None, tls_key: str | None = None) -> Client:
+                tls_ca_file: str | None = None, tls_cert: str | None = None, tls_key: str | None = None,
+                local_workers: str = "auto", data_bytes: int | None = None) -> Client:
     """Start or connect to a cluster and return a client: the one place where btfdist makes a client.
 
     Every argument is checked against :data:`btfdist.config.OPTIONS` (as the ``cluster`` section) first.
@@ -81,11 +81,18 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
     tls_ca_file, tls_cert, tls_key : str, optional
         TLS files (:func:`security_from`): a ``tls://`` scheduler, or a local or jobqueue cluster that speaks
         TLS.
+    local_workers : {"auto", "threads", "processes"}, default "auto"
+        A LocalCluster of one in-process worker of threads or of worker processes; "auto" chooses from
+        ``data_bytes``, the cores and the memory (:func:`btfdist.runtime.shape.local_shape`).
+    data_bytes : int, optional
+        Bytes of raw data the run reads in a pass (for "auto"; None: worker processes).
 
     Returns
     -------
     distributed.Client
-        Connected to the scheduler given, or to a cluster started here (closed by :func:`close_client`).
+        Connected to the scheduler given, or to a cluster started here (closed by :func:`close_client`). A
+        LocalCluster's client carries its :class:`~btfdist.runtime.shape.ClusterShape` record as
+        ``btfdist_cluster`` (what the run records in attrs).
 
     Raises
     ------
@@ -102,7 +109,7 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
                           "memory-limit": memory_limit, "scheduler": scheduler, "scheduler-file": scheduler_file,
                           "gpu": gpu, "timeout": timeout, "host": host, "dashboard-address": dashboard_address,
                           "jobqueue": jobqueue, "tls-ca-file": tls_ca_file, "tls-cert": tls_cert,
-                          "tls-key": tls_key}},
+                          "tls-key": tls_key, "local-workers": local_workers}},
              "make_client")
     if scheduler and scheduler_file:
         raise ValueError("give --scheduler or --scheduler-file, not both")
@@ -147,37 +154,76 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
         cluster = LocalCUDACluster(memory_limit=memory_limit, dashboard_address=address, host=host,
                                    threads_per_worker=threads_per_worker or GPU_THREADS_PER_WORKER, **protocol)
     else:
+        shape = local_cluster_shape(data_bytes, memory_limit, workers, threads_per_worker, local_workers)
         kwargs = {}
-        if workers is not None:
-            kwargs["n_workers"] = workers
-        if threads_per_worker is not None:
-            kwargs["threads_per_worker"] = threads_per_worker
-        elif workers is not None:
-            kwargs["threads_per_worker"] = max(1, (os.cpu_count() or 1) // workers)
-        cluster = LocalCluster(memory_limit=memory_limit, dashboard_address=address, host=host, processes=True,
-                               **kwargs, **protocol)
+        if shape.workers is not None:
+            kwargs["n_workers"] = shape.workers
+        if shape.threads_per_worker is not None:
+            kwargs["threads_per_worker"] = shape.threads_per_worker
+        cluster = LocalCluster(memory_limit=memory_limit, dashboard_address=address, host=host,
+                               processes=shape.processes, **kwargs, **protocol)
+        client = Client(cluster, security=security)
+        client.btfdist_cluster = shape.record()
+        return client
     return Client(cluster, security=security)
+
+
+def local_cluster_shape(data_bytes, memory_limit, workers, threads_per_worker, local_workers="auto"):
+    """The :class:`~btfdist.runtime.shape.ClusterShape` of a LocalCluster for these ``cluster`` options.
+
+    Parameters
+    ----------
+    data_bytes : int or None
+        Bytes of raw data a pass reads.
+    memory_limit : str, int or None
+        ``cluster.memory-limit`` ("auto": the machine's available memory counts).
+    workers, threads_per_worker : int or None
+        As given.
+    local_workers : {"auto", "threads", "processes"}
+        ``cluster.local-workers``.
+
+    Returns
+    -------
+    btfdist.runtime.shape.ClusterShape
+    """
+    from ..linalg.threads import available_cores
+    from .shape import local_shape
+
+    memory = None
+    if memory_limit not in (None, "auto", 0):
+        from dask.utils import parse_bytes
+
+        memory = parse_bytes(memory_limit) * (workers or 1)
+    elif memory_limit == "auto":
+        import psutil
+
+        memory = psutil.virtual_memory().available
+    return local_shape(data_bytes=data_bytes, cores=available_cores(), memory=memory, mode=local_workers,
+                       workers=workers, threads_per_worker=threads_per_worker)
 
 
 # Keys of the ``cluster`` section that make_client takes (the others: progress, pause-timeout).
 CLIENT_KEYS = ("workers", "threads-per-worker", "memory-limit", "scheduler", "scheduler-file", "gpu", "timeout",
-               "host", "dashboard-address", "jobqueue", "tls-ca-file", "tls-cert", "tls-key")
+               "host", "dashboard-address", "jobqueue", "tls-ca-file", "tls-cert", "tls-key", "local-workers")
 
 
-def client_from_options(options: dict) -> Client:
+def client_from_options(options: dict, data_bytes: int | None = None) -> Client:
     """:func:`make_client` from a resolved ``cluster`` config section (keys as in btfdist.yaml).
 
     Parameters
     ----------
     options : dict
         The section, keys with dashes (``threads-per-worker``); keys not in ``CLIENT_KEYS`` are ignored.
+    data_bytes : int, optional
+        Bytes of raw data a pass reads (a local cluster's shape follows it: :func:`make_client`).
 
     Returns
     -------
     distributed.Client
         As :func:`make_client` returns it.
     """
-    return make_client(**{key.replace("-", "_"): options[key] for key in CLIENT_KEYS if key in options})
+    return make_client(**{key.replace("-", "_"): options[key] for key in CLIENT_KEYS if key in options},
+                       data_bytes=data_bytes)
 
 
 def close_client(client: Client) -> None:
@@ -197,7 +243,7 @@ def close_client(client: Client) -> None:
 
 
 @contextlib.contextmanager
-def use_client(client: Client | None, options: dict):
+def use_client(client: Client | None, options: dict, data_bytes: int | None = None):
     """Context manager: ``client`` if given, else the current client, else a new one from ``options``.
 
     Parameters
@@ -206,6 +252,8 @@ def use_client(client: Client | None, options: dict):
         A client to use as it is.
     options : dict
         The resolved ``cluster`` section, for :func:`client_from_options`.
+    data_bytes : int, optional
+        Bytes of raw data a pass reads, for the shape of a new local cluster.
 
     Yields
     ------
@@ -217,7 +265,7 @@ def use_client(client: Client | None, options: dict):
     if client is not None:
         yield client
         return
-    made = client_from_options(options)
+    made = client_from_options(options, data_bytes)
     try:
         yield made
     finally:

@@ -115,6 +115,8 @@ class WorkerResources:
         BLAS threads per task (:func:`blas_share`).
     in_process : bool
         Whether the workers run in this process (an in-process cluster: threads, no worker processes).
+    n_workers : int
+        Workers of the cluster.
     """
 
     memory_limit: int | None
@@ -127,6 +129,7 @@ class WorkerResources:
     tightest: str
     blas_threads: int = 1
     in_process: bool = False
+    n_workers: int = 1
 
     def check_fits(self, task_bytes: float, what: str) -> None:
         """Raise unless ``threads`` tasks of ``task_bytes`` each fit in :attr:`available`.
@@ -210,6 +213,7 @@ def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
         tightest=tightest,
         blas_threads=blas_share(info, facts),
         in_process=bool(facts) and all(fact[2:] == (socket.gethostname(), os.getpid()) for fact in facts.values()),
+        n_workers=len(info),
     )
 
 
