@@ -53,20 +53,31 @@ _COMPRESS_OPTIONS = [
 @click.argument("out", type=click.Path(file_okay=False), required=False)
 @(lambda func: _apply(_COMPRESS_OPTIONS, func))
 @cluster_options
-def compress(raw, out, as_json, config_file, verbose, workers, threads_per_worker, memory_limit, scheduler,
-             scheduler_file, gpu, timeout, **options):
+def compress(raw, out, as_json, config_file, verbose, workers, threads_per_worker, local_workers, memory_limit,
+             scheduler, scheduler_file, gpu, timeout, **options):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW; one with --v one-pass).
 
     With --config FILE, RAW and OUT may come from the file's job section (job.input, job.output), as
     jobs/compress.py runs it.
     """
-    from ..api import check_compress_inputs
+    from ..io.chunks import stored_nbytes
 
     raw, out = job_paths(raw, out, config_file)
-    cluster = dict(workers=workers, threads_per_worker=threads_per_worker, memory_limit=memory_limit,
-                   scheduler=scheduler, scheduler_file=scheduler_file, gpu=gpu, timeout=timeout)
-    plan = check_compress_inputs(raw, out, config_file=config_file, **options)   # before a cluster starts
-    client, progress = start_client(config_file, verbose, **cluster)
+    cluster = dict(workers=workers, threads_per_worker=threads_per_worker, local_workers=local_workers,
+                   memory_limit=memory_limit, scheduler=scheduler, scheduler_file=scheduler_file, gpu=gpu,
+                   timeout=timeout)
+    size = stored_nbytes(raw)   # from the store's metadata: the cluster's shape is known before it is opened
+
+    def check():
+        from ..api import check_compress_inputs
+
+        return check_compress_inputs(raw, out, config_file=config_file, **options)
+
+    if size is None:   # no store there: the check fails, with no cluster started
+        plan = check()
+        client, progress = start_client(config_file, verbose, data_bytes=plan.data_bytes, **cluster)
+    else:   # the cluster starts while the input is opened and checked; a bad input still stops it
+        client, progress, plan = start_client(config_file, verbose, data_bytes=size, meanwhile=check, **cluster)
     try:
         ds = plan.run(client, progress=progress)
     finally:
@@ -93,8 +104,10 @@ def evaluate(raw, compressed, as_json, plots, config_file, verbose, **cluster):
     from ..methods import registered
     from ..pipeline.evaluate import prepare_evaluate
 
+    from ..io.chunks import stored_nbytes
+
     job = prepare_evaluate(raw, compressed, plots=plots, methods=registered())   # before a cluster starts
-    client, progress = start_client(config_file, verbose, **cluster)
+    client, progress = start_client(config_file, verbose, data_bytes=stored_nbytes(raw), **cluster)
     try:
         report = job.run(client, progress=progress,
                          pause_timeout=resolve("cluster", config_file=config_file)["pause-timeout"])

@@ -116,12 +116,14 @@ def cluster_options(func):
     Returns
     -------
     callable
-        ``func`` with the options ``--workers``, ``--threads-per-worker``, ``--memory-limit``, ``--scheduler``,
-        ``--scheduler-file``, ``--gpu``, ``--timeout``, ``--config`` and ``--verbose`` added, in that order.
+        ``func`` with the options ``--workers``, ``--threads-per-worker``, ``--local-workers``,
+        ``--memory-limit``, ``--scheduler``, ``--scheduler-file``, ``--gpu``, ``--timeout``, ``--config`` and
+        ``--verbose`` added, in that order.
     """
     options = [
         option("cluster", "workers"),
         option("cluster", "threads-per-worker"),
+        option("cluster", "local-workers"),
         option("cluster", "memory-limit", metavar="SIZE"),
         option("cluster", "scheduler", metavar="ADDRESS"),
         option("cluster", "scheduler-file", type=click.Path(dir_okay=False)),
@@ -135,7 +137,7 @@ def cluster_options(func):
     return _apply(options, func)
 
 
-def start_client(config_file, verbose=False, **given):
+def start_client(config_file, verbose=False, *, data_bytes=None, meanwhile=None, **given):
     """A client from the cluster options, with the run's log records routed to a file unless ``verbose``.
 
     Parameters
@@ -144,6 +146,13 @@ def start_client(config_file, verbose=False, **given):
         The ``--config`` file.
     verbose : bool, default False
         Keep the log records on stderr.
+    data_bytes : int, optional
+        Bytes of raw data a pass reads: a local cluster is one in-process worker of threads or worker
+        processes by it (:mod:`btfdist.runtime.shape`).
+    meanwhile : callable, optional
+        Work to do while the cluster starts (opening and checking the input), in another thread; its
+        result is returned as a third value. If it raises, the cluster is closed and its error raised (an
+        input error comes before a cluster's).
     **given
         The cluster options given on the command line.
 
@@ -152,17 +161,32 @@ def start_client(config_file, verbose=False, **given):
     client : distributed.Client
     progress : bool
         Whether to draw progress bars (``cluster.progress``).
+    result : object
+        Only with ``meanwhile``: what it returned.
     """
     global _RUN_LOG
     from ..runtime.runlog import RunLog
-    from ..runtime.client import client_from_options, dashboard_link
+    from ..runtime.client import client_from_options, close_client, dashboard_link
     from ..config import resolve
 
     c = resolve("cluster", given, config_file=config_file)
+    job = _Meanwhile(meanwhile) if meanwhile is not None else None
     _RUN_LOG = RunLog(verbose).__enter__()
+    client = None
     try:
-        with _signals_ignored():
-            client = client_from_options(c)
+        try:
+            with _signals_ignored():
+                client = client_from_options(c, data_bytes)
+        except BaseException:
+            if job is not None:
+                job.result()   # an input error is the one to report
+            raise
+        if job is not None:
+            try:
+                result = job.result()
+            except BaseException:
+                close_client(client)
+                raise
         _RUN_LOG.attach(client)
     except BaseException:
         _RUN_LOG.__exit__(*sys.exc_info())
@@ -170,7 +194,29 @@ def start_client(config_file, verbose=False, **given):
     link = dashboard_link(client)
     if link:
         click.echo(f"dashboard: {link}", err=True)
-    return client, c["progress"]
+    return (client, c["progress"]) if job is None else (client, c["progress"], result)
+
+
+class _Meanwhile:
+    """Runs a function in a daemon thread; :meth:`result` waits for it and returns or raises what it did."""
+
+    def __init__(self, func):
+        self._value, self._error = None, None
+        self._thread = threading.Thread(target=self._run, args=(func,), name="btfdist-check-inputs", daemon=True)
+        self._thread.start()
+
+    def _run(self, func):
+        try:
+            self._value = func()
+        except BaseException as exc:   # handed to the main thread
+            self._error = exc
+
+    def result(self):
+        self._thread.join()
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+        return self._value
 
 
 @contextlib.contextmanager

@@ -434,6 +434,23 @@ def _limited(func, blas_threads, *args):
         return func(*args)
 
 
+def limited(func, blas_threads: int | None):
+    """A task function: ``func`` with at most ``blas_threads`` BLAS threads (``func`` itself for None).
+
+    Parameters
+    ----------
+    func : callable
+        The task's function (positional arguments only).
+    blas_threads : int or None
+        As in :func:`build_fit`.
+
+    Returns
+    -------
+    callable
+    """
+    return func if blas_threads is None else partial(_limited, func, blas_threads)
+
+
 def rotate_store(W, rotation, blas_threads: int | None = None):
     """V from the stored projections: ``W @ rotation`` block by block (reads W, never the data), one
     ``rotate-v`` task per block of W.

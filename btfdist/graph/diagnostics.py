@@ -16,7 +16,7 @@ from dask.base import tokenize
 from ..linalg.metrics import ErrorTerms, error_terms
 from ..linalg.rank import prefix_column_residuals, prefix_column_residuals_projected, prefix_sum_rmse
 from .blocks import Block
-from .compress import _block_data, _load, _shared
+from .compress import _block_data, _load, _shared, limited
 
 
 @dataclass(frozen=True)
@@ -85,7 +85,7 @@ def _diagnostics_task(data, V, mean, U, S, block: Block) -> Diagnostics:
                        ((block.y, block.x, prefix_sq[-1].reshape(by, bx)),))
 
 
-def build_diagnostics(cube, blocks: list[Block], mean, U, S, V, *, store=None):
+def build_diagnostics(cube, blocks: list[Block], mean, U, S, V, *, store=None, blas_threads: int | None = None):
     """Delayed summed :class:`Diagnostics` of ``mean + U diag(S) V^T`` against the cube, one
     ``diagnose-block`` task per block (arguments as :func:`btfdist.graph.compress.build_evaluate`).
 
@@ -109,6 +109,9 @@ def build_diagnostics(cube, blocks: list[Block], mean, U, S, V, *, store=None):
     store : ChunkStore or CroppedStore, optional
         The chunk reader the blocks use.
 
+    blas_threads : int, optional
+        BLAS threads of every task (:func:`btfdist.graph.compress.build_fit`).
+
     Returns
     -------
     dask.delayed.Delayed
@@ -118,8 +121,9 @@ def build_diagnostics(cube, blocks: list[Block], mean, U, S, V, *, store=None):
     mean_d = _shared(mean, f"diag-mean-{token}")
     u_d = _shared(U, f"diag-u-{token}")
     s_d = _shared(S, f"diag-s-{token}")
+    diagnostics = limited(_diagnostics_task, blas_threads)
     parts = [
-        dask.delayed(_diagnostics_task, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, u_d, s_d, b,
+        dask.delayed(diagnostics, pure=True)(_block_data(cube, store, b), V[b.y, b.x], mean_d, u_d, s_d, b,
                                                    dask_key_name=f"diagnose-block-{token}-{b.index}")
         for b in blocks
     ]

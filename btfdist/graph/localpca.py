@@ -24,7 +24,7 @@ from ..linalg.localpca import (LocalModel, StepResult, block_cluster_eigenspaces
 from ..linalg.merge import tree_reduce
 from ..profiling import stage
 from .blocks import Block, block_grid
-from .compress import _block_data, _check_backend, _load, _shared, check_block_finite
+from .compress import _block_data, _check_backend, _load, _shared, check_block_finite, limited
 from ..linalg import defaults
 
 __all__ = ["build_cluster_evaluate", "build_cluster_fit", "build_cluster_projection", "build_round"]
@@ -70,7 +70,7 @@ def _sum(values):
 
 
 def build_round(points, model: LocalModel, previous, *, split_every: int = defaults.SPLIT_EVERY,
-                backend: str = "numpy"):
+                backend: str = "numpy", blas_threads: int | None = None):
     """One clustering round over texel blocks of the coordinates.
 
     Parameters
@@ -85,6 +85,9 @@ def build_round(points, model: LocalModel, previous, *, split_every: int = defau
         Children per node of the reduction trees.
     backend : {"numpy", "cupy"}
 
+    blas_threads : int, optional
+        BLAS threads of every task (:func:`btfdist.graph.compress.build_fit`).
+
     Returns
     -------
     labels, changed, spaces, candidates : delayed
@@ -96,7 +99,8 @@ def build_round(points, model: LocalModel, previous, *, split_every: int = defau
     n_clusters = model.n_clusters
     token = tokenize(points, model.means, model.bases, previous, backend)
     model_d = _shared(model, f"localpca-model-{token}")
-    steps = [dask.delayed(_step_task, pure=True)(p, model_d, None if previous is None else previous[i], backend,
+    step = limited(_step_task, blas_threads)
+    steps = [dask.delayed(step, pure=True)(p, model_d, None if previous is None else previous[i], backend,
                                                 dask_key_name=f"localpca-assign-{token}-{i}")
              for i, p in enumerate(points)]
     labels = [dask.delayed(attrgetter("labels"))(s, dask_key_name=f"localpca-labels-{token}-{i}")
@@ -132,7 +136,7 @@ def _merge_clusters_task(groups, keep):
 def build_cluster_fit(cube, blocks: list[Block], labels, row_shape, *, n_clusters: int, keep: int,
                       iters: int = defaults.ITERS, split_every: int = defaults.SPLIT_EVERY,
                       seed: int = defaults.SEED, backend: str = "numpy",
-                      dtype=np.float32, store: ChunkStore | None = None):
+                      dtype=np.float32, store: ChunkStore | None = None, blas_threads: int | None = None):
     """Pass 3: per block, an EM-PCA eigenspace of each cluster's columns (``localpca-block`` tasks); per
     cluster, a merge tree over blocks keeping ``keep`` components (``localpca-fit-merge``).
 
@@ -159,6 +163,9 @@ def build_cluster_fit(cube, blocks: list[Block], labels, row_shape, *, n_cluster
     store : ChunkStore, optional
         The raw store's chunk files, read by the tasks themselves.
 
+    blas_threads : int, optional
+        BLAS threads of every task (:func:`btfdist.graph.compress.build_fit`).
+
     Returns
     -------
     dask.delayed.Delayed
@@ -167,8 +174,9 @@ def build_cluster_fit(cube, blocks: list[Block], labels, row_shape, *, n_cluster
     _check_backend(backend, False)
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], labels, n_clusters, keep, iters, seed, backend,
                      np.dtype(dtype).str)
+    cluster_fit = limited(_cluster_fit_task, blas_threads)
     spaces = [
-        dask.delayed(_cluster_fit_task, pure=True)(
+        dask.delayed(cluster_fit, pure=True)(
             _block_data(cube, store, b), b, np.ascontiguousarray(labels[b.y, b.x]), tuple(row_shape), n_clusters,
             keep, iters, seed, backend, np.dtype(dtype), dask_key_name=f"localpca-block-{token}-{b.index}")
         for b in blocks
@@ -176,8 +184,9 @@ def build_cluster_fit(cube, blocks: list[Block], labels, row_shape, *, n_cluster
     counter = itertools.count()
 
     def combine(group):
-        return dask.delayed(_merge_clusters_task, pure=True)(list(group), keep,
-                                                             dask_key_name=f"localpca-fit-merge-{token}-{next(counter)}")
+        merge_clusters = limited(_merge_clusters_task, blas_threads)
+        return dask.delayed(merge_clusters, pure=True)(list(group), keep,
+                                                       dask_key_name=f"localpca-fit-merge-{token}-{next(counter)}")
 
     return tree_reduce(spaces, combine, split_every)
 
@@ -198,7 +207,7 @@ def _cluster_project_task(data, block: Block, labels, means, bases, global_mean,
 
 def build_cluster_projection(cube, blocks: list[Block], labels, means, bases, global_mean, *,
                              backend: str = "numpy", dtype=np.float32, store: ChunkStore | None = None,
-                             n_components: int | None = None):
+                             n_components: int | None = None, blas_threads: int | None = None):
     """Pass 4: per block (``localpca-project`` tasks), every texel's weights in its cluster's basis and the
     error terms of the reconstruction ``mu_l + B_l w`` against the data.
 
@@ -217,6 +226,9 @@ def build_cluster_projection(cube, blocks: list[Block], labels, means, bases, gl
     n_components : int, optional
         c, needed when ``bases`` is a future.
 
+    blas_threads : int, optional
+        BLAS threads of every task (:func:`btfdist.graph.compress.build_fit`).
+
     Returns
     -------
     weights : dask.array.Array of shape (ny, nx, c)
@@ -232,8 +244,9 @@ def build_cluster_projection(cube, blocks: list[Block], labels, means, bases, gl
     means_d = _shared(means, f"cluster-means-{token}")
     bases_d = _shared(bases, f"cluster-bases-{token}")
     gmean_d = _shared(global_mean, f"global-mean-{token}")
+    cluster_project = limited(_cluster_project_task, blas_threads)
     outputs = {
-        b.index: dask.delayed(_cluster_project_task, pure=True, nout=2)(
+        b.index: dask.delayed(cluster_project, pure=True, nout=2)(
             _block_data(cube, store, b), b, np.ascontiguousarray(labels[b.y, b.x]), means_d, bases_d, gmean_d,
             backend, np.dtype(dtype), dask_key_name=f"localpca-project-{token}-{b.index}")
         for b in blocks
@@ -257,7 +270,7 @@ def _cluster_evaluate_task(data, weights, labels, means, bases, global_mean, blo
 
 
 def build_cluster_evaluate(cube, blocks: list[Block], means, bases, weights, labels, global_mean, *,
-                           store: ChunkStore | None = None):
+                           store: ChunkStore | None = None, blas_threads: int | None = None):
     """The summed error terms of a LocalPCA model against the cube, one ``evaluate-block`` task per block.
 
     Parameters
@@ -277,6 +290,9 @@ def build_cluster_evaluate(cube, blocks: list[Block], means, bases, weights, lab
     store : ChunkStore, optional
         As in :func:`build_cluster_fit`.
 
+    blas_threads : int, optional
+        BLAS threads of every task (:func:`btfdist.graph.compress.build_fit`).
+
     Returns
     -------
     dask.delayed.Delayed
@@ -286,8 +302,9 @@ def build_cluster_evaluate(cube, blocks: list[Block], means, bases, weights, lab
     means_d = _shared(means, f"eval-cluster-means-{token}")
     bases_d = _shared(bases, f"eval-cluster-bases-{token}")
     gmean_d = _shared(global_mean, f"eval-mean-{token}")
+    cluster_evaluate = limited(_cluster_evaluate_task, blas_threads)
     terms = [
-        dask.delayed(_cluster_evaluate_task, pure=True)(_block_data(cube, store, b), weights[b.y, b.x],
+        dask.delayed(cluster_evaluate, pure=True)(_block_data(cube, store, b), weights[b.y, b.x],
                                                         labels[b.y, b.x], means_d, bases_d, gmean_d, b,
                                                         dask_key_name=f"evaluate-block-{token}-{b.index}")
         for b in blocks

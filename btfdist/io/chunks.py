@@ -329,6 +329,36 @@ def _place(out, buf, ref: ChunkRef, store: ChunkStore) -> None:
     out[:, ref.dy:ref.dy + ref.vy, ref.dx:ref.dx + ref.vx] = chunk[:, : ref.vy, : ref.vx]
 
 
+def stored_nbytes(path, name: str = "btf") -> int | None:
+    """Bytes of the array ``name`` of a Zarr store, from its metadata alone (no zarr, xarray or dask import).
+
+    What a command knows of its input before it opens it: enough to choose the local cluster's shape
+    (:func:`btfdist.runtime.shape.local_shape`) while the input is opened and checked.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A Zarr store (v3 ``zarr.json`` or v2 ``.zarray``) on the local file system.
+    name : str, default "btf"
+        The array.
+
+    Returns
+    -------
+    int or None
+        ``prod(shape) * itemsize``; None where the metadata cannot be read (the check that follows says why).
+    """
+    folder = Path(path).expanduser() / name
+    for meta_name, dtype_key in (("zarr.json", "data_type"), (".zarray", "dtype")):
+        try:
+            meta = json.loads((folder / meta_name).read_text())
+            shape = [int(n) for n in meta["shape"]]
+            itemsize = np.dtype(meta[dtype_key]).itemsize
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        return int(np.prod(shape, dtype=np.int64)) * itemsize
+    return None
+
+
 def _parse_metadata(meta: dict):
     """(shape, chunk_shape, dtype, codec, separator) of a Zarr v3 array btfdist reads itself, else None."""
     if meta.get("zarr_format") != 3 or meta.get("node_type") != "array":

@@ -122,7 +122,6 @@ def open_source(source) -> tuple:
     FileNotFoundError, BTFFormatError
         As :func:`btfdist.io.stores.open_btf` and :func:`btfdist.model.layout.validate_dataset`.
     """
-    import dask
     import xarray as xr
 
     from .stores import open_btf
@@ -130,9 +129,9 @@ def open_source(source) -> tuple:
 
     if isinstance(source, (str, os.PathLike)):
         source = absolute(source)
-        # Coordinates are computed here with threads, not as tasks on a cluster a current client points to.
-        with dask.config.set(scheduler="threads"):
-            ds = open_btf(source)
+        # open_btf reads the coordinates in this process (not as tasks of a cluster a current client points
+        # to), without dask.config.set: that is process-wide and would undo a client's setting made meanwhile.
+        ds = open_btf(source)
         ds["btf"] = (ds["btf"].dims, checked_variable(source, "btf"), ds["btf"].attrs)
         return ds, str(source)
     if isinstance(source, xr.DataArray):

@@ -163,7 +163,10 @@ def open_btf(path, *, check_chunks: bool = True) -> xr.Dataset:
     except Exception as err:  # zarr/xarray raise many types for unreadable metadata
         raise BTFFormatError(f"{path}: cannot be opened as an xarray Zarr store ({type(err).__name__}: {err})") from err
     # Coordinates are a few hundred numbers: hold them in memory rather than compute them on every use.
-    ds = ds.assign_coords({name: ds[name].compute() for name in ds.coords if ds[name].chunks is not None})
+    # Small reads of this process, never tasks of a cluster that happens to be the current one (a command
+    # opens its input while its cluster starts).
+    ds = ds.assign_coords({name: ds[name].compute(scheduler="sync") for name in ds.coords
+                           if ds[name].chunks is not None})
     try:
         validate_dataset(ds, check_chunks=check_chunks)
     except BTFFormatError as err:

@@ -75,6 +75,7 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
     V = full.V.compute(scheduler=client) if hasattr(full.V, "compute") else full.V
     t_full = time.perf_counter() - t0
     p, backend = full.parameters, full.backend
+    blas = p.get("blas_threads")   # each task's share of the cores, as the factorization's
     blocks = full.blocks
     coords = (np.asarray(V, dtype=np.float32) * np.asarray(full.S, dtype=np.float32)).reshape(ny, nx, k)
     global_mean = np.asarray(full.mean, dtype=np.float64).reshape(m)
@@ -87,7 +88,7 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
     run_ = dict(n_blocks=len(blocks), block_bytes=flat.nbytes / len(blocks), show=False, pause_timeout=pause_timeout)
 
     def round_(model, labels):
-        graph = build_round(points, model, labels, split_every=split, backend=backend)
+        graph = build_round(points, model, labels, split_every=split, backend=backend, blas_threads=blas)
         (labels_, changed, spaces, cands), _ = _progress.compute(client, list(graph), label="clustering",
                                                                  prefix="localpca-assign", **run_)
         return labels_, changed, spaces, cands
@@ -102,12 +103,12 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
     run_ = dict(n_blocks=len(blocks), block_bytes=n * m * cube.dtype.itemsize / len(blocks), show=progress,
                 pause_timeout=pause_timeout)
     fit = build_cluster_fit(cube, blocks, labels, row_shape, n_clusters=C, keep=lp.cluster_keep, iters=p["iters"],
-                            split_every=split, seed=seed, backend=backend, dtype=dtype, store=store)
+                            split_every=split, seed=seed, backend=backend, dtype=dtype, store=store, blas_threads=blas)
     (spaces,), t_fit = _progress.compute(client, [fit], label="pass 3 (clusters)", prefix="localpca-block", **run_)
     means, bases, S = cluster_bases(spaces, c, seed)
     means_f, bases_f, gmean_f = client.scatter([means, bases, global_mean], broadcast=True)
     weights, terms = build_cluster_projection(cube, blocks, labels, means_f, bases_f, gmean_f, backend=backend,
-                                              dtype=dtype, store=store, n_components=c)
+                                              dtype=dtype, store=store, n_components=c, blas_threads=blas)
     (weights_val, terms_val), t_proj = _progress.compute(client, [weights, terms], label="pass 4 (clusters)",
                                                          prefix="localpca-project", **run_)
 

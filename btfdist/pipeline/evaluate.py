@@ -138,7 +138,8 @@ def evaluate_localpca(ds: xr.Dataset, comp: xr.Dataset, client, *, store=None, b
         host_available=res.available, copies=EVALUATE_BYTES_PER_VALUE)
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
     means_f, bases_f, gmean_f = client.scatter([means, bases, gmean], broadcast=True)
-    terms = build_cluster_evaluate(cube, blocks, means_f, bases_f, weights, labels, gmean_f, store=store)
+    terms = build_cluster_evaluate(cube, blocks, means_f, bases_f, weights, labels, gmean_f, store=store,
+                                   blas_threads=res.blas_threads_for(len(blocks)))
     (total,), seconds = _progress.compute(client, [terms], label="evaluate", prefix="evaluate-block",
                                           n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                           show=progress, pause_timeout=pause_timeout)
@@ -202,9 +203,10 @@ def evaluate_pca(ds: xr.Dataset, comp: xr.Dataset, client, *, store=None, block_
     # graph keys, as in compress: recomputed if the workers holding them die
     if plots is None:
         terms, prefix = build_evaluate(cube, blocks, mean, U, S, V, store=store,
-                                       blas_threads=res.blas_threads), "evaluate-block"
+                                       blas_threads=res.blas_threads_for(len(blocks))), "evaluate-block"
     else:
-        terms, prefix = build_diagnostics(cube, blocks, mean, U, S, V, store=store), "diagnose-block"
+        terms, prefix = build_diagnostics(cube, blocks, mean, U, S, V, store=store,
+                                          blas_threads=res.blas_threads_for(len(blocks))), "diagnose-block"
     (total,), seconds = _progress.compute(client, [terms], label="evaluate", prefix=prefix, n_blocks=len(blocks),
                                           block_bytes=cube.nbytes / len(blocks), show=progress,
                                           pause_timeout=pause_timeout)

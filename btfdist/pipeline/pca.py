@@ -162,12 +162,13 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
         ckpt.start({**identity, "block_cols": block_cols})
     guard.watch(ckpt, created=not resumed)
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], block_cols)
+    blas_threads = res.blas_threads_for(len(blocks))   # fewer blocks than threads: each has more cores
     largest = max(b.n_columns for b in blocks)
     res.check_fits(HOST_COPIES * m * largest * dtype.itemsize,
                    f"a block of {largest} texels x {m} rows ({dtype.name}, {HOST_COPIES} copies)")
     params = {**options.parameters(), "block_cols": block_cols, "n_blocks": len(blocks),
               "largest_block_cols": largest, "backend": backend,
-              "reader": "chunks" if store is not None else "zarr", "blas_threads": res.blas_threads,
+              "reader": "chunks" if store is not None else "zarr", "blas_threads": blas_threads,
               "cluster": cluster_record(client, res)}
     one_pass = options.v == "one-pass"
     run = dict(n_blocks=len(blocks), block_bytes=n * m * cube.dtype.itemsize / len(blocks), show=progress,
@@ -179,7 +180,7 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
                         split_every=options.split_every, seed=options.seed, backend=backend, dtype=dtype,
                         store=store, tf32=options.tf32, oversample=options.oversample, tol=options.tol,
                         solver=options.solver, merge=options.merge, coordinates=one_pass, checkpoint=ckpt,
-                        blas_threads=res.blas_threads)
+                        blas_threads=blas_threads)
     from dask.utils import key_split
 
     tasks = [key_split(key) for key in _progress.graph_of([fit])]
@@ -203,7 +204,7 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     # is then recomputed from the graph instead of failing the pass ("already forgotten").
     W, R, terms, resid = build_projection(cube, blocks, root.mean, basis, split_every=options.split_every,
                                           backend=backend, dtype=dtype, n_components=k_project, store=store,
-                                          tf32=options.tf32, residuals=True, blas_threads=res.blas_threads)
+                                          tf32=options.tf32, residuals=True, blas_threads=blas_threads)
     if scratch is None:
         # W comes to this process with R and the terms, from the same project tasks (one graph: a
         # persisted W could release the project results before a second compute asks for them).
@@ -211,7 +212,7 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
             client, [W, R, terms, resid], label="pass 2", prefix="project", **run)
         W = da.from_array(W_val, chunks=W.chunks)
     else:
-        w_write = W.to_zarr(str(scratch.path), compute=False, zarr_format=3)
+        w_write = _scratch_writer(W, scratch.path, cube)
         (_, R_val, terms_val, resid_val), t_proj = _progress.compute(
             client, [w_write, R, terms, resid], label="pass 2", prefix="project", **run)
         W = da.from_zarr(str(scratch.path))
@@ -223,9 +224,24 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     report = choice.report
     report["computed_in"] = "pass 2 (residual of the projection on U, per block)"
     bytes_read = int(cube.nbytes) if crop is None else crop.bytes_read(store, blocks, ds)
-    return Factorization(U=final.U, S=final.S, V=rotate_store(W, final.rotation, res.blas_threads), mean=root.mean,
+    return Factorization(U=final.U, S=final.S, V=rotate_store(W, final.rotation, blas_threads), mean=root.mean,
                          timings={"pass1_fit": t_fit, "pass2_project": t_proj}, passes=2,
                          bytes_read=2 * bytes_read, report=report, rank_selection=choice.record, **common)
+
+
+def _scratch_writer(W, path, cube):
+    """A delayed write of W into a scratch Zarr array chunked like the store's tiles.
+
+    Blocks are unions of whole tiles, so each project task's rows of W fill whole chunks that no other task
+    writes, whatever the blocks' sizes: no rechunk (``to_zarr`` would rechunk irregular blocks, with a
+    warning, before writing), and no compression (the scratch is read once, from the page cache).
+    """
+    import zarr
+
+    tile = (int(cube.chunks[1][0]), int(cube.chunks[2][0]), int(W.shape[2]))
+    target = zarr.create_array(str(path), shape=W.shape, chunks=tile, dtype=W.dtype, compressors=None,
+                               zarr_format=3)
+    return da.store(W, target, lock=False, compute=False)
 
 
 def _one_pass(inputs, blocks, kept, root, basis, t_fit, common) -> Factorization:

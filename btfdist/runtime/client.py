@@ -160,8 +160,13 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
             kwargs["n_workers"] = shape.workers
         if shape.threads_per_worker is not None:
             kwargs["threads_per_worker"] = shape.threads_per_worker
-        cluster = LocalCluster(memory_limit=memory_limit, dashboard_address=address, host=host,
-                               processes=shape.processes, **kwargs, **protocol)
+        # In-process workers talk to the scheduler in memory (inproc://), unless TLS or another interface
+        # than the loopback one is asked for (then over TCP on it).
+        where = {"host": host}
+        if not shape.processes and not protocol:
+            where = {} if host == "127.0.0.1" else {"host": host, "protocol": "tcp://"}
+        cluster = LocalCluster(memory_limit=memory_limit, dashboard_address=address, processes=shape.processes,
+                               **where, **kwargs, **protocol)
         client = Client(cluster, security=security)
         client.btfdist_cluster = shape.record()
         return client

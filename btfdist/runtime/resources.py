@@ -6,7 +6,7 @@ import math
 import os
 import socket
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from distributed import Client
 from ..errors import ClusterError, WorkerMemoryError
 
@@ -29,8 +29,9 @@ def _worker_facts():
     return _gpu_memory(), available_cores(), socket.gethostname(), os.getpid()
 
 
-def blas_share(info: dict, facts: dict) -> int:
-    """BLAS threads per task: the smallest, over hosts, of the host's cores over the worker threads it runs.
+def blas_share(info: dict, facts: dict, tasks: int | None = None) -> int:
+    """BLAS threads per task: the smallest, over hosts, of the host's cores over the tasks it runs at once
+    (its worker threads, or ``tasks`` where a pass has fewer).
 
     Parameters
     ----------
@@ -39,6 +40,8 @@ def blas_share(info: dict, facts: dict) -> int:
     facts : dict
         ``(gpu_memory, cores, host, pid)`` of each worker, by address (workers missing here count as on a
         host of their own with one core per thread).
+    tasks : int, optional
+        Tasks of the pass (its blocks): a host never runs more at once.
 
     Returns
     -------
@@ -54,6 +57,11 @@ def blas_share(info: dict, facts: dict) -> int:
     1
     >>> blas_share({"tcp://a:1": {"nthreads": 1}}, {"tcp://a:1": (None, 2, "a", 7)})
     2
+
+    One block on the first: it has both cores.
+
+    >>> blas_share(two, {"tcp://a:1": (None, 2, "a", 7), "tcp://a:2": (None, 2, "a", 8)}, tasks=1)
+    2
     """
     from ..linalg.threads import share
 
@@ -65,7 +73,8 @@ def blas_share(info: dict, facts: dict) -> int:
         entry = hosts.setdefault(host, [0, 0])
         entry[0] += w.get("nthreads") or 1
         entry[1] = max(entry[1], cores)
-    return min(share(cores, threads) for threads, cores in hosts.values()) if hosts else 1
+    limit = tasks if tasks else None
+    return min(share(cores, min(threads, limit or threads)) for threads, cores in hosts.values()) if hosts else 1
 
 
 def pause_fraction() -> float:
@@ -112,11 +121,13 @@ class WorkerResources:
     tightest : str
         Address of the worker with least available memory.
     blas_threads : int
-        BLAS threads per task (:func:`blas_share`).
+        BLAS threads per task (:func:`blas_share`) when every worker thread runs one.
     in_process : bool
         Whether the workers run in this process (an in-process cluster: threads, no worker processes).
     n_workers : int
         Workers of the cluster.
+    info, facts : dict
+        The scheduler's worker info and what each worker said of itself (:func:`blas_share`).
     """
 
     memory_limit: int | None
@@ -130,6 +141,23 @@ class WorkerResources:
     blas_threads: int = 1
     in_process: bool = False
     n_workers: int = 1
+    info: dict = field(default_factory=dict, repr=False)
+    facts: dict = field(default_factory=dict, repr=False)
+
+    def blas_threads_for(self, tasks: int) -> int:
+        """BLAS threads per task of a pass of ``tasks`` tasks (more than :attr:`blas_threads` where the pass
+        has fewer tasks than the cluster has threads).
+
+        Parameters
+        ----------
+        tasks : int
+            Tasks of the pass.
+
+        Returns
+        -------
+        int
+        """
+        return blas_share(self.info, self.facts, tasks) if self.info else self.blas_threads
 
     def check_fits(self, task_bytes: float, what: str) -> None:
         """Raise unless ``threads`` tasks of ``task_bytes`` each fit in :attr:`available`.
@@ -214,6 +242,8 @@ def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
         blas_threads=blas_share(info, facts),
         in_process=bool(facts) and all(fact[2:] == (socket.gethostname(), os.getpid()) for fact in facts.values()),
         n_workers=len(info),
+        info=info,
+        facts=facts,
     )
 
 

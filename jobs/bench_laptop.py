@@ -1,0 +1,164 @@
+"""The laptop path (issue 20): btfdist default, --preset fast and exact against dask svd_compressed (q = 1, 2,
+4) on the same LocalCluster of 2 single-thread worker processes, an in-process client, the `btfdist compress`
+command as a whole process, and scikit-learn randomized_svd and IncrementalPCA, on three stores (0.3 GB,
+1.3 GB and 2.4 GB, the last with 2 workers of 300 MiB: four times their memory); every row with its time,
+GB/s, error above the exact rank-32 fit and the machine's load before and after. Then a stage-by-stage
+profile of the default run on the 0.3 GB store.
+
+    python jobs/bench_laptop.py                      # everything (about 30-40 minutes on a quiet 2-core laptop)
+    python jobs/bench_laptop.py --stores 0.3GB --repeats 2
+
+Stores and exact references are made once in --workdir (default $TMPDIR/btfdist-laptop) and reused.
+Writes benchmarks/results/laptop-cpu.{json,md} and laptop-profile.{json,md} (or --out STEM).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from dataclasses import asdict
+
+from benchlib.laptop import K, exact_reference, load, machine, make_stores, profile, run
+
+RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "results")
+ALL = ("0.3GB", "1.3GB", "2.4GB-out-of-core")
+
+
+def _median(rows, store, method, where=None):
+    picked = [r for r in rows if r.store == store and r.method == method and (where is None or r.where == where)]
+    if not picked:
+        return None
+    return {"seconds": statistics.median(r.seconds for r in picked),
+            "excess": statistics.median(r.excess_percent for r in picked)}
+
+
+def targets(rows, stores) -> list[str]:
+    """The issue's targets, checked on the medians of the repeats: met or not, with the numbers."""
+    lines = []
+    for store in stores:
+        s = store.name
+        peer = _median(rows, s, "dask svd_compressed q=2")
+        if peer is None:
+            continue
+        where = [r.where for r in rows if r.store == s and r.method == "btfdist default"][0]
+        default = _median(rows, s, "btfdist default", where)
+        fast = _median(rows, s, "btfdist --preset fast", where)
+        tenth = max(peer["excess"], 0) / 10
+
+        def verdict(ok):
+            return "met" if ok else "NOT met"
+
+        lines.append(f"- {s}: default {default['seconds']:.2f} s at {default['excess']:+.3f} % against svd_compressed "
+                     f"q=2 {peer['seconds']:.2f} s at {peer['excess']:+.3f} %: time ratio "
+                     f"{default['seconds'] / peer['seconds']:.2f} (target <= 1), error {default['excess']:+.3f} % "
+                     f"(target <= {tenth:.3f} %): {verdict(default['seconds'] <= peer['seconds'] and default['excess'] <= tenth)}")
+        lines.append(f"- {s}: --preset fast {fast['seconds']:.2f} s at {fast['excess']:+.3f} %: time ratio "
+                     f"{fast['seconds'] / peer['seconds']:.2f} (target <= 0.6), error target <= {peer['excess']:+.3f} %: "
+                     f"{verdict(fast['seconds'] <= 0.6 * peer['seconds'] and fast['excess'] <= peer['excess'])}")
+        cli = _median(rows, s, "btfdist compress (CLI, whole process)")
+        if cli:
+            api = min(default["seconds"], (_median(rows, s, "btfdist default",
+                                                   next((r.where for r in rows if r.store == s and
+                                                         r.where.startswith("in-process")), where)) or default)["seconds"])
+            lines.append(f"- {s}: the command {cli['seconds']:.2f} s against the API's {api:.2f} s (its best cluster): "
+                         f"+{cli['seconds'] - api:.2f} s (target <= +2 s): {verdict(cli['seconds'] <= api + 2)}")
+        inproc = [r.where for r in rows if r.store == s and r.where.startswith("in-process")]
+        if inproc:
+            ip = _median(rows, s, "btfdist default", inproc[0])
+            lines.append(f"- {s}: in-process client {ip['seconds']:.2f} s against the process cluster's "
+                         f"{default['seconds']:.2f} s: ratio {ip['seconds'] / default['seconds']:.2f} (target <= 1.2): "
+                         f"{verdict(ip['seconds'] <= 1.2 * default['seconds'])}")
+        rs = _median(rows, s, "sklearn randomized_svd n_iter=4")
+        for name in ("block_pca fast", "block_pca default"):
+            bp = _median(rows, s, name)
+            if rs and bp:
+                lines.append(f"- {s}: {name} in memory {bp['seconds']:.2f} s at {bp['excess']:+.3f} % against "
+                             f"randomized_svd n_iter=4 {rs['seconds']:.2f} s at {rs['excess']:+.3f} %: ratio "
+                             f"{bp['seconds'] / rs['seconds']:.2f} (target <= 2 at no more error): "
+                             f"{verdict(bp['seconds'] <= 2 * rs['seconds'] and bp['excess'] <= rs['excess'] + 0.005)}")
+    return lines
+
+
+def write_main(rows, exact, stores, meta, stem):
+    lines = [f"# The laptop path: btfdist on a NumPy LocalCluster against its peers (k = {K})", "",
+             f"Command: `{meta['command']}`. Machine: {meta['machine']}. Started {meta['started']}, "
+             f"{meta['minutes']:.1f} minutes; load average (1 min) over the rows: {meta['load_min']:.1f} to "
+             f"{meta['load_max']:.1f} (median {meta['load_median']:.1f}) on {meta['cores']} cores.", "",
+             "Stores (exact rank-k fit's ABRDF RMSE, and how it was computed):", ""]
+    for s in stores:
+        e = exact[s.name]
+        lines.append(f"- {s.name}: {s.m} x {s.n} float32, {s.nbytes / 1e9:.2f} GB"
+                     + (f", workers of {s.worker_memory} each" if s.worker_memory else "")
+                     + f"; exact {e['abrdf_rmse']:.6g} ({e['how']})")
+    lines += ["", "Targets (medians of the repeats):", "", *targets(rows, stores), "",
+              "| store | method | where | rep | time s | passes | GB/s | ABRDF RMSE | above exact % | load before/after | note |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.store} | {r.method} | {r.where} | {r.repeat} | {r.seconds:.2f} | {r.passes} | "
+                     f"{r.gb_per_s:.3f} | {r.abrdf_rmse:.6g} | {r.excess_percent:+.4f} | {r.load_before:.1f} / "
+                     f"{r.load_after:.1f} | {r.note} |")
+    text = "\n".join(lines) + "\n"
+    with open(stem + ".json", "w") as f:
+        json.dump({"meta": meta, "exact": exact, "rows": [asdict(r) for r in rows],
+                   "targets": targets(rows, stores)}, f, indent=2, default=str)
+    with open(stem + ".md", "w") as f:
+        f.write(text)
+    return text
+
+
+def write_profile(tables, meta, stem):
+    lines = ["# Stage-by-stage profile of `btfdist.compress` (default options, k = 32)", "",
+             f"Machine: {meta['machine']}. Stage seconds are summed over the workers' tasks (on the process cluster "
+             "the client's own stages are added; in-process they are in the one table), timed with "
+             "`btfdist.profiling` after a warm-up run; BLAS threads are asked of threadpoolctl inside the task.", ""]
+    for t in tables:
+        lines += [f"## {t['store']}, {t['cluster']}: {t['wall_s']:.2f} s wall (load {t['load_before']:.1f} / "
+                  f"{t['load_after']:.1f}); attrs timings {json.dumps({k: round(v, 2) for k, v in t['timings_s'].items() if v})}",
+                  "", "| stage | seconds | count | BLAS threads |", "|---|---|---|---|"]
+        for name, s in sorted(t["stages"].items(), key=lambda kv: -kv[1]["seconds"]):
+            lines.append(f"| {name} | {s['seconds']:.3f} | {s['count']} | {s.get('blas_threads', '')} |")
+        lines.append("")
+    text = "\n".join(lines)
+    with open(stem + ".json", "w") as f:
+        json.dump({"meta": meta, "profiles": tables}, f, indent=2, default=str)
+    with open(stem + ".md", "w") as f:
+        f.write(text)
+    return text
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--stores", default=",".join(ALL), help=f"comma-separated, of {', '.join(ALL)}")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--workdir", default=os.path.join(os.environ.get("TMPDIR", tempfile.gettempdir()), "btfdist-laptop"))
+    p.add_argument("--out", default=os.path.join(RESULTS, "laptop-cpu"))
+    p.add_argument("--profile-out", default=os.path.join(RESULTS, "laptop-profile"))
+    p.add_argument("--no-profile", action="store_true")
+    a = p.parse_args()
+    which = [s.strip() for s in a.stores.split(",") if s.strip()]
+    unknown = [s for s in which if s not in ALL]
+    if unknown:
+        p.error(f"unknown stores {unknown}; known: {', '.join(ALL)}")
+    started, t0 = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), time.perf_counter()
+    stores = make_stores(a.workdir, which)
+    for s in stores:
+        exact_reference(s)
+    rows, exact = run(stores, a.workdir, a.repeats, log=lambda line: print(line, flush=True))
+    loads = [r.load_before for r in rows] + [r.load_after for r in rows]
+    meta = {"command": "python jobs/bench_laptop.py " + " ".join(sys.argv[1:]), "machine": machine(),
+            "cores": len(os.sched_getaffinity(0)), "started": started, "minutes": (time.perf_counter() - t0) / 60,
+            "load_min": min(loads), "load_max": max(loads), "load_median": statistics.median(loads),
+            "repeats": a.repeats}
+    print(write_main(rows, exact, stores, meta, a.out))
+    if not a.no_profile:
+        tables = profile(stores[0], a.workdir, log=lambda line: print(line, flush=True))
+        print(write_profile(tables, {**meta, "load_now": load()}, a.profile_out))
+
+
+if __name__ == "__main__":
+    main()
