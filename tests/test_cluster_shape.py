@@ -151,3 +151,56 @@ def test_help_loads_no_data_model_libraries():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == ""
+
+
+@pytest.fixture(scope="module")
+def long_raw(tmp_path_factory):
+    """A store whose pass 2 lasts a second or more: 96 blocks of one chunk each."""
+    import numpy as np
+
+    from btfdist.io.stores import write_btf
+    from btfdist.model.layout import make_dataset
+
+    nv, nl, nc, ny, nx = 9, 9, 3, 96, 64
+    data = np.random.default_rng(5).uniform(0.1, 1.0, (nv, nl, nc, ny, nx)).astype(np.float32)
+    ds = make_dataset(data, np.linspace(0, 80, nv), np.zeros(nv), np.linspace(0, 80, nl), np.zeros(nl))
+    return write_btf(ds, tmp_path_factory.mktemp("long") / "raw.zarr", tile=(1, nx))
+
+
+@pytest.mark.parametrize("how, exit_code, line", [
+    ("SIGTERM", 143, "error: interrupted (SIGTERM)"),
+    ("SIGINT to the group", 130, "error: interrupted"),
+])
+def test_interrupt_on_in_process_threads_is_one_line_and_leaves_only_the_checkpoint(long_raw, tmp_path, how,
+                                                                                    exit_code, line):
+    """The in-process shape (what a small store gets) stops on Ctrl-C or SIGTERM as worker processes do:
+    the running tasks finish, the scratch store is removed, one line, no traceback."""
+    import signal
+
+    from _helpers import BIN, hidden_siblings
+
+    out = tmp_path / "out.zarr"
+    proc = subprocess.Popen([str(BIN), "compress", str(long_raw), str(out), "-k", "2", "--iters", "1",
+                             "--block-cols", "64", "--local-workers", "threads"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline:
+        scratch = [n for n in hidden_siblings(out) if n.startswith(".out.zarr.scratch-")]
+        if scratch and (tmp_path / scratch[0] / "W.zarr" / "c").exists():   # pass 2 is writing W
+            break
+        if proc.poll() is not None:
+            pytest.fail(f"compress ended before pass 2 began:\n{proc.communicate()[1]}")
+        time.sleep(0.01)
+    else:
+        proc.kill()
+        pytest.fail("pass 2 did not begin")
+    if how.endswith("group"):
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=180)
+    assert proc.returncode == exit_code, stderr
+    lines = [ln for ln in stderr.splitlines() if ln.startswith("error:")]
+    assert lines == [line] and stderr.strip().splitlines()[-1] == line, stderr
+    assert "Traceback" not in stderr
+    assert os.listdir(tmp_path) == [".out.zarr.checkpoint"]

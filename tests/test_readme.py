@@ -1,5 +1,6 @@
 """The README's Python example runs as a script, and a script without the `__main__` guard fails fast."""
 
+import os
 import re
 import subprocess
 import sys
@@ -37,7 +38,11 @@ def test_a_script_without_the_main_guard_fails_fast_and_says_why(tmp_path):
         print("compressed")
     """))
     start = time.monotonic()
-    r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    # Worker processes, which spawn by importing the script (a store this small would get in-process threads,
+    # which need no guard).
+    env = {**os.environ, "BTFDIST_CLUSTER__LOCAL_WORKERS": "processes"}
+    r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                       env=env)
     assert r.returncode != 0
     assert time.monotonic() - start < 60
     assert 'if __name__ == "__main__":' in r.stderr and "RuntimeError" in r.stderr, r.stderr[-3000:]

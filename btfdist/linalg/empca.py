@@ -130,9 +130,10 @@ def orthonormal_basis(a):
     of the c x c Gram matrix: two matrix products over ``a`` instead of LAPACK's Householder panels, which for
     the m x (k + p) bases of EM-PCA took twice as long. Its orthogonality is at rounding level when
     ``8 cond(a)^2 (m c + c (c + 1)) eps <= 1``; the condition is estimated from the first Cholesky factor
-    (the ratio of its extreme diagonal entries, a lower bound), and a basis above :data:`CHOLESKY_QR_COND`
-    or whose Gram matrix is not positive definite in float64 is made by Householder QR instead, so the
-    result is orthonormal to rounding either way.
+    (the ratio of its extreme diagonal entries, a lower bound) and checked by the second sweep (whose factor
+    must be near the identity); a basis above :data:`CHOLESKY_QR_COND`, failing that check, or whose Gram
+    matrix is not positive definite in float64 is made by Householder QR instead, so the result is
+    orthonormal to rounding either way.
     """
     xp = namespace(a)
     a = a.astype(xp.float64, copy=False)
@@ -159,6 +160,10 @@ def _cholesky_qr2(a, xp):
         diag = xp.abs(xp.diagonal(low))
         top, bottom = float(diag.max()), float(diag.min())
         if not (bottom > 0 and top / bottom <= limit):   # also catches NaN from CuPy
+            return None
+        # The second sweep's factor is the identity to within the first sweep's loss of orthogonality: far
+        # from it, the first sweep was not accurate enough for the second to repair (the estimate was low).
+        if sweep and float(xp.max(xp.abs(diag - 1))) > 0.1:
             return None
         q = q @ xp.linalg.inv(low).T
     return q

@@ -182,10 +182,13 @@ def _tasks_in_process() -> int:
         from distributed.worker import Worker
 
         get_worker()   # raises ValueError outside a worker's task
-    except (ImportError, ValueError):
+    except (ImportError, ValueError, AttributeError):
         return 1
-    return max(1, sum(getattr(w, "state", w).nthreads for w in list(Worker._instances)
-                      if getattr(w, "status", None) is not None and w.status.name in ("running", "paused")))
+    try:   # every worker of this process (distributed keeps them in a WeakSet)
+        return max(1, sum(getattr(w, "state", w).nthreads for w in list(Worker._instances)
+                          if getattr(getattr(w, "status", None), "name", None) in ("running", "paused")))
+    except (AttributeError, TypeError):
+        return 1
 
 
 def default_share() -> int:
