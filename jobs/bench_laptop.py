@@ -7,6 +7,7 @@ profile of the default run on the 0.3 GB store.
 
     python jobs/bench_laptop.py                      # everything (about 30-40 minutes on a quiet 2-core laptop)
     python jobs/bench_laptop.py --stores 0.3GB --repeats 2
+    python jobs/bench_laptop.py --stores tiny --repeats 1 --out /tmp/t --profile-out /tmp/tp   # smoke test
 
 Stores and exact references are made once in --workdir (default $TMPDIR/btfdist-laptop) and reused.
 Writes benchmarks/results/laptop-cpu.{json,md} and laptop-profile.{json,md} (or --out STEM).
@@ -27,6 +28,7 @@ from benchlib.laptop import K, exact_reference, load, machine, make_stores, prof
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "results")
 ALL = ("0.3GB", "1.3GB", "2.4GB-out-of-core")
+KNOWN = ALL + ("tiny",)   # --stores tiny: a smoke test of the script
 
 
 def _median(rows, store, method, where=None):
@@ -96,10 +98,12 @@ def write_main(rows, exact, stores, meta, stem):
                      + (f", workers of {s.worker_memory} each" if s.worker_memory else "")
                      + f"; exact {e['abrdf_rmse']:.6g} ({e['how']})")
     lines += ["", "Targets (medians of the repeats):", "", *targets(rows, stores), "",
-              "| store | method | where | rep | time s | passes | GB/s | ABRDF RMSE | above exact % | load before/after | note |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| store | method | where | rep | time s | CPU s | passes | GB/s | ABRDF RMSE | above exact % | "
+              "load before/after | note |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r.store} | {r.method} | {r.where} | {r.repeat} | {r.seconds:.2f} | {r.passes} | "
+        lines.append(f"| {r.store} | {r.method} | {r.where} | {r.repeat} | {r.seconds:.2f} | {r.cpu_seconds:.1f} | "
+                     f"{r.passes} | "
                      f"{r.gb_per_s:.3f} | {r.abrdf_rmse:.6g} | {r.excess_percent:+.4f} | {r.load_before:.1f} / "
                      f"{r.load_after:.1f} | {r.note} |")
     text = "\n".join(lines) + "\n"
@@ -141,9 +145,9 @@ def main():
     p.add_argument("--no-profile", action="store_true")
     a = p.parse_args()
     which = [s.strip() for s in a.stores.split(",") if s.strip()]
-    unknown = [s for s in which if s not in ALL]
+    unknown = [s for s in which if s not in KNOWN]
     if unknown:
-        p.error(f"unknown stores {unknown}; known: {', '.join(ALL)}")
+        p.error(f"unknown stores {unknown}; known: {', '.join(KNOWN)}")
     started, t0 = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), time.perf_counter()
     stores = make_stores(a.workdir, which)
     for s in stores:

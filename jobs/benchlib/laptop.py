@@ -10,13 +10,12 @@ average (``os.getloadavg``) before and after it: the machine is named and its lo
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -47,6 +46,7 @@ class Row:
     excess_percent: float
     load_before: float
     load_after: float
+    cpu_seconds: float = 0.0   # CPU time of this process, its workers and its children: less load-sensitive
     note: str = ""
     extra: dict = field(default_factory=dict)
 
@@ -74,6 +74,26 @@ def load() -> float:
     return round(os.getloadavg()[0], 2)
 
 
+def _process_cpu() -> tuple[int, float]:
+    import psutil
+
+    t = psutil.Process().cpu_times()
+    return os.getpid(), t.user + t.system
+
+
+def cpu_now(client=None) -> float:
+    """CPU seconds so far of this process, the waited-for children (a command and its workers) and the
+    worker processes of ``client`` (not counted twice when they run in this process)."""
+    import resource
+
+    own = _process_cpu()[1]
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    total = own + children.ru_utime + children.ru_stime
+    if client is not None:
+        total += sum(cpu for pid, cpu in client.run(_process_cpu).values() if pid != os.getpid())
+    return total
+
+
 # ---- stores ---------------------------------------------------------------------------------------------
 
 def make_stores(workdir: str, which) -> list[Store]:
@@ -85,6 +105,7 @@ def make_stores(workdir: str, which) -> list[Store]:
     os.makedirs(workdir, exist_ok=True)
     specs = {
         # the issue's store: a 64 x 64 brick, 81 x 81 directions, 19683 x 4096 float32
+        "tiny": dict(kind="synth", size=16),   # a smoke test of this script (seconds)
         "0.3GB": dict(kind="synth", size=64),
         "1.3GB": dict(kind="synth", size=128),
         # 3072 x 193600 float32 (2.38 GB), low rank plus noise with a flat spectrum, in 12.6 MB chunks, for
@@ -122,7 +143,6 @@ def matrix_blocks(path, width: int = 4096):
     ds = btfdist.open_btf(path)
     store = ChunkStore.open(path)
     y_chunks, x_chunks = ds["btf"].data.chunks[3], ds["btf"].data.chunks[4]
-    nx = ds.sizes["x"]
     for b in plan_blocks(y_chunks, x_chunks, width):
         block = store.read_block(b.y, b.x).reshape(store.n_rows, b.y.stop - b.y.start, b.x.stop - b.x.start)
         yield b, block
@@ -350,14 +370,17 @@ def run(stores, workdir, repeats, log=print):
             f"{ref['abrdf_rmse']:.6g} ({ref['seconds']:.0f} s to compute, cached)")
         gb = store.nbytes / 1e9
 
-        def add(method, where, rep, result, note=""):
-            sec, factors, passes, extra = result
+        def add(method, where, rep, call, client=None, note=""):
+            before, cpu0 = load(), cpu_now(client)
+            sec, factors, passes, extra = call()
+            cpu = cpu_now(client) - cpu0
             err = factor_error(store, *factors)
             row = Row(store.name, method, where, rep, round(sec, 3), passes, round(passes * gb / sec, 3), err,
-                      round(100 * (err / ref["abrdf_rmse"] - 1), 4), before, load(), note, extra)
+                      round(100 * (err / ref["abrdf_rmse"] - 1), 4), before, load(), round(cpu, 2), note, extra)
             rows.append(row)
-            log(f"  {method:<42} {where:<28} rep {rep}: {sec:8.2f} s  excess {row.excess_percent:+.3f} %  "
-                f"load {before:.1f}->{row.load_after:.1f}")
+            log(f"  {method:<42} {where:<28} rep {rep}: {sec:8.2f} s ({cpu:6.1f} CPU s)  excess "
+                f"{row.excess_percent:+.3f} %  load {before:.1f}->{row.load_after:.1f}")
+
 
         out = os.path.join(workdir, "out.zarr")
         memory = store.worker_memory or "auto"
@@ -370,36 +393,32 @@ def run(stores, workdir, repeats, log=print):
             for rep in range(repeats):
                 for name, options in (("btfdist default", {}), ("btfdist --preset fast", {"preset": "fast"}),
                                       ("btfdist --preset exact", {"preset": "exact"})):
-                    before = load()
-                    add(name, cluster_where, rep, btfdist_api(store, client, out, **options), "API, warm cluster")
+                    add(name, cluster_where, rep, lambda: btfdist_api(store, client, out, **options), client,
+                        "API, warm cluster")
                 for q in (1, 2, 4):
-                    before = load()
-                    add(f"dask svd_compressed q={q}", cluster_where, rep, svd_compressed(store, client, q))
+                    add(f"dask svd_compressed q={q}", cluster_where, rep, lambda: svd_compressed(store, client, q),
+                        client)
         if not store.worker_memory:   # an in-process client shares the client's memory: not the out-of-core case
             with LocalCluster(n_workers=1, threads_per_worker=WORKERS * THREADS, processes=False,
                               dashboard_address=None) as cluster, Client(cluster) as client:
                 btfdist_api(store, client, out)   # warm
                 for rep in range(repeats):
-                    before = load()
                     add("btfdist default", f"in-process client, 1 x {WORKERS * THREADS} threads", rep,
-                        btfdist_api(store, client, out), "API, Client(processes=False)")
+                        lambda: btfdist_api(store, client, out), client, "API, Client(processes=False)")
         for rep in range(repeats):
-            before = load()
             add("btfdist compress (CLI, whole process)", "its own cluster (auto shape)" if not store.worker_memory
-                else cluster_where, rep, btfdist_cli(store, out, store.worker_memory))
+                else cluster_where, rep, lambda: btfdist_cli(store, out, store.worker_memory))
         M = load_matrix(store)
         for rep in range(repeats):
             for n_iter in (2, 4):
-                before = load()
-                add(f"sklearn randomized_svd n_iter={n_iter}", "in memory, this process", rep, sk_randomized(M, n_iter),
-                    "load excluded")
+                add(f"sklearn randomized_svd n_iter={n_iter}", "in memory, this process", rep,
+                    lambda: sk_randomized(M, n_iter), note="load excluded")
             for name, options in (("block_pca default", {}), ("block_pca fast", dict(iters=4, tol=0.0, oversample=10,
                                                                                       solver="randomized"))):
-                before = load()
-                add(name, "in memory, this process", rep, block_pca_memory(M, **options), "load excluded")
-        del M
-        before = load()
-        add("sklearn IncrementalPCA", "this process, streamed", 0, sk_incremental(store))
+                add(name, "in memory, this process", rep, lambda: block_pca_memory(M, **options),
+                    note="load excluded")
+        M = None   # free it before the streamed peer
+        add("sklearn IncrementalPCA", "this process, streamed", 0, lambda: sk_incremental(store))
     return rows, exact
 
 
