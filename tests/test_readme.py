@@ -2,6 +2,7 @@
 start is the two commands CI runs, and every path and name the README gives exists."""
 
 import importlib
+import os
 import re
 import subprocess
 import sys
@@ -40,7 +41,11 @@ def test_a_script_without_the_main_guard_fails_fast_and_says_why(tmp_path):
         print("compressed")
     """))
     start = time.monotonic()
-    r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    # Worker processes, which spawn by importing the script (a store this small would get in-process threads,
+    # which need no guard).
+    env = {**os.environ, "BTFDIST_CLUSTER__LOCAL_WORKERS": "processes"}
+    r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                       env=env)
     assert r.returncode != 0
     assert time.monotonic() - start < 60
     assert 'if __name__ == "__main__":' in r.stderr and "RuntimeError" in r.stderr, r.stderr[-3000:]

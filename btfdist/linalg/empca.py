@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import contextlib
 
 import numpy as np
 
@@ -59,6 +60,9 @@ def sum_of_squares(a, width: int = 4096):
         The sum of squares, float64 (a 0-d array of ``a``'s namespace; 0 for no columns).
     """
     xp = namespace(a)
+    if xp is np:   # products summed in float64 as they are made: no squared copy of the slab
+        return sum(np.einsum("ij,ij->", a[:, j:j + width], a[:, j:j + width], dtype=np.float64)
+                   for j in range(0, a.shape[1], width))
     return sum(xp.sum(xp.square(a[:, j:j + width]), dtype=xp.float64) for j in range(0, a.shape[1], width))
 
 
@@ -74,8 +78,8 @@ def column_sums_of_squares(a, width: int = 4096):
 
     Returns
     -------
-    array of shape (n,), float64
-        In ``a``'s namespace.
+    array of shape (n,)
+        float64, on ``a``'s device.
 
     Examples
     --------
@@ -83,12 +87,36 @@ def column_sums_of_squares(a, width: int = 4096):
     array([25.,  1.])
     """
     xp = namespace(a)
+    if xp is np:
+        return np.einsum("ij,ij->j", a, a, dtype=np.float64)
     return xp.concatenate([xp.sum(xp.square(a[:, j:j + width]), axis=0, dtype=xp.float64)
-                           for j in range(0, a.shape[1], width)])
+                           for j in range(0, a.shape[1], width)] or [xp.zeros(0)])
+
+
+def peak(a) -> float:
+    """``max |a|`` without an absolute-value copy of ``a`` (0 for an empty array).
+
+    Parameters
+    ----------
+    a : array
+        NumPy or CuPy.
+
+    Returns
+    -------
+    float
+    """
+    if a.size == 0:
+        return 0.0
+    return max(float(a.max()), -float(a.min()))
+
+
+#: Largest estimated condition number for which :func:`orthonormal_basis` uses CholeskyQR2.
+CHOLESKY_QR_COND = 1e4
 
 
 def orthonormal_basis(a):
-    """Orthonormal basis (Householder QR, float64) of the columns of a tall ``a``.
+    """Orthonormal basis (float64) of the columns of a tall ``a``: CholeskyQR2 where ``a`` is well
+    conditioned, else Householder QR.
 
     Never NaN, even for a rank-deficient or zero ``a`` (the extra columns are then arbitrary but orthonormal).
 
@@ -100,10 +128,50 @@ def orthonormal_basis(a):
     Returns
     -------
     array of shape (m, c)
-        Q of the reduced QR, float64.
+        Orthonormal columns spanning those of ``a``, float64.
+
+    Notes
+    -----
+    CholeskyQR2 (Fukaya et al. 2014; Yamamoto et al. 2015) orthonormalizes twice through the Cholesky factor
+    of the c x c Gram matrix: two matrix products over ``a`` instead of LAPACK's Householder panels, which for
+    the m x (k + p) bases of EM-PCA took twice as long. Its orthogonality is at rounding level when
+    ``8 cond(a)^2 (m c + c (c + 1)) eps <= 1``; the condition is estimated from the first Cholesky factor
+    (the ratio of its extreme diagonal entries, a lower bound) and checked by the second sweep (whose factor
+    must be near the identity); a basis above :data:`CHOLESKY_QR_COND`, failing that check, or whose Gram
+    matrix is not positive definite in float64 is made by Householder QR instead, so the result is
+    orthonormal to rounding either way.
     """
     xp = namespace(a)
-    q, _ = xp.linalg.qr(a.astype(xp.float64, copy=False))
+    a = a.astype(xp.float64, copy=False)
+    m, c = a.shape
+    if c and m >= c:
+        q = _cholesky_qr2(a, xp)
+        if q is not None:
+            return q
+    q, _ = xp.linalg.qr(a)
+    return q
+
+
+def _cholesky_qr2(a, xp):
+    """CholeskyQR2 of a tall float64 ``a``, or None where it would not be orthonormal to rounding."""
+    m, c = a.shape
+    limit = min(CHOLESKY_QR_COND, (8 * (m * c + c * (c + 1)) * float(np.finfo(np.float64).eps)) ** -0.5)
+    q = a
+    for sweep in range(2):
+        gram = q.T @ q
+        try:
+            low = xp.linalg.cholesky(gram)
+        except Exception:   # numpy.linalg.LinAlgError; CuPy returns NaN instead
+            return None
+        diag = xp.abs(xp.diagonal(low))
+        top, bottom = float(diag.max()), float(diag.min())
+        if not (bottom > 0 and top / bottom <= limit):   # also catches NaN from CuPy
+            return None
+        # The second sweep's factor is the identity to within the first sweep's loss of orthogonality: far
+        # from it, the first sweep was not accurate enough for the second to repair (the estimate was low).
+        if sweep and float(xp.max(xp.abs(diag - 1))) > 0.1:
+            return None
+        q = q @ xp.linalg.inv(low).T
     return q
 
 
@@ -199,7 +267,7 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
                      *, oversample: int = defaults.OVERSAMPLE, tol: float | None = defaults.TOL,
                      solver: str = defaults.SOLVER,
                      coordinates: bool = False, column_offset: int = 0, check_finite: bool = True,
-                     overwrite_block: bool = False):
+                     overwrite_block: bool = False, timer=None):
     """Leading eigenspace of one column block, about the block's own mean.
 
     Parameters
@@ -237,6 +305,9 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
     overwrite_block : bool, default False
         Centre ``block`` in place instead of in a copy (saves a block of memory and a pass; the caller must
         own the buffer: it holds the centred block afterwards).
+    timer : callable, optional
+        ``timer(name)`` returns a context manager that times the steps by name ("centre", "E step", "M step",
+        "QR", "Rayleigh-Ritz"), e.g. :func:`btfdist.profiling.stage`; None times nothing.
 
     Returns
     -------
@@ -273,13 +344,15 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
     m, s = block.shape
     c = int(k) + oversample
 
-    mean = xp.mean(block, axis=1, dtype=xp.float64)
-    if overwrite_block:
-        block -= mean.astype(dtype)[:, None]
-        a = block
-    else:
-        a = block - mean.astype(dtype)[:, None]
-    energy = sum_of_squares(a)
+    timer = _no_timer if timer is None else timer
+    with timer("centre"):
+        mean = xp.mean(block, axis=1, dtype=xp.float64)
+        if overwrite_block:
+            block -= mean.astype(dtype)[:, None]
+            a = block
+        else:
+            a = block - mean.astype(dtype)[:, None]
+        energy = sum_of_squares(a)
 
     if min(m, s) <= c or solver == "exact":
         # The block's whole column space fits in c components, or an exact SVD is asked for.
@@ -293,30 +366,47 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
         return (space, u.T.astype(dtype) @ a) if coordinates else space
 
     if solver == "randomized":
-        q = orthonormal_basis(a @ _texel_start(s, c, seed, block_index, xp).astype(dtype))
+        with timer("M step"):
+            start = a @ _texel_start(s, c, seed, block_index, xp).astype(dtype)
     else:
-        q = orthonormal_basis(random_start(m, c, seed, block_index, xp))
+        start = random_start(m, c, seed, block_index, xp)
+    with timer("QR"):
+        q = orthonormal_basis(start)
     watch = min(int(k), c)
     previous = None
     used = 0
     while True:
-        x = q.astype(dtype).T @ a                      # E step, C^T C = I:    c x s
+        with timer("E step"):
+            x = q.astype(dtype).T @ a                  # E step, C^T C = I:    c x s
         if used == iters:
             break
-        qx, r = xp.linalg.qr(x.T.astype(xp.float64))   # rows of X orthonormal: s x c
+        with timer("QR"):
+            qx, r = xp.linalg.qr(x.T.astype(xp.float64))   # rows of X orthonormal: s x c
         if tol:
             # x = ur diag(.) (..): the Ritz vectors of q are q ur. The check works on c x c matrices on the host
             # (a GPU's solver is slow at that size and each result would be waited for anyway): one m x c x c
             # product per iteration (ritz_sine), no m x k basis formed.
-            ur = np.linalg.svd(to_numpy(r).T)[0][:, :watch]
-            if previous is not None and ritz_sine(previous[1], to_numpy(previous[0].T @ q), ur) <= tol:
+            with timer("stopping rule"):
+                ur = np.linalg.svd(to_numpy(r).T)[0][:, :watch]
+                stop = previous is not None and ritz_sine(previous[1], to_numpy(previous[0].T @ q), ur) <= tol
+                previous = (q, ur)
+            if stop:
                 break
-            previous = (q, ur)
-        q = orthonormal_basis(a @ qx.astype(dtype))    # M step, X X^T = I:    m x c
+        with timer("M step"):
+            y = a @ qx.astype(dtype)                   # M step, X X^T = I:    m x c
+        with timer("QR"):
+            q = orthonormal_basis(y)
         used += 1
-    up, sp = left_singular(x)                          # x is the projection Q^T A
-    space = Eigenspace(n=s, mean=mean, U=q @ up, S=sp, energy=energy, iterations=(used,))
+    with timer("Rayleigh-Ritz"):
+        up, sp = left_singular(x)                      # x is the projection Q^T A
+        u = q @ up
+    space = Eigenspace(n=s, mean=mean, U=u, S=sp, energy=energy, iterations=(used,))
     return (space, up.T.astype(dtype) @ x) if coordinates else space
+
+
+@contextlib.contextmanager
+def _no_timer(name):
+    yield
 
 
 def products(iterations: int, solver: str = defaults.SOLVER) -> int:

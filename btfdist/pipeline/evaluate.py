@@ -139,7 +139,7 @@ def evaluate_localpca(ds: xr.Dataset, comp: xr.Dataset, client, *, store=None, b
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], max_cols)
     means_f, bases_f, gmean_f = client.scatter([means, bases, gmean], broadcast=True)
     terms = build_cluster_evaluate(cube, blocks, means_f, bases_f, weights, labels, gmean_f, row_shape=row_shape,
-                                   store=store)
+                                   store=store, blas_threads=res.blas_threads_for(len(blocks)))
     (total,), seconds = _progress.compute(client, [terms], label="evaluate", prefix="evaluate-block",
                                           n_blocks=len(blocks), block_bytes=cube.nbytes / len(blocks),
                                           show=progress, pause_timeout=pause_timeout)
@@ -202,9 +202,11 @@ def evaluate_pca(ds: xr.Dataset, comp: xr.Dataset, client, *, store=None, block_
                    f"an evaluate block of {largest} texels x {m} rows ({EVALUATE_BYTES_PER_VALUE} bytes a value)")
     # graph keys, as in compress: recomputed if the workers holding them die
     if plots is None:
-        terms, prefix = build_evaluate(cube, blocks, mean, U, S, V, row_shape=row_shape, store=store), "evaluate-block"
+        terms, prefix = build_evaluate(cube, blocks, mean, U, S, V, row_shape=row_shape, store=store,
+                                       blas_threads=res.blas_threads_for(len(blocks))), "evaluate-block"
     else:
-        terms, prefix = build_diagnostics(cube, blocks, mean, U, S, V, row_shape=row_shape, store=store), "diagnose-block"
+        terms, prefix = build_diagnostics(cube, blocks, mean, U, S, V, row_shape=row_shape, store=store,
+                                          blas_threads=res.blas_threads_for(len(blocks))), "diagnose-block"
     (total,), seconds = _progress.compute(client, [terms], label="evaluate", prefix=prefix, n_blocks=len(blocks),
                                           block_bytes=cube.nbytes / len(blocks), show=progress,
                                           pause_timeout=pause_timeout)

@@ -18,6 +18,7 @@ from ..graph import build_fit, build_projection, build_reads, plan_blocks, rotat
 from ..graph.blocks import HOST_COPIES, KEEP_DEVICE_FRACTION, auto_block_columns, keep_block_columns, plan_keep
 from ..linalg import finish_pca, leading_basis, products
 from ..linalg.project import one_pass_projections, r_factor, rotate, stack_r
+from ..profiling import stage
 from ..runtime import progress as _progress
 from ..runtime.checkpoint import DiscardOnBadInput, source_fingerprint
 from ..runtime.writes import stop_futures
@@ -80,6 +81,25 @@ class Factorization:
     started: float = 0.0
 
 
+def cluster_record(client, res) -> dict:
+    """What ran the tasks, for attrs: the shape a local cluster was started with (and why,
+    :mod:`btfdist.runtime.shape`) or "given client", with the workers and threads found.
+
+    Parameters
+    ----------
+    client : distributed.Client
+    res : btfdist.runtime.resources.WorkerResources
+
+    Returns
+    -------
+    dict
+    """
+    record = dict(getattr(client, "btfdist_cluster", None)
+                  or {"kind": "given client", "reason": "a client given, or the current one"})
+    record.update(n_workers=res.workers, total_threads=res.total_threads, in_process=res.in_process)
+    return record
+
+
 def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: float | None = None,
             scratch=None, guard=None) -> Factorization:
     """The block method on ``inputs`` with ``options`` on ``client``: passes 1 and 2 (or one pass).
@@ -124,7 +144,8 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     ckpt = inputs.checkpoint
 
     gpu_setup = _prepare_gpus(client, options)
-    res = worker_resources(client)
+    with stage("client: worker resources"):
+        res = worker_resources(client)
     backend = options.backend or ("cupy" if res.gpu_memory else "numpy")
     block_cols = options.block_cols or auto_block_columns(
         m, k, dtype.itemsize, res.memory_limit, res.threads, res.gpu_memory, n_columns=n,
@@ -146,13 +167,14 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     guard.watch(ckpt, created=not resumed)
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], block_cols)
     keep_plan = _keep_plan(blocks, m, dtype, res, backend, options)
+    blas_threads = res.blas_threads_for(len(blocks))   # fewer blocks than threads: each has more cores
     largest = max(b.n_columns for b in blocks)
     res.check_fits(HOST_COPIES * m * largest * dtype.itemsize,
                    f"a block of {largest} texels x {m} rows ({dtype.name}, {HOST_COPIES} copies)")
     params = {**options.parameters(), "block_cols": block_cols, "n_blocks": len(blocks),
               "largest_block_cols": largest, "backend": backend,
               "reader": "chunks" if store is not None else "zarr", "one_read": keep_plan.record(),
-              "gpu_setup": gpu_setup}
+              "gpu_setup": gpu_setup, "blas_threads": blas_threads, "cluster": cluster_record(client, res)}
     run = dict(n_blocks=len(blocks), block_bytes=n * m * cube.dtype.itemsize / len(blocks), show=progress,
                pause_timeout=pause_timeout)
 
@@ -178,17 +200,19 @@ def _passes(inputs, options, client, blocks, keep_plan, held, params, backend, d
     n = ny * nx
     k, keep = options.k, options.keep
     one_pass = options.v == "one-pass"
+    blas_threads = params["blas_threads"]
     if keep_plan.keep:
         saved = set(ckpt.names()) if ckpt is not None else set()
         reads = build_reads(cube, [b for b in blocks if f"block-{b.index}" not in saved], backend=backend,
                             dtype=dtype, store=store)
         futures = client.compute(list(reads.values()), optimize_graph=False)
         held.update(zip(reads, futures))
-    fit = build_fit(cube, blocks, inputs.row_shape, k=k, iters=options.iters, keep=keep,
-                    split_every=options.split_every, seed=options.seed, backend=backend, dtype=dtype,
-                    store=store, tf32=options.tf32, oversample=options.oversample, tol=options.tol,
-                    solver=options.solver, merge=options.merge, coordinates=one_pass, checkpoint=ckpt,
-                    kept=held)
+    with stage("client: build graphs"):
+        fit = build_fit(cube, blocks, inputs.row_shape, k=k, iters=options.iters, keep=keep,
+                        split_every=options.split_every, seed=options.seed, backend=backend, dtype=dtype,
+                        store=store, tf32=options.tf32, oversample=options.oversample, tol=options.tol,
+                        solver=options.solver, merge=options.merge, coordinates=one_pass, checkpoint=ckpt,
+                        kept=held, blas_threads=blas_threads)
     from dask.utils import key_split
 
     tasks = [key_split(key) for key in _progress.graph_of([fit])]
@@ -213,7 +237,7 @@ def _passes(inputs, options, client, blocks, keep_plan, held, params, backend, d
     # is then recomputed from the graph instead of failing the pass ("already forgotten").
     W, R, terms, resid = build_projection(cube, blocks, root.mean, basis, split_every=options.split_every,
                                           backend=backend, dtype=dtype, n_components=k_project, store=store,
-                                          tf32=options.tf32, residuals=True, kept=held)
+                                          tf32=options.tf32, residuals=True, kept=held, blas_threads=blas_threads)
     if scratch is None:
         # W comes to this process with R and the terms, from the same project tasks (one graph: a
         # persisted W could release the project results before a second compute asks for them).
@@ -221,20 +245,21 @@ def _passes(inputs, options, client, blocks, keep_plan, held, params, backend, d
             client, [W, R, terms, resid], label="pass 2", prefix="project", **run)
         W = da.from_array(W_val, chunks=W.chunks)
     else:
-        w_write = W.to_zarr(str(scratch.path), compute=False, zarr_format=3)
+        w_write = _scratch_writer(W, scratch.path, cube)
         (_, R_val, terms_val, resid_val), t_proj = _progress.compute(
             client, [w_write, R, terms, resid], label="pass 2", prefix="project", **run)
         W = da.from_zarr(str(scratch.path))
-    final = finish_pca(root, basis, R_val, dtype, data_norm=math.sqrt(terms_val.data_sq))
-    # Every prefix's error from W and each texel's residual (no data read), then the rank delivered.
-    choice = targets.rank_from_pass2(client, W, resid_val, final, terms_val, target, k_estimate, k)
+    with stage("client: finish (S, V rotation, every prefix's error)"):
+        final = finish_pca(root, basis, R_val, dtype, data_norm=math.sqrt(terms_val.data_sq))
+        # Every prefix's error from W and each texel's residual (no data read), then the rank delivered.
+        choice = targets.rank_from_pass2(client, W, resid_val, final, terms_val, target, k_estimate, k)
     final = targets.truncate(final, choice.k)
     report = choice.report
     report["computed_in"] = "pass 2 (residual of the projection on U, per block)"
     bytes_read = int(cube.nbytes) if crop is None else crop.bytes_read(store, blocks, ds)
     # A kept block was read once (by pass 1, or by pass 2 where a checkpoint gave its eigenspace).
     kept_share = sum(b.n_columns for b in blocks if b.index in held) / n
-    return Factorization(U=final.U, S=final.S, V=rotate_store(W, final.rotation), mean=root.mean,
+    return Factorization(U=final.U, S=final.S, V=rotate_store(W, final.rotation, blas_threads), mean=root.mean,
                          timings={"pass1_fit": t_fit, "pass2_project": t_proj}, passes=2,
                          bytes_read=int(round((2 - kept_share) * bytes_read)), report=report,
                          rank_selection=choice.record, **common)
@@ -300,6 +325,21 @@ def _prepare_gpus(client, options):
             "kernels_compiled": max((w["kernels_compiled"] for w in warm), default=0),
             "warmed_before": all(w.get("warmed_before", False) for w in warm) if warm else None,
             "errors": sorted({e for w in warm for e in w.get("errors", {}).values()})}
+
+
+def _scratch_writer(W, path, cube):
+    """A delayed write of W into a scratch Zarr array chunked like the store's tiles.
+
+    Blocks are unions of whole tiles, so each project task's rows of W fill whole chunks that no other task
+    writes, whatever the blocks' sizes: no rechunk (``to_zarr`` would rechunk irregular blocks, with a
+    warning, before writing), and no compression (the scratch is read once, from the page cache).
+    """
+    import zarr
+
+    tile = (int(cube.chunks[1][0]), int(cube.chunks[2][0]), int(W.shape[2]))
+    target = zarr.create_array(str(path), shape=W.shape, chunks=tile, dtype=W.dtype, compressors=None,
+                               zarr_format=3)
+    return da.store(W, target, lock=False, compute=False)
 
 
 def _one_pass(inputs, blocks, kept, root, basis, t_fit, common) -> Factorization:

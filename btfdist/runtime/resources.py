@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 import math
+import os
+import socket
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from distributed import Client
 from ..errors import ClusterError, WorkerMemoryError
 
@@ -58,6 +60,60 @@ def gpu_shares(found: dict) -> dict:
         if value:
             counts[value[1]] = counts.get(value[1], 0) + 1
     return {addr: value[0] / counts[value[1]] for addr, value in found.items() if value}
+def _worker_facts():
+    """(GPU memory or None, cores this worker process may use, host name, process id): what a run asks of
+    each worker."""
+    from ..linalg.threads import available_cores
+
+    return _gpu_memory(), available_cores(), socket.gethostname(), os.getpid()
+
+
+def blas_share(info: dict, facts: dict, tasks: int | None = None) -> int:
+    """BLAS threads per task: the smallest, over hosts, of the host's cores over the tasks it runs at once
+    (its worker threads, or ``tasks`` where a pass has fewer).
+
+    Parameters
+    ----------
+    info : dict
+        The scheduler's worker info (``client.scheduler_info()["workers"]``), by address.
+    facts : dict
+        ``(gpu_memory, cores, host, pid)`` of each worker, by address (workers missing here count as on a
+        host of their own with one core per thread).
+    tasks : int, optional
+        Tasks of the pass (its blocks): a host never runs more at once.
+
+    Returns
+    -------
+    int
+        At least 1.
+
+    Examples
+    --------
+    Two single-threaded workers of a 2-core laptop, and one worker of 2 threads:
+
+    >>> two = {"tcp://a:1": {"nthreads": 1}, "tcp://a:2": {"nthreads": 1}}
+    >>> blas_share(two, {"tcp://a:1": (None, 2, "a", 7), "tcp://a:2": (None, 2, "a", 7)})
+    1
+    >>> blas_share({"tcp://a:1": {"nthreads": 1}}, {"tcp://a:1": (None, 2, "a", 7)})
+    2
+
+    One block on the first: it has both cores.
+
+    >>> blas_share(two, {"tcp://a:1": (None, 2, "a", 7), "tcp://a:2": (None, 2, "a", 8)}, tasks=1)
+    2
+    """
+    from ..linalg.threads import share
+
+    hosts: dict[str, list] = {}
+    for addr, w in info.items():
+        fact = facts.get(addr)
+        host = fact[2] if fact else addr
+        cores = fact[1] if fact else (w.get("nthreads") or 1)
+        entry = hosts.setdefault(host, [0, 0])
+        entry[0] += w.get("nthreads") or 1
+        entry[1] = max(entry[1], cores)
+    limit = tasks if tasks else None
+    return min(share(cores, min(threads, limit or threads)) for threads, cores in hosts.values()) if hosts else 1
 
 
 def pause_fraction() -> float:
@@ -128,6 +184,12 @@ class WorkerResources:
         Number of workers.
     gpus : int, default 0
         Distinct GPUs the workers use.
+    blas_threads : int
+        BLAS threads per task (:func:`blas_share`) when every worker thread runs one.
+    in_process : bool
+        Whether the workers run in this process (an in-process cluster: threads, no worker processes).
+    info, facts : dict
+        The scheduler's worker info and what each worker said of itself (:func:`blas_share`).
     """
 
     memory_limit: int | None
@@ -140,6 +202,25 @@ class WorkerResources:
     tightest: str
     workers: int = 1
     gpus: int = 0
+    blas_threads: int = 1
+    in_process: bool = False
+    info: dict = field(default_factory=dict, repr=False)
+    facts: dict = field(default_factory=dict, repr=False)
+
+    def blas_threads_for(self, tasks: int) -> int:
+        """BLAS threads per task of a pass of ``tasks`` tasks (more than :attr:`blas_threads` where the pass
+        has fewer tasks than the cluster has threads).
+
+        Parameters
+        ----------
+        tasks : int
+            Tasks of the pass.
+
+        Returns
+        -------
+        int
+        """
+        return blas_share(self.info, self.facts, tasks) if self.info else self.blas_threads
 
     def check_fits(self, task_bytes: float, what: str) -> None:
         """Raise unless ``threads`` tasks of ``task_bytes`` each fit in :attr:`available`.
@@ -210,7 +291,8 @@ def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
     # A worker already past its pause threshold runs nothing, client.run included: the caller's
     # check_fits fails on it, so do not ask it for its GPU.
     starved = limited and room[tightest] <= 0
-    found = {} if starved else client.run(_gpu_memory)
+    facts = {} if starved else client.run(_worker_facts)
+    found = {addr: fact[0] for addr, fact in facts.items()}
     shares = gpu_shares(found)
     return WorkerResources(
         memory_limit=min(limits) if all(limits) else None,
@@ -223,6 +305,10 @@ def worker_resources(client: Client, wait: float = 5.0) -> WorkerResources:
         tightest=tightest,
         workers=len(info),
         gpus=len({value[1] for value in found.values() if value}),
+        blas_threads=blas_share(info, facts),
+        in_process=bool(facts) and all(fact[2:] == (socket.gethostname(), os.getpid()) for fact in facts.values()),
+        info=info,
+        facts=facts,
     )
 
 

@@ -8,9 +8,12 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from distributed import Client, LocalCluster
 from distributed.diagnostics.plugin import WorkerPlugin
+
+from ..errors import LeftoverWarning
 
 
 class _StderrToFile(WorkerPlugin):
@@ -60,6 +63,10 @@ def _start_resource_tracker(path) -> None:
         os.close(fd)
 
 
+#: Warnings shown as they were while a RunLog holds the others' records (a missed rank target is told by
+#: the command after the run, from the output's attrs).
+USER_NOTES = (LeftoverWarning,)
+
 # Folder of RunLog files; None: the system's temporary folder (tempfile.gettempdir()).
 LOG_FOLDER: str | None = None
 
@@ -104,10 +111,25 @@ class RunLog:
             self._swapped.append((logger, handler))
         _start_resource_tracker(self.path)
         # Python warnings raised here (e.g. by distributed) go to the file too.
+        # Except the notes meant for the user (a leftover removed): they keep the
+        # handler they had (the CLI's one line), from whichever thread warns (the input is checked in one of
+        # its own while the cluster starts).
+        shown = warnings.showwarning
         logging.captureWarnings(True)
+        logged = warnings.showwarning
+
+        def show(message, category, *args, **kwargs):
+            (shown if issubclass(category, USER_NOTES) else logged)(message, category, *args, **kwargs)
+
+        warnings.showwarning = show
         self._warnings = True
-        logging.getLogger("py.warnings").addHandler(self._handler)
-        logging.getLogger("py.warnings").propagate = False
+        # So do asyncio's records: an interrupted gather leaves "Task exception was never retrieved" (AllExit)
+        # on the client's event loop, which logging's last-resort handler would print on the terminal.
+        for name in ("py.warnings", "asyncio"):
+            logging.getLogger(name).addHandler(self._handler)
+            logging.getLogger(name).propagate = False
+        if _LATE_LOOP_HANDLER is not None:   # an earlier run's, in this process
+            logging.getLogger("asyncio").removeHandler(_LATE_LOOP_HANDLER)
         return self
 
     def attach(self, client: Client) -> None:
@@ -136,11 +158,14 @@ class RunLog:
         if self._warnings:
             logging.getLogger("py.warnings").removeHandler(self._handler)
             logging.getLogger("py.warnings").propagate = True
-            logging.captureWarnings(False)
+            logging.captureWarnings(False)   # back to the handler before __enter__
         self._handler.close()
-        if exc_type is None or not self.has_records():
+        kept = exc_type is not None and self.has_records()
+        if not kept:
             with contextlib.suppress(OSError):
                 self.path.unlink()
+        _route_late_loop_records(self._handler, self.path if kept else None)
+
 
     def has_records(self) -> bool:
         """Whether the file exists and holds anything.
@@ -164,3 +189,27 @@ class RunLog:
             The suffix for a failure's one-line message.
         """
         return f" (log: {self.path})" if self.has_records() else ""
+
+
+#: Where asyncio's records go once a run is over (see :func:`_route_late_loop_records`).
+_LATE_LOOP_HANDLER: logging.Handler | None = None
+
+
+def _route_late_loop_records(run_handler: logging.Handler, kept_log: Path | None) -> None:
+    """After a run, asyncio's records go to the kept log file of a failed run, or nowhere.
+
+    They come late: a future the interrupted run left on the client's event loop ("Future exception was never
+    retrieved", a close that timed out) is reported when it is garbage collected, often at the exit of the
+    process, after the one-line error; logging's last-resort handler would print it on the terminal.
+    """
+    global _LATE_LOOP_HANDLER
+    logger = logging.getLogger("asyncio")
+    logger.removeHandler(run_handler)
+    if _LATE_LOOP_HANDLER is not None:
+        logger.removeHandler(_LATE_LOOP_HANDLER)
+        _LATE_LOOP_HANDLER.close()
+    _LATE_LOOP_HANDLER = logging.NullHandler() if kept_log is None else logging.FileHandler(kept_log, delay=True)
+    if kept_log is not None:
+        _LATE_LOOP_HANDLER.setFormatter(run_handler.formatter)
+    logger.addHandler(_LATE_LOOP_HANDLER)
+    logger.propagate = False

@@ -44,8 +44,9 @@ class _Calls:
         threading.setprofile(None)
 
 
-#: Host-side helpers the block tasks call on plain numbers, not arrays (no kernel): the sum of error terms.
-HOST_ONLY = {("linalg/metrics.py", "__add__")}
+#: Host-side helpers the block tasks call on plain numbers, not arrays (no kernel): the sum of error terms and
+#: the BLAS thread limit of a task (threadpoolctl on the host's libraries).
+HOST_ONLY = {("linalg/metrics.py", "__add__"), ("linalg/threads.py", "limit_blas")}
 
 
 def _task_calls(tmp_path, **fit_options):
