@@ -71,3 +71,12 @@ class ImageImportError(ValueError):
 
 class TargetWarning(UserWarning):
     """A rank chosen by target that does not meet it, or a pass 1 estimate that pass 2 had to correct."""
+
+
+class CheckpointWarning(UserWarning):
+    """A damaged file of a checkpoint was removed before a resume (it is recomputed), or a damaged
+    ``run.json`` restored."""
+
+
+class SourceChangedError(ValueError):
+    """The raw store changed while a run read it (rewritten between or during the passes)."""

@@ -49,10 +49,9 @@ def _interrupted(err: KeyboardInterrupt):
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None, *, default):
-    from ..errors import LeftoverWarning
-    from ..errors import TargetWarning
+    from ..errors import CheckpointWarning, LeftoverWarning, TargetWarning
 
-    if issubclass(category, (LeftoverWarning, TargetWarning)):  # a note for the user, not a developer: one line
+    if issubclass(category, (CheckpointWarning, LeftoverWarning, TargetWarning)):  # a note for the user, not a developer: one line
         click.echo(f"warning: {message}", err=True)
     else:
         default(message, category, filename, lineno, file, line)

@@ -41,7 +41,8 @@ from ..errors import LeftoverWarning, OutputError
 
 __all__ = [
     "LEGACY_MARKER_ATTR", "MARKER_ATTR", "WRITER_FILE", "AtomicOutput",
-    "Scratch", "check_output", "clean_leftovers", "compute_writes", "mark", "write_store",
+    "Scratch", "check_output", "clean_leftovers", "compute_writes", "mark", "overlap", "write_store",
+    "writer_alive", "writer_info",
 ]
 
 #: Root attribute of every Zarr store btfdist writes; its value is the btfdist version that wrote it.
@@ -109,18 +110,8 @@ def check_output(out, inputs=(), *, overwrite: bool = False, kind: str = "store"
     if kind not in ("store", "file"):
         raise ValueError(f"kind must be 'store' or 'file', got {kind!r}")
     out = Path(out)
-    target = _resolve(out)
-    for given in _input_paths(inputs):
-        source = _resolve(given)
-        if target == source:
-            how = f"it is the input {given}" if out.absolute() == given.absolute() and not out.is_symlink() \
-                else f"it resolves to {target}, which is the input {given}"
-        elif source in target.parents:
-            how = f"it lies inside the input {given}"
-        elif target in source.parents:
-            how = f"it contains the input {given}"
-        else:
-            continue
+    how = overlap(out, inputs)
+    if how:
         raise OutputError(f"refusing to write {out}: {how}")
     parent = out.parent
     if parent.exists() and not parent.is_dir():
@@ -133,6 +124,47 @@ def check_output(out, inputs=(), *, overwrite: bool = False, kind: str = "store"
         if reason:
             raise FileExistsError(f"refusing to overwrite {out}: {reason}")
     return out
+
+
+def overlap(path, inputs) -> str | None:
+    """How ``path`` overlaps one of ``inputs`` (is, lies inside or contains it, symbolic links resolved), or None.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Something a command writes (or deletes).
+    inputs : iterable of str, path-like or xarray objects
+        As in :func:`check_output`.
+
+    Returns
+    -------
+    str or None
+        ``"it is the input X"``, ``"it lies inside the input X"``, ... for the first overlap; None if none.
+
+    Raises
+    ------
+    OutputError
+        If a path cannot be resolved (a symbolic link loop).
+
+    Examples
+    --------
+    >>> overlap("/data/raw.zarr/U", ["/data/raw.zarr"])
+    'it lies inside the input /data/raw.zarr'
+    >>> overlap("/data/out.zarr", ["/data/raw.zarr"]) is None
+    True
+    """
+    path = Path(path)
+    target = _resolve(path)
+    for given in _input_paths(inputs):
+        source = _resolve(given)
+        if target == source:
+            return f"it is the input {given}" if path.absolute() == given.absolute() and not path.is_symlink() \
+                else f"it resolves to {target}, which is the input {given}"
+        if source in target.parents:
+            return f"it lies inside the input {given}"
+        if target in source.parents:
+            return f"it contains the input {given}"
+    return None
 
 
 def _resolve(path: Path) -> Path:
@@ -269,11 +301,34 @@ def mark(attrs: dict) -> dict:
 # temporary folders and their markers
 
 
-def _writer_info(out: Path, kind: str) -> dict:
+def writer_info(out, kind: str) -> dict:
+    """What a :data:`WRITER_FILE` records of this process: host, pid, process start time, kind and output.
+
+    Parameters
+    ----------
+    out : str or path-like
+        The output being written.
+    kind : str
+        What the marked folder is (``"partial"``, ``"scratch"``, ``"old"``, ``"checkpoint"``).
+
+    Returns
+    -------
+    dict
+        JSON values.
+
+    Examples
+    --------
+    >>> info = writer_info("out.zarr", "partial")
+    >>> info["pid"] == os.getpid(), writer_alive(info)
+    (True, True)
+    """
     import psutil
 
     return {"host": socket.gethostname(), "pid": os.getpid(), "process_started": psutil.Process().create_time(),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "kind": kind, "out": str(out)}
+
+
+_writer_info = writer_info
 
 
 def _temporary_folder(out: Path, kind: str) -> Path:
@@ -301,8 +356,20 @@ def _remove(path: Path) -> None:
     shutil.rmtree(path)  # raises with the reason
 
 
-def _alive(writer: dict) -> bool:
-    """Whether the process that wrote this marker (on this host) still runs."""
+def writer_alive(writer: dict) -> bool:
+    """Whether the process that wrote a :data:`WRITER_FILE` (on this host) still runs.
+
+    Parameters
+    ----------
+    writer : dict
+        The marker's content (:func:`writer_info`).
+
+    Returns
+    -------
+    bool
+        False once that process ended (or its pid belongs to a later process); True while it runs, and when
+        it cannot be told (a marker without a pid, a process this user may not inspect).
+    """
     import psutil
 
     try:
@@ -316,6 +383,9 @@ def _alive(writer: dict) -> bool:
         return True  # cannot tell: treat as running
     # A pid can be reused: it is the same process only if it started when the marker says.
     return abs(started - float(writer.get("process_started", started))) < 1.0
+
+
+_alive = writer_alive
 
 
 def clean_leftovers(out) -> list[Path]:

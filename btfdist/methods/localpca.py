@@ -130,8 +130,10 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
     result = localpca_dataset(inputs.ds, means, bases, S, counts, weights_val, labels, global_mean, row_shape, dtype,
                               attrs)
     if inputs.out is None:
+        inputs.check_unchanged("at the end of the run")
         return result
     write_compressed(result, inputs.out, overwrite=options.overwrite, inputs=[inputs.source],
+                     before_commit=lambda _: inputs.check_unchanged("before the output was committed"),
                      compute_with=on_client(client))
     return xr.open_zarr(inputs.out, consolidated=False)
 

@@ -92,12 +92,14 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
             t2 = time.perf_counter()
             if out is None:
                 result = result.compute(scheduler=client)   # this run's cluster, not the newest client
+                inputs.check_unchanged("at the end of the run")
                 if fac.passes == 2:
                     result.attrs["timings_s"]["finish"] = time.perf_counter() - t2
                 result.attrs["timings_s"]["total"] = time.perf_counter() - fac.started
                 return result
 
             def before_commit(path):
+                inputs.check_unchanged("before the output was committed")
                 check_written_v(path, np.asarray(fac.S), fac.dtype)
                 finish_timings(path, t2, fac.started)
 

@@ -71,8 +71,10 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
     }
     result = per_channel_dataset(parts, color, attrs)
     if inputs.out is None:
+        inputs.check_unchanged("at the end of the run")
         return result
     write_compressed(result, inputs.out, overwrite=options.overwrite, inputs=[inputs.source],
+                     before_commit=lambda _: inputs.check_unchanged("before the output was committed"),
                      compute_with=on_client(client))
     return xr.open_zarr(inputs.out, consolidated=False)
 

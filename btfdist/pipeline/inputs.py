@@ -8,7 +8,9 @@ from pathlib import Path
 import dask.array as da
 import xarray as xr
 
+from ..errors import SourceChangedError
 from ..io.crop import apply_crop
+from ..io.fingerprint import source_fingerprint
 from ..io.output import check_output
 from ..io.reader import as_cube, chunk_store_for, open_source
 from ..io.stores import absolute
@@ -42,6 +44,9 @@ class Inputs:
         The texel crop and view / light subsets (``ds``, ``cube`` and ``store`` are restricted to it).
     checkpoint : btfdist.runtime.checkpoint.Checkpoint or None
         Where the run saves its block eigenspaces (None: checkpoints off, or no output).
+    fingerprint : str or None
+        The raw store's :func:`~btfdist.io.fingerprint.source_fingerprint` when it was opened (None for an
+        in-memory source): :meth:`check_unchanged` compares it again.
     """
 
     source: object
@@ -53,6 +58,7 @@ class Inputs:
     out: Path | None
     crop: Crop | None = None
     checkpoint: object = None
+    fingerprint: str | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -74,6 +80,25 @@ class Inputs:
         """
         cube, row_shape = as_cube(ds)
         return Inputs(self.source, ds, self.source_name, cube, row_shape, None, None, None, None)
+
+    def check_unchanged(self, when: str) -> None:
+        """Raise if the raw store's files changed since it was opened (a rewrite while the run read it).
+
+        Parameters
+        ----------
+        when : str
+            Where the run is, for the message (``"after pass 1"``).
+
+        Raises
+        ------
+        SourceChangedError
+            Naming the store: the passes may have read different data, so nothing is written.
+        """
+        if self.fingerprint is None or source_fingerprint(self.source) == self.fingerprint:
+            return
+        raise SourceChangedError(f"{self.source_name} changed while it was compressed (its files were rewritten; "
+                                 f"found {when}): the passes may have read different data, so nothing was "
+                                 "written; compress it again once it is complete")
 
 
 def open_inputs(source, out, options):
@@ -103,6 +128,7 @@ def open_inputs(source, out, options):
     OutputError, FileExistsError, CheckpointError
         As :func:`btfdist.io.output.check_output` and :func:`btfdist.runtime.checkpoint.check_before_start`.
     """
+    fingerprint = source_fingerprint(absolute(source)) if isinstance(source, (str, Path)) else None
     ds, source_name = open_source(source)
     store = chunk_store_for(source, options.reader)
     ds, store, crop = apply_crop(ds, store, Crop.from_options(ds["btf"].shape, options.texels, options.views,
@@ -114,6 +140,6 @@ def open_inputs(source, out, options):
         out = absolute(out)
         check_output(out, [source], overwrite=options.overwrite)
     checkpoint = check_before_start(out, checkpoint=options.checkpoint, resume=options.resume,
-                                    overwrite=options.overwrite)
+                                    overwrite=options.overwrite, inputs=[source])
     source = absolute(source) if isinstance(source, (str, Path)) else source
-    return Inputs(source, ds, source_name, cube, row_shape, store, out, crop, checkpoint), options
+    return Inputs(source, ds, source_name, cube, row_shape, store, out, crop, checkpoint, fingerprint), options

@@ -19,7 +19,7 @@ from ..graph.blocks import HOST_COPIES, auto_block_columns
 from ..linalg import finish_pca, leading_basis, products
 from ..linalg.project import one_pass_projections, r_factor, rotate, stack_r
 from ..runtime import progress as _progress
-from ..runtime.checkpoint import DiscardOnBadInput, source_fingerprint
+from ..runtime.checkpoint import DiscardOnBadInput, content_fingerprint
 from ..runtime.resources import worker_resources
 from . import targets
 
@@ -127,23 +127,25 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     block_cols = options.block_cols or auto_block_columns(
         m, k, dtype.itemsize, res.memory_limit, res.threads, res.gpu_memory, n_columns=n,
         total_threads=res.total_threads, host_available=res.available)
-    identity = dict(source=inputs.source_name,
-                    data=source_fingerprint(inputs.source) if ckpt is not None else None,
-                    shape=list(ds["btf"].shape), crop=None if crop is None else crop.record(),  # exact record
-                    k=k, iters=options.iters, keep=keep, split_every=options.split_every, seed=options.seed,
-                    dtype=dtype.name, backend=backend, tf32=options.tf32, tol=options.tol,
-                    oversample=options.oversample, solver=options.solver)
     resumed = ckpt is not None and ckpt.exists()
     if resumed:   # the blocks of the run it continues, whatever the workers would choose now
         block_cols = options.block_cols or ckpt.identity().get("block_cols", block_cols)
-        ckpt.check({**identity, "block_cols": block_cols})
-    elif ckpt is not None:
-        ckpt.start({**identity, "block_cols": block_cols})
-    guard.watch(ckpt, created=not resumed)
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], block_cols)
     largest = max(b.n_columns for b in blocks)
     res.check_fits(HOST_COPIES * m * largest * dtype.itemsize,
                    f"a block of {largest} texels x {m} rows ({dtype.name}, {HOST_COPIES} copies)")
+    if ckpt is not None:   # only now, once nothing refuses the run: a refused run leaves no checkpoint
+        identity = dict(source=inputs.source_name, data=content_fingerprint(inputs.source),
+                        shape=list(ds["btf"].shape), crop=None if crop is None else crop.record(),  # exact record
+                        k=k, iters=options.iters, keep=keep, split_every=options.split_every, seed=options.seed,
+                        dtype=dtype.name, backend=backend, tf32=options.tf32, tol=options.tol,
+                        oversample=options.oversample, solver=options.solver, block_cols=block_cols)
+        ckpt.claim(inputs.out)
+        guard.watch(ckpt, created=not resumed)
+        if resumed:
+            ckpt.check(identity)
+        else:
+            ckpt.start(identity)
     params = {**options.parameters(), "block_cols": block_cols, "n_blocks": len(blocks),
               "largest_block_cols": largest, "backend": backend,
               "reader": "chunks" if store is not None else "zarr"}
@@ -163,6 +165,7 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
                             "merges_loaded": tasks.count("checkpoint-merge")} if ckpt is not None else None
     (root,), t_fit = _progress.compute(client, [fit], label="pass 1", prefix="empca-block",
                                        **{**run, "n_blocks": tasks.count("empca-block")})
+    inputs.check_unchanged("after pass 1")
     if one_pass:
         root, kept = root
     params["block_iterations"] = [int(i) for i in root.iterations]
