@@ -162,9 +162,18 @@ def start_client(config_file, verbose=False, **given):
     try:
         with _signals_ignored():
             client = client_from_options(c)
-        _RUN_LOG.attach(client)
     except BaseException:
         _RUN_LOG.__exit__(*sys.exc_info())
+        raise
+    try:
+        _RUN_LOG.attach(client)
+    except BaseException as exc:   # a worker that ended as the cluster started: close it all, then one line
+        close(client)
+        if isinstance(exc, Exception):
+            from ..errors import ClusterError
+
+            raise ClusterError(f"a worker of the local cluster ended while it started ({' '.join(str(exc).split())}); "
+                               "a --memory-limit below what a worker process needs does this") from None
         raise
     link = dashboard_link(client)
     if link:
