@@ -41,7 +41,8 @@ from ..errors import LeftoverWarning, OutputError
 
 __all__ = [
     "LEGACY_MARKER_ATTR", "MARKER_ATTR", "WRITER_FILE", "AtomicOutput",
-    "Scratch", "check_output", "clean_leftovers", "compute_writes", "mark", "overlap", "write_store",
+    "Scratch", "as_write_tasks", "check_output", "clean_leftovers", "compute_writes", "drain_zarr_writes", "mark",
+    "overlap", "write_store",
     "writer_alive", "writer_info",
 ]
 
@@ -116,6 +117,7 @@ def check_output(out, inputs=(), *, overwrite: bool = False, kind: str = "store"
     parent = out.parent
     if parent.exists() and not parent.is_dir():
         raise NotADirectoryError(f"cannot write {out}: {parent} is not a directory")
+    _check_writable(out)
     clean_leftovers(out)
     if _exists(out):
         if not overwrite:
@@ -124,6 +126,24 @@ def check_output(out, inputs=(), *, overwrite: bool = False, kind: str = "store"
         if reason:
             raise FileExistsError(f"refusing to overwrite {out}: {reason}")
     return out
+
+
+def _check_writable(out: Path) -> None:
+    """PermissionError before any work if the folder ``out`` goes into (or its nearest existing ancestor, which
+    its missing parents would be made in) is not writable: a read-only file system, a folder of another user."""
+    folder = out.absolute().parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if folder.is_dir() and not os.access(folder, os.W_OK | os.X_OK):
+        how = "is on a read-only file system" if _read_only(folder) else "is not writable for this user"
+        raise PermissionError(f"cannot write {out}: {folder} {how}")
+
+
+def _read_only(folder: Path) -> bool:
+    try:
+        return bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False
 
 
 def overlap(path, inputs) -> str | None:
@@ -388,14 +408,40 @@ def writer_alive(writer: dict) -> bool:
 _alive = writer_alive
 
 
+#: Seconds a marker-less temporary must have been left unchanged before :func:`clean_leftovers` removes it.
+ORPHAN_AGE_S = 30.0
+
+
+def _orphaned(folder: Path) -> bool:
+    """Whether a ``partial`` or ``scratch`` folder without its marker is what a failed write left: nothing
+    but folders and Zarr files (``zarr.json`` and chunks), no link, and nothing changed for
+    :data:`ORPHAN_AGE_S` seconds (a writer creates its marker right after the folder)."""
+    newest = 0.0
+    for root, dirs, files in os.walk(folder):
+        for name in dirs + files:
+            path = Path(root, name)
+            if path.is_symlink():
+                return False
+        for name in files:
+            if name != "zarr.json" and not _CHUNK_NAME.fullmatch(name):
+                return False
+        try:
+            newest = max([newest, os.stat(root).st_mtime] + [os.stat(Path(root, f)).st_mtime for f in files])
+        except FileNotFoundError:
+            return False
+    return time.time() - newest > ORPHAN_AGE_S
+
+
 def clean_leftovers(out) -> list[Path]:
     """Remove the temporaries that killed earlier writers of ``out`` left beside it.
 
     Looks at the siblings ``.NAME.partial-*``, ``.NAME.scratch-*`` and ``.NAME.old-*`` that hold a
-    :data:`WRITER_FILE` of a process on this host that no longer runs. When ``out`` is missing and such an
-    ``.old-*`` folder still holds the previous output (the kill came between the two renames of a
-    replacement), that copy is moved back to ``out`` first. Temporaries of running processes, of other hosts
-    and without a marker are left alone.
+    :data:`WRITER_FILE` of a process on this host that no longer runs, and at ``partial`` and ``scratch``
+    folders without a marker that hold nothing but Zarr folders and files and have not changed for
+    :data:`ORPHAN_AGE_S` seconds (what writes still in flight after a failed write recreated). When ``out``
+    is missing and such an ``.old-*`` folder still holds the previous output (the kill came between the two
+    renames of a replacement), that copy is moved back to ``out`` first. Temporaries of running processes,
+    of other hosts, ``.old-*`` folders without a marker and anything holding other files are left alone.
 
     Parameters
     ----------
@@ -419,7 +465,11 @@ def clean_leftovers(out) -> list[Path]:
         if kind not in _TEMPORARY_KINDS or not _ID.fullmatch(ident) or entry.is_symlink() or not entry.is_dir():
             continue
         writer = _read_json(entry / WRITER_FILE)
-        if writer is None or writer.get("host") != socket.gethostname() or _alive(writer):
+        if writer is None:
+            if kind != "old" and _orphaned(entry):
+                dead.append((kind, entry, {"pid": "unknown"}))
+            continue
+        if writer.get("host") != socket.gethostname() or _alive(writer):
             continue
         dead.append((kind, entry, writer))
     if not dead:
@@ -662,18 +712,119 @@ def write_store(ds, out, *, inputs=(), overwrite: bool = False, encoding: dict |
     writer = AtomicOutput(out, [ds, *inputs], overwrite=overwrite)
     try:
         # consolidated=False: consolidated metadata is not part of the Zarr v3 spec (zarr warns about it).
-        delayed = ds.assign_attrs(mark(ds.attrs)).to_zarr(str(writer.path), mode="w-", zarr_format=3,
-                                                          consolidated=False, encoding=encoding, compute=False)
+        delayed = as_write_tasks(ds, encoding).assign_attrs(mark(ds.attrs)).to_zarr(
+            str(writer.path), mode="w-", zarr_format=3, consolidated=False, encoding=encoding, compute=False)
         if metadata_only:
             delayed = None
         if compute:
             if delayed is not None:
                 compute_writes(delayed, compute_with=compute_with)
             return _commit(writer, before_commit)
-    except BaseException:
+    except BaseException as exc:
+        drain_zarr_writes()   # a metadata write that failed may leave others in flight
         writer.discard()
-        raise
+        named = _naming(exc, writer.out)
+        if named is exc:
+            raise
+        raise named from None
     return dask.delayed(_commit_after, pure=False)(delayed, writer, before_commit)
+
+
+def _naming(exc: BaseException, out) -> BaseException:
+    """A write error that names no file (a full disk, as a worker reports it) as one that names ``out``."""
+    if isinstance(exc, OSError) and exc.errno and exc.filename is None and "while writing" not in str(exc):
+        return OSError(exc.errno, f"{exc.strerror or exc} (while writing {out})")
+    return exc
+
+
+def as_write_tasks(ds, encoding: dict | None = None):
+    """``ds`` with every variable that xarray would write itself (NumPy-backed data variables and coordinates
+    without an index) as a dask array of one chunk per Zarr chunk, so that ``to_zarr(compute=False)`` writes
+    only metadata and every chunk is written by a task that :func:`compute_writes` waits for.
+
+    xarray writes in-memory variables through zarr's own concurrent writes inside ``to_zarr``: when one of
+    them fails (a full disk), the others are still in flight when the error arrives and recreate the
+    temporary after it is removed.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+    encoding : dict, optional
+        Per-variable encoding, as :meth:`xarray.Dataset.to_zarr` takes it (its ``chunks`` are kept).
+
+    Returns
+    -------
+    xarray.Dataset
+
+    Examples
+    --------
+    >>> import numpy as np, xarray as xr
+    >>> ds = xr.Dataset({"a": (("x", "y"), np.zeros((4, 6)))}, coords={"x": np.arange(4)})
+    >>> as_write_tasks(ds, {"a": {"chunks": (2, 6)}})["a"].chunks
+    ((2, 2), (6,))
+    """
+    import dask.array as da
+
+    encoding = encoding or {}
+    changed = {}
+    for name, var in ds.variables.items():
+        if name in ds.indexes or isinstance(var.data, da.Array) or var.ndim == 0:
+            continue
+        chunks = (encoding.get(name) or {}).get("chunks") or var.encoding.get("chunks")
+        changed[name] = var.chunk(dict(zip(var.dims, chunks)) if chunks else {})
+    if not changed:
+        return ds
+    return ds.assign({n: v for n, v in changed.items() if n in ds.data_vars}).assign_coords(
+        {n: v for n, v in changed.items() if n not in ds.data_vars})
+
+
+def drain_zarr_writes(timeout: float = 60.0) -> bool:
+    """Wait until zarr's event loop in this process runs no task: the writes a failed zarr call left in flight.
+
+    zarr gathers the writes of one call concurrently; when one fails, the call raises while the others still
+    run on zarr's loop (and create their folders). A writer that removes its temporary after a failure first
+    waits here.
+
+    Parameters
+    ----------
+    timeout : float, default 60
+        Seconds to wait at most.
+
+    Returns
+    -------
+    bool
+        True once nothing runs there (or zarr has no loop in this process); False after ``timeout``.
+    """
+    import asyncio
+
+    try:
+        from zarr.core import sync
+    except ImportError:   # another zarr: nothing known to wait for
+        return True
+    loop = sync.loop[0] if getattr(sync, "loop", None) else None
+    if loop is None or not loop.is_running():
+        return True
+    try:
+        if asyncio.get_running_loop() is loop:   # called on zarr's own loop: cannot wait for it here
+            return False
+    except RuntimeError:
+        pass
+
+    async def idle():
+        me = asyncio.current_task()
+        deadline = loop.time() + timeout
+        while True:
+            pending = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
+            if not pending:
+                return True
+            if loop.time() > deadline:
+                return False
+            await asyncio.wait(pending, timeout=min(1.0, max(0.0, deadline - loop.time())))
+
+    try:
+        return asyncio.run_coroutine_threadsafe(idle(), loop).result(timeout + 5)
+    except Exception:
+        return False
 
 
 def _commit(writer: AtomicOutput, before_commit) -> Path:
@@ -721,5 +872,9 @@ def compute_writes(*collections, compute_with=None) -> tuple:
     from concurrent.futures import ThreadPoolExecutor
 
     workers = dask.config.get("num_workers", None) or os.cpu_count() or 1
-    with ThreadPoolExecutor(workers) as pool:  # __exit__ waits for running tasks, also after a failure
-        return dask.compute(*collections, scheduler="threads", pool=pool)
+    try:
+        with ThreadPoolExecutor(workers) as pool:  # __exit__ waits for running tasks, also after a failure
+            return dask.compute(*collections, scheduler="threads", pool=pool)
+    except BaseException:
+        drain_zarr_writes()   # and a task's zarr call may have left writes in flight
+        raise

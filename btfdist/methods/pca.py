@@ -110,7 +110,7 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
             if fac.checkpoint is not None:   # committed: nothing left to resume
                 fac.checkpoint.remove()
         except OSError as exc:
-            if exc.errno is None or exc.filename is not None:
+            if exc.errno is None or exc.filename is not None or "while writing" in str(exc):
                 raise
             # A worker's write error (a full disk) names no file: say which output it was.
             raise OSError(exc.errno, f"{exc.strerror} (while writing {out})") from None

@@ -358,8 +358,14 @@ class Checkpoint:
         np.savez(buffer, n=np.asarray(space.n), mean=to_numpy(space.mean), U=to_numpy(space.U),
                  S=to_numpy(space.S), energy=np.asarray(float(to_numpy(space.energy))),
                  iterations=np.asarray(space.iterations, dtype=np.int64), run=np.asarray(self.run or ""))
-        with _Folder(self.folder) as fd:
-            _replace(fd, f"{name}.npz", buffer.getvalue(), temporary=f"{name}.tmp-{uuid.uuid4().hex}.npz")
+        try:
+            with _Folder(self.folder) as fd:
+                _replace(fd, f"{name}.npz", buffer.getvalue(), temporary=f"{name}.tmp-{uuid.uuid4().hex}.npz")
+        except OSError as exc:   # a full disk: say which file (the worker's error names none)
+            if exc.errno is None or exc.filename is not None:
+                raise
+            raise OSError(exc.errno, f"{exc.strerror} (while writing the checkpoint file "
+                                     f"{self.folder / (name + '.npz')})") from None
 
     def load(self, name: str) -> Eigenspace:
         """An eigenspace saved earlier.

@@ -17,7 +17,9 @@ def stop_futures(client, futures, timeout: float = STOP_TIMEOUT_S) -> bool:
     """Cancel ``futures`` and wait until no worker still runs a task of their graphs.
 
     A cancelled task that is already running cannot be interrupted: its worker finishes it and then drops
-    the result. Removing the folder it writes into before then would let it recreate part of it.
+    the result. Removing the folder it writes into before then would let it recreate part of it; so would
+    the writes a failed zarr call left in flight on a worker, which are waited for too
+    (:func:`btfdist.io.output.drain_zarr_writes`).
 
     Parameters
     ----------
@@ -45,10 +47,18 @@ def stop_futures(client, futures, timeout: float = STOP_TIMEOUT_S) -> bool:
         except Exception:
             return False
         if not any(isinstance(v, list) and v for v in running.values()):
-            return True
+            break
         if time.monotonic() > deadline:
             return False
         time.sleep(0.05)
+    # A task that failed inside a zarr call may have left that call's other writes in flight on its worker.
+    from ..io.output import drain_zarr_writes
+
+    try:
+        drained = client.run(drain_zarr_writes, max(1.0, deadline - time.monotonic()), on_error="ignore")
+    except Exception:
+        return False
+    return all(v is True for v in drained.values())
 
 
 def _graph_keys(dask_scheduler, keys):
