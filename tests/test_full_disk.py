@@ -23,7 +23,8 @@ from _helpers import assert_one_error_line, compressed_dataset, run_cli, tree_ha
 
 from btfdist.errors import LeftoverWarning
 from btfdist.io.compressed import write_compressed
-from btfdist.io.output import ORPHAN_AGE_S, clean_leftovers, write_store
+import btfdist.io.output as output
+from btfdist.io.output import clean_leftovers, write_store
 
 
 def _file_size_limit(limit: int):
@@ -115,7 +116,7 @@ def test_a_leftover_without_a_marker_is_removed_by_the_next_write(tmp_path):
     (foreign / "notes.txt").write_text("not btfdist's")
     old_unmarked = tmp_path / ".out.zarr.old-bbbbbbbbbbbb"
     (old_unmarked / "out.zarr").mkdir(parents=True)                     # could be someone's only copy
-    old = time.time() - 4 * ORPHAN_AGE_S
+    old = time.time() - 4 * getattr(output, "ORPHAN_AGE_S", 30)
     for p in [*tmp_path.rglob("*")]:
         os.utime(p, (old, old))
     fresh = tmp_path / ".out.zarr.partial-cccccccccccc"
