@@ -441,8 +441,9 @@ def test_full_disk_in_pass_2(tmp_path, rng):
     raw = write_btf(raw_dataset(rng, shape), tmp_path / "raw.zarr")  # one chunk: W's chunk is 1024 x 8 floats
     before = tree_hash(raw)
     out = tmp_path / "out.zarr"
-    result = run_cli("compress", raw, out, "-k", "8", "--iters", "1", "--workers", "1",
-                     preexec_fn=_file_size_limit(16 * 1024))
+    # (--oversample 0: pass 1's checkpoint file, ~18 KB, fits the limit; W's 32 KB chunk does not)
+    result = run_cli("compress", raw, out, "-k", "8", "--iters", "1", "--oversample", "0", "--workers", "1",
+                     preexec_fn=_file_size_limit(24 * 1024))
     assert result.returncode == 1, result.stderr
     errors = error_lines(result.stderr)
     assert len(errors) == 1 and result.stderr.strip().splitlines()[-1] == errors[0]
