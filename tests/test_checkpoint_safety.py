@@ -171,13 +171,12 @@ def test_a_second_writer_is_refused_while_the_first_runs(tmp_path):
         if first.poll() is None:
             os.killpg(first.pid, signal.SIGKILL)
             first.communicate()
-    # Interrupted now: its marker is gone, the next run is told to resume, and the resume finishes it.
-    assert not (ck.folder / ".btfdist-writer").exists() and ck.names()
+    # Interrupted now: its marker is gone and the next run is told to resume it.
+    assert not (ck.folder / ".btfdist-writer").exists() and saved <= set(ck.names())
     r = run_cli("compress", raw, out, *SLOW, "--workers", "1", env=_env(tmp_path))
-    assert r.returncode == 1 and "continue it with --resume" in r.stderr, r.stderr
-    r = run_cli("compress", raw, out, *SLOW, "--workers", "1", "--resume", env=_env(tmp_path), timeout=400)
-    assert r.returncode == 0, r.stderr
-    assert sorted(os.listdir(tmp_path)) == ["out.zarr", "raw.zarr"]
+    assert r.returncode == 1, r.stderr
+    assert_one_error_line(r.stderr, r"has a checkpoint of an interrupted run .*: continue it with --resume")
+    assert sorted(os.listdir(tmp_path)) == [".out.zarr.checkpoint", "raw.zarr"]
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -40,7 +40,7 @@ def _write(ds, path, overwrite=False):
     return write_btf(ds, path, tile=(4, 20), overwrite=overwrite)     # 6 chunks of 80 texels
 
 
-SLOW = ["-k", "4", "--iters", "40000", "--tol", "0", "--block-cols", "80", "--workers", "1",
+SLOW = ["-k", "4", "--iters", "5000", "--tol", "0", "--block-cols", "80", "--workers", "1",
         "--threads-per-worker", "1"]
 
 
@@ -132,6 +132,11 @@ def _interrupted_checkpoint(raw, out, tmp_path) -> Checkpoint:
     _wait_for(lambda: len([n for n in ck.names() if n.startswith("block-")]) >= 2, proc)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.communicate()
+    from btfdist.errors import LeftoverWarning
+    from btfdist.io.output import clean_leftovers
+
+    with pytest.warns(LeftoverWarning):
+        clean_leftovers(out)          # its scratch folder (the next command would remove it, with a warning line)
     return ck
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 from functools import reduce
 from operator import add, itemgetter
 
@@ -18,7 +19,7 @@ from ..linalg._backend import is_cupy, namespace, set_tf32, to_numpy
 from ..linalg._validation import first_non_finite
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
-from ..linalg.empca import sum_of_squares
+from ..linalg.empca import column_squares, peak_magnitude, sum_of_squares
 from .blocks import Block, block_grid
 from ..linalg import defaults
 
@@ -82,6 +83,44 @@ def check_block_finite(data, block: Block, row_shape) -> None:
     )
 
 
+def check_block_magnitude(peak: float, dtype, m: int, block: Block) -> None:
+    """Raise ValueError when a block's values are too large for products in ``dtype``.
+
+    A column of m rows centred about its mean is at most ``2 sqrt(m) peak`` in norm, and every large product
+    of the method (``Q^T A``, ``A^T U`` with orthonormal Q and U) is bounded by such norms: below
+    ``finfo(dtype).max / (2 sqrt(m))`` none overflows. (Sums of squares are scaled and never overflow.)
+
+    Parameters
+    ----------
+    peak : float
+        ``max |block|``.
+    dtype : numpy dtype
+        The dtype of the products.
+    m : int
+        Rows of the block.
+    block : Block
+        Where it lies (for the message).
+
+    Raises
+    ------
+    ValueError
+        Naming the block, its largest value, the bound and what to do.
+
+    Examples
+    --------
+    >>> from btfdist.graph.blocks import Block
+    >>> check_block_magnitude(3e38, np.float32, 100, Block(0, slice(0, 1), slice(0, 8)))
+    Traceback (most recent call last):
+    ...
+    ValueError: block 0 (y 0:1, x 0:8) holds values up to 3e+38: too large for float32 products (a centred column of 100 rows overflows them above 1.7e+37); scale the data down, or compress with --dtype float64
+    """
+    limit = float(np.finfo(np.dtype(dtype)).max) / (2 * math.sqrt(max(m, 1)))
+    if peak > limit:
+        raise ValueError(f"{block.label()} holds values up to {peak:.3g}: too large for {np.dtype(dtype).name} products "
+                         f"(a centred column of {m} rows overflows them above {limit:.2g}); scale the data down, or "
+                         "compress with --dtype float64")
+
+
 def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf32, oversample, tol, solver,
                      coordinates):
     if backend == "cupy":
@@ -90,17 +129,18 @@ def _eigenspace_task(data, block, row_shape, k, iters, seed, backend, dtype, tf3
         matrix, owned = _load(data, block, backend, dtype)
     with stage("EM-PCA", device=backend == "cupy"):
         check_block_finite(matrix, block, row_shape)   # on the device: a host pass would cost more than EM-PCA
+        peak = peak_magnitude(matrix)
+        check_block_magnitude(peak, matrix.dtype, matrix.shape[0], block)
         if not coordinates:
             return block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
                                     solver=solver, check_finite=False, overwrite_block=owned)
         # V in one pass: what the end needs of this block, taken while it is in memory (before centring).
         xp = namespace(matrix)
-        data_sq = float(sum_of_squares(matrix))
-        peak = float(xp.max(xp.abs(matrix)))
+        data_sq = float(sum_of_squares(matrix, peak=peak))
         space, coords = block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,
                                          solver=solver, coordinates=True, check_finite=False, overwrite_block=owned)
         centred = matrix if owned else matrix - space.mean.astype(matrix.dtype)[:, None]
-        column_sq = xp.concatenate([xp.sum(xp.square(centred[:, j:j + 4096]), axis=0, dtype=xp.float64)
+        column_sq = xp.concatenate([column_squares(centred[:, j:j + 4096], 2 * peak)
                                     for j in range(0, centred.shape[1], 4096)])
         return space, (_to_host(space), to_numpy(coords), to_numpy(column_sq), data_sq, peak)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ._backend import namespace
@@ -41,8 +43,82 @@ def random_start(m: int, k: int, seed: int, block_index: int, xp=np):
     return xp.random.RandomState(state).standard_normal((m, k), dtype=xp.float64)
 
 
-def sum_of_squares(a, width: int = 4096):
+# Squares of magnitudes in [2**-60, 2**60] are normal float32 numbers with room for their sums; outside it a
+# float32 square underflows to 0 (data near 1e-30) or overflows to inf (near 1e30).
+_SAFE_MAGNITUDE = 2.0 ** 60
+
+
+def square_scale(peak: float) -> float:
+    """A power of two ``c`` such that ``(c x)**2`` neither underflows nor overflows for ``|x| <= peak``.
+
+    1 where no scaling is needed (and for 0 or non-finite peaks); multiplying by a power of two is exact, so
+    ``sum((c x)**2) / c**2`` is the sum of squares without the rounding a float32 square loses at the ends of
+    its range.
+
+    Parameters
+    ----------
+    peak : float
+        The largest magnitude of the values to be squared.
+
+    Returns
+    -------
+    float
+
+    Examples
+    --------
+    >>> square_scale(0.5), square_scale(1e-30) == 2.0 ** 100, square_scale(1e30) == 2.0 ** -100
+    (1.0, True, True)
+    """
+    peak = float(peak)
+    if not math.isfinite(peak) or peak == 0 or 1 / _SAFE_MAGNITUDE <= peak <= _SAFE_MAGNITUDE:
+        return 1.0
+    return math.ldexp(1.0, -math.frexp(peak)[1])
+
+
+def peak_magnitude(a) -> float:
+    """``max |a|`` (0 for an empty array), from the largest and smallest value: no temporary.
+
+    Parameters
+    ----------
+    a : array
+        NumPy or CuPy.
+
+    Returns
+    -------
+    float
+    """
+    if a.size == 0:
+        return 0.0
+    xp = namespace(a)
+    return max(abs(float(xp.max(a))), abs(float(xp.min(a))))
+
+
+def column_squares(a, peak: float | None = None):
+    """Each column's sum of squares, float64, without float32 underflow or overflow of the squares.
+
+    Parameters
+    ----------
+    a : array of shape (m, s)
+        NumPy or CuPy.
+    peak : float, optional
+        A bound on ``|a|`` (else :func:`peak_magnitude`); it picks the power of two :func:`square_scale`.
+
+    Returns
+    -------
+    array of shape (s,), float64
+    """
+    xp = namespace(a)
+    scale = square_scale(peak_magnitude(a) if peak is None else peak)
+    if scale == 1.0:
+        return xp.sum(xp.square(a), axis=0, dtype=xp.float64)
+    return xp.sum(xp.square(a * a.dtype.type(scale)), axis=0, dtype=xp.float64) / scale**2
+
+
+def sum_of_squares(a, width: int = 4096, peak: float | None = None):
     """||a||_F^2 in float64, a slab of columns at a time so the temporary stays small.
+
+    Squares are taken after scaling by a power of two where float32 squares would underflow (data near
+    1e-30) or overflow (near 1e30) (:func:`square_scale`).
 
     Parameters
     ----------
@@ -50,14 +126,29 @@ def sum_of_squares(a, width: int = 4096):
         NumPy or CuPy.
     width : int
         Columns per slab.
+    peak : float, optional
+        A bound on ``|a|``; default each slab's own (:func:`peak_magnitude`).
 
     Returns
     -------
     float or 0-d array
         The sum of squares, float64 (a 0-d array of ``a``'s namespace; 0 for no columns).
+
+    Examples
+    --------
+    >>> round(float(sum_of_squares(np.full((3, 2), 1e-30, np.float32))) / 6e-60, 6)   # float32 squares: 0
+    1.0
     """
     xp = namespace(a)
-    return sum(xp.sum(xp.square(a[:, j:j + width]), dtype=xp.float64) for j in range(0, a.shape[1], width))
+    total = 0
+    for j in range(0, a.shape[1], width):
+        slab = a[:, j:j + width]
+        scale = square_scale(peak_magnitude(slab) if peak is None else peak)
+        if scale == 1.0:
+            total = total + xp.sum(xp.square(slab), dtype=xp.float64)
+        else:
+            total = total + xp.sum(xp.square(slab * slab.dtype.type(scale)), dtype=xp.float64) / scale**2
+    return total
 
 
 def orthonormal_basis(a):

@@ -8,7 +8,7 @@ from typing import Any
 
 from ._backend import eps, namespace, svd_flip
 from ._validation import check_matrix
-from .empca import sum_of_squares
+from .empca import column_squares, peak_magnitude, sum_of_squares
 from .metrics import ErrorTerms
 
 
@@ -104,23 +104,26 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
     """
     check_matrix(block, f"block {block_index}")
     xp = namespace(block, U)
+    peak = peak_magnitude(block)
     a = _centred(block, mean)
     u = U.astype(block.dtype)
     W = a.T @ u
-    # Slabs of columns keep the temporaries small (the block itself dominates a worker's memory).
+    # Slabs of columns keep the temporaries small (the block itself dominates a worker's memory). The centred
+    # columns and residuals are at most about twice the block's peak: squared after the power-of-two scaling
+    # that keeps float32 squares of data near 1e-30 or 1e30 from underflowing or overflowing.
     col_sq = xp.empty(block.shape[1], dtype=xp.float64)
     resid = xp.empty(block.shape[1], dtype=xp.float64)
     for j in range(0, block.shape[1], SLAB):
         slab = a[:, j:j + SLAB]
-        col_sq[j:j + SLAB] = xp.sum(xp.square(slab), axis=0, dtype=xp.float64)
-        resid[j:j + SLAB] = xp.sum(xp.square(slab - u @ W[j:j + SLAB].T), axis=0, dtype=xp.float64)
+        col_sq[j:j + SLAB] = column_squares(slab, 2 * peak)
+        resid[j:j + SLAB] = column_squares(slab - u @ W[j:j + SLAB].T, 2 * peak)
     terms = ErrorTerms(
         n_columns=int(block.shape[1]), n_rows=int(block.shape[0]),
         sum_column_rmse=float(xp.sum(xp.sqrt(resid / block.shape[0]))),
         residual_sq=float(xp.sum(resid)),
-        data_sq=float(sum_of_squares(block)),
+        data_sq=float(sum_of_squares(block, peak=peak)),
         centred_sq=float(xp.sum(col_sq)),
-        peak=float(xp.max(xp.abs(block))),
+        peak=peak,
     )
     if return_residuals:
         return W, terms, resid
