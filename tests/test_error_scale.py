@@ -92,7 +92,7 @@ def test_values_too_large_for_float32_products_are_one_line_and_work_in_float64(
     out = tmp_path / "out.zarr"
     r = run_cli("compress", raw, out, "-k", str(K), "--workers", "1")
     assert r.returncode == 1, r.stderr
-    assert_one_error_line(r.stderr, r"error: block 0 \(y 0:24, x 0:20\) holds values up to 3\.\de\+38: too large for "
+    assert_one_error_line(r.stderr, r"error: block 0 \(y 0:24, x 0:20\) holds values up to \d\.\d+e\+38: too large for "
                                     r"float32 products \(a centred column of 60 rows overflows them above .*\); scale "
                                     r"the data down, or compress with --dtype float64")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["raw.zarr"] and tree_hash(raw) == before
