@@ -41,7 +41,7 @@ from ..errors import LeftoverWarning, OutputError
 
 __all__ = [
     "LEGACY_MARKER_ATTR", "MARKER_ATTR", "WRITER_FILE", "AtomicOutput",
-    "Scratch", "as_write_tasks", "check_output", "clean_leftovers", "compute_writes", "drain_zarr_writes", "mark",
+    "Scratch", "as_write_tasks", "check_output", "checksummed_zstd", "clean_leftovers", "compute_writes", "drain_zarr_writes", "mark",
     "overlap", "write_store",
     "writer_alive", "writer_info",
 ]
@@ -662,7 +662,8 @@ def write_store(ds, out, *, inputs=(), overwrite: bool = False, encoding: dict |
 
     Every store btfdist writes (raw, compressed, synthetic) goes through here: :class:`AtomicOutput` checks
     ``out`` first, the Dataset (with :func:`mark`'s attribute) goes into the temporary, its dask tasks are
-    computed with :func:`compute_writes`, and the temporary is renamed onto ``out``.
+    computed with :func:`compute_writes`, and the temporary is renamed onto ``out``. Chunks are zstd-compressed
+    with the frame checksum (:func:`checksummed_zstd`) unless ``encoding`` gives compressors.
 
     Parameters
     ----------
@@ -712,6 +713,7 @@ def write_store(ds, out, *, inputs=(), overwrite: bool = False, encoding: dict |
     writer = AtomicOutput(out, [ds, *inputs], overwrite=overwrite)
     try:
         # consolidated=False: consolidated metadata is not part of the Zarr v3 spec (zarr warns about it).
+        encoding = _with_checksums(ds, encoding)
         delayed = as_write_tasks(ds, encoding).assign_attrs(mark(ds.attrs)).to_zarr(
             str(writer.path), mode="w-", zarr_format=3, consolidated=False, encoding=encoding, compute=False)
         if metadata_only:
@@ -735,6 +737,35 @@ def _naming(exc: BaseException, out) -> BaseException:
     if isinstance(exc, OSError) and exc.errno and exc.filename is None and "while writing" not in str(exc):
         return OSError(exc.errno, f"{exc.strerror or exc} (while writing {out})")
     return exc
+
+
+def checksummed_zstd() -> tuple:
+    """The zstd compressor list btfdist writes chunks with: level 0 (zarr's default), with the frame's content
+    checksum, so that a damaged chunk fails to decode ("damaged chunk") instead of decoding to other numbers.
+
+    Returns
+    -------
+    tuple of zarr.codecs.ZstdCodec
+
+    Examples
+    --------
+    >>> checksummed_zstd()[0].checksum
+    True
+    """
+    import zarr.codecs
+
+    return (zarr.codecs.ZstdCodec(level=0, checksum=True),)
+
+
+def _with_checksums(ds, encoding: dict | None) -> dict:
+    """``encoding`` with :func:`checksummed_zstd` for every variable it gives no compressors for (the ones the
+    data was read with do not count: what btfdist writes carries checksums)."""
+    encoding = {name: dict(value) for name, value in (encoding or {}).items()}
+    for name in ds.variables:
+        given = encoding.setdefault(name, {})
+        if "compressors" not in given and "compressor" not in given:
+            given["compressors"] = checksummed_zstd()
+    return encoding
 
 
 def as_write_tasks(ds, encoding: dict | None = None):

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 import numpy as np
 import xarray as xr
-from .output import write_store
+from .output import checksummed_zstd, write_store
 from ..errors import BTFFormatError
 from ..model.layout import (DIMS, FLOAT_DTYPES, as_dataset, check_tile, choose_tile, column_chunked,
                                   validate_dataset)
@@ -101,7 +101,7 @@ def _compressors(name: str | None):
     if name == "none":
         return None
     if name == "zstd":
-        return [zarr.codecs.ZstdCodec(level=0)]
+        return list(checksummed_zstd())
     raise ValueError(f"compressor must be 'none' or 'zstd', got {name!r}")
 
 
