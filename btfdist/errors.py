@@ -76,3 +76,12 @@ class TargetWarning(UserWarning):
 class QueryError(ValueError):
     """A decode or render query btfdist cannot answer: a direction that is not a unit vector or lies below
     the horizon, a NaN coordinate, an out-of-range texel; the message names the first offending entry."""
+
+
+class CheckpointWarning(UserWarning):
+    """A damaged file of a checkpoint was removed before a resume (it is recomputed), or a damaged
+    ``run.json`` restored."""
+
+
+class SourceChangedError(ValueError):
+    """The raw store changed while a run read it (rewritten between or during the passes)."""

@@ -49,10 +49,9 @@ def _interrupted(err: KeyboardInterrupt):
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None, *, default):
-    from ..errors import LeftoverWarning
-    from ..errors import TargetWarning
+    from ..errors import CheckpointWarning, LeftoverWarning, TargetWarning
 
-    if issubclass(category, (LeftoverWarning, TargetWarning)):  # a note for the user, not a developer: one line
+    if issubclass(category, (CheckpointWarning, LeftoverWarning, TargetWarning)):  # a note for the user, not a developer: one line
         click.echo(f"warning: {message}", err=True)
     else:
         default(message, category, filename, lineno, file, line)
@@ -187,9 +186,18 @@ def start_client(config_file, verbose=False, *, data_bytes=None, meanwhile=None,
             except BaseException:
                 close_client(client)
                 raise
-        _RUN_LOG.attach(client)
     except BaseException:
         _RUN_LOG.__exit__(*sys.exc_info())
+        raise
+    try:
+        _RUN_LOG.attach(client)
+    except BaseException as exc:   # a worker that ended as the cluster started: close it all, then one line
+        close(client)
+        if isinstance(exc, Exception):
+            from ..errors import ClusterError
+
+            raise ClusterError(f"a worker of the local cluster ended while it started ({' '.join(str(exc).split())}); "
+                               "a --memory-limit below what a worker process needs does this") from None
         raise
     link = dashboard_link(client)
     if link:

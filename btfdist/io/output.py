@@ -41,7 +41,9 @@ from ..errors import LeftoverWarning, OutputError
 
 __all__ = [
     "LEGACY_MARKER_ATTR", "MARKER_ATTR", "WRITER_FILE", "AtomicOutput",
-    "Scratch", "check_output", "clean_leftovers", "compute_writes", "mark", "write_store",
+    "Scratch", "as_write_tasks", "check_output", "checksummed_zstd", "clean_leftovers", "compute_writes", "drain_zarr_writes", "mark",
+    "overlap", "write_store",
+    "writer_alive", "writer_info",
 ]
 
 #: Root attribute of every Zarr store btfdist writes; its value is the btfdist version that wrote it.
@@ -109,22 +111,13 @@ def check_output(out, inputs=(), *, overwrite: bool = False, kind: str = "store"
     if kind not in ("store", "file"):
         raise ValueError(f"kind must be 'store' or 'file', got {kind!r}")
     out = Path(out)
-    target = _resolve(out)
-    for given in _input_paths(inputs):
-        source = _resolve(given)
-        if target == source:
-            how = f"it is the input {given}" if out.absolute() == given.absolute() and not out.is_symlink() \
-                else f"it resolves to {target}, which is the input {given}"
-        elif source in target.parents:
-            how = f"it lies inside the input {given}"
-        elif target in source.parents:
-            how = f"it contains the input {given}"
-        else:
-            continue
+    how = overlap(out, inputs)
+    if how:
         raise OutputError(f"refusing to write {out}: {how}")
     parent = out.parent
     if parent.exists() and not parent.is_dir():
         raise NotADirectoryError(f"cannot write {out}: {parent} is not a directory")
+    _check_writable(out)
     clean_leftovers(out)
     if _exists(out):
         if not overwrite:
@@ -133,6 +126,65 @@ def check_output(out, inputs=(), *, overwrite: bool = False, kind: str = "store"
         if reason:
             raise FileExistsError(f"refusing to overwrite {out}: {reason}")
     return out
+
+
+def _check_writable(out: Path) -> None:
+    """PermissionError before any work if the folder ``out`` goes into (or its nearest existing ancestor, which
+    its missing parents would be made in) is not writable: a read-only file system, a folder of another user."""
+    folder = out.absolute().parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if folder.is_dir() and not os.access(folder, os.W_OK | os.X_OK):
+        how = "is on a read-only file system" if _read_only(folder) else "is not writable for this user"
+        raise PermissionError(f"cannot write {out}: {folder} {how}")
+
+
+def _read_only(folder: Path) -> bool:
+    try:
+        return bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False
+
+
+def overlap(path, inputs) -> str | None:
+    """How ``path`` overlaps one of ``inputs`` (is, lies inside or contains it, symbolic links resolved), or None.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Something a command writes (or deletes).
+    inputs : iterable of str, path-like or xarray objects
+        As in :func:`check_output`.
+
+    Returns
+    -------
+    str or None
+        ``"it is the input X"``, ``"it lies inside the input X"``, ... for the first overlap; None if none.
+
+    Raises
+    ------
+    OutputError
+        If a path cannot be resolved (a symbolic link loop).
+
+    Examples
+    --------
+    >>> overlap("/data/raw.zarr/U", ["/data/raw.zarr"])
+    'it lies inside the input /data/raw.zarr'
+    >>> overlap("/data/out.zarr", ["/data/raw.zarr"]) is None
+    True
+    """
+    path = Path(path)
+    target = _resolve(path)
+    for given in _input_paths(inputs):
+        source = _resolve(given)
+        if target == source:
+            return f"it is the input {given}" if path.absolute() == given.absolute() and not path.is_symlink() \
+                else f"it resolves to {target}, which is the input {given}"
+        if source in target.parents:
+            return f"it lies inside the input {given}"
+        if target in source.parents:
+            return f"it contains the input {given}"
+    return None
 
 
 def _resolve(path: Path) -> Path:
@@ -269,11 +321,34 @@ def mark(attrs: dict) -> dict:
 # temporary folders and their markers
 
 
-def _writer_info(out: Path, kind: str) -> dict:
+def writer_info(out, kind: str) -> dict:
+    """What a :data:`WRITER_FILE` records of this process: host, pid, process start time, kind and output.
+
+    Parameters
+    ----------
+    out : str or path-like
+        The output being written.
+    kind : str
+        What the marked folder is (``"partial"``, ``"scratch"``, ``"old"``, ``"checkpoint"``).
+
+    Returns
+    -------
+    dict
+        JSON values.
+
+    Examples
+    --------
+    >>> info = writer_info("out.zarr", "partial")
+    >>> info["pid"] == os.getpid(), writer_alive(info)
+    (True, True)
+    """
     import psutil
 
     return {"host": socket.gethostname(), "pid": os.getpid(), "process_started": psutil.Process().create_time(),
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "kind": kind, "out": str(out)}
+
+
+_writer_info = writer_info
 
 
 def _temporary_folder(out: Path, kind: str) -> Path:
@@ -301,8 +376,20 @@ def _remove(path: Path) -> None:
     shutil.rmtree(path)  # raises with the reason
 
 
-def _alive(writer: dict) -> bool:
-    """Whether the process that wrote this marker (on this host) still runs."""
+def writer_alive(writer: dict) -> bool:
+    """Whether the process that wrote a :data:`WRITER_FILE` (on this host) still runs.
+
+    Parameters
+    ----------
+    writer : dict
+        The marker's content (:func:`writer_info`).
+
+    Returns
+    -------
+    bool
+        False once that process ended (or its pid belongs to a later process); True while it runs, and when
+        it cannot be told (a marker without a pid, a process this user may not inspect).
+    """
     import psutil
 
     try:
@@ -318,14 +405,43 @@ def _alive(writer: dict) -> bool:
     return abs(started - float(writer.get("process_started", started))) < 1.0
 
 
+_alive = writer_alive
+
+
+#: Seconds a marker-less temporary must have been left unchanged before :func:`clean_leftovers` removes it.
+ORPHAN_AGE_S = 30.0
+
+
+def _orphaned(folder: Path) -> bool:
+    """Whether a ``partial`` or ``scratch`` folder without its marker is what a failed write left: nothing
+    but folders and Zarr files (``zarr.json`` and chunks), no link, and nothing changed for
+    :data:`ORPHAN_AGE_S` seconds (a writer creates its marker right after the folder)."""
+    newest = 0.0
+    for root, dirs, files in os.walk(folder):
+        for name in dirs + files:
+            path = Path(root, name)
+            if path.is_symlink():
+                return False
+        for name in files:
+            if name != "zarr.json" and not _CHUNK_NAME.fullmatch(name):
+                return False
+        try:
+            newest = max([newest, os.stat(root).st_mtime] + [os.stat(Path(root, f)).st_mtime for f in files])
+        except FileNotFoundError:
+            return False
+    return time.time() - newest > ORPHAN_AGE_S
+
+
 def clean_leftovers(out) -> list[Path]:
     """Remove the temporaries that killed earlier writers of ``out`` left beside it.
 
     Looks at the siblings ``.NAME.partial-*``, ``.NAME.scratch-*`` and ``.NAME.old-*`` that hold a
-    :data:`WRITER_FILE` of a process on this host that no longer runs. When ``out`` is missing and such an
-    ``.old-*`` folder still holds the previous output (the kill came between the two renames of a
-    replacement), that copy is moved back to ``out`` first. Temporaries of running processes, of other hosts
-    and without a marker are left alone.
+    :data:`WRITER_FILE` of a process on this host that no longer runs, and at ``partial`` and ``scratch``
+    folders without a marker that hold nothing but Zarr folders and files and have not changed for
+    :data:`ORPHAN_AGE_S` seconds (what writes still in flight after a failed write recreated). When ``out``
+    is missing and such an ``.old-*`` folder still holds the previous output (the kill came between the two
+    renames of a replacement), that copy is moved back to ``out`` first. Temporaries of running processes,
+    of other hosts, ``.old-*`` folders without a marker and anything holding other files are left alone.
 
     Parameters
     ----------
@@ -349,7 +465,11 @@ def clean_leftovers(out) -> list[Path]:
         if kind not in _TEMPORARY_KINDS or not _ID.fullmatch(ident) or entry.is_symlink() or not entry.is_dir():
             continue
         writer = _read_json(entry / WRITER_FILE)
-        if writer is None or writer.get("host") != socket.gethostname() or _alive(writer):
+        if writer is None:
+            if kind != "old" and _orphaned(entry):
+                dead.append((kind, entry, {"pid": "unknown"}))
+            continue
+        if writer.get("host") != socket.gethostname() or _alive(writer):
             continue
         dead.append((kind, entry, writer))
     if not dead:
@@ -542,7 +662,8 @@ def write_store(ds, out, *, inputs=(), overwrite: bool = False, encoding: dict |
 
     Every store btfdist writes (raw, compressed, synthetic) goes through here: :class:`AtomicOutput` checks
     ``out`` first, the Dataset (with :func:`mark`'s attribute) goes into the temporary, its dask tasks are
-    computed with :func:`compute_writes`, and the temporary is renamed onto ``out``.
+    computed with :func:`compute_writes`, and the temporary is renamed onto ``out``. Chunks are zstd-compressed
+    with the frame checksum (:func:`checksummed_zstd`) unless ``encoding`` gives compressors.
 
     Parameters
     ----------
@@ -592,18 +713,149 @@ def write_store(ds, out, *, inputs=(), overwrite: bool = False, encoding: dict |
     writer = AtomicOutput(out, [ds, *inputs], overwrite=overwrite)
     try:
         # consolidated=False: consolidated metadata is not part of the Zarr v3 spec (zarr warns about it).
-        delayed = ds.assign_attrs(mark(ds.attrs)).to_zarr(str(writer.path), mode="w-", zarr_format=3,
-                                                          consolidated=False, encoding=encoding, compute=False)
+        encoding = _with_checksums(ds, encoding)
+        delayed = as_write_tasks(ds, encoding).assign_attrs(mark(ds.attrs)).to_zarr(
+            str(writer.path), mode="w-", zarr_format=3, consolidated=False, encoding=encoding, compute=False)
         if metadata_only:
             delayed = None
         if compute:
             if delayed is not None:
                 compute_writes(delayed, compute_with=compute_with)
             return _commit(writer, before_commit)
-    except BaseException:
+    except BaseException as exc:
+        drain_zarr_writes()   # a metadata write that failed may leave others in flight
         writer.discard()
-        raise
+        named = _naming(exc, writer.out)
+        if named is exc:
+            raise
+        raise named from None
     return dask.delayed(_commit_after, pure=False)(delayed, writer, before_commit)
+
+
+def _naming(exc: BaseException, out) -> BaseException:
+    """A write error that names no file (a full disk, as a worker reports it) as one that names ``out``."""
+    if isinstance(exc, OSError) and exc.errno and exc.filename is None and "while writing" not in str(exc):
+        return OSError(exc.errno, f"{exc.strerror or exc} (while writing {out})")
+    return exc
+
+
+def checksummed_zstd() -> tuple:
+    """The zstd compressor list btfdist writes chunks with: level 0 (zarr's default), with the frame's content
+    checksum, so that a damaged chunk fails to decode ("damaged chunk") instead of decoding to other numbers.
+
+    Returns
+    -------
+    tuple of zarr.codecs.ZstdCodec
+
+    Examples
+    --------
+    >>> checksummed_zstd()[0].checksum
+    True
+    """
+    import zarr.codecs
+
+    return (zarr.codecs.ZstdCodec(level=0, checksum=True),)
+
+
+def _with_checksums(ds, encoding: dict | None) -> dict:
+    """``encoding`` with :func:`checksummed_zstd` for every variable it gives no compressors for (the ones the
+    data was read with do not count: what btfdist writes carries checksums)."""
+    encoding = {name: dict(value) for name, value in (encoding or {}).items()}
+    for name in ds.variables:
+        given = encoding.setdefault(name, {})
+        if "compressors" not in given and "compressor" not in given:
+            given["compressors"] = checksummed_zstd()
+    return encoding
+
+
+def as_write_tasks(ds, encoding: dict | None = None):
+    """``ds`` with every variable that xarray would write itself (NumPy-backed data variables and coordinates
+    without an index) as a dask array of one chunk per Zarr chunk, so that ``to_zarr(compute=False)`` writes
+    only metadata and every chunk is written by a task that :func:`compute_writes` waits for.
+
+    xarray writes in-memory variables through zarr's own concurrent writes inside ``to_zarr``: when one of
+    them fails (a full disk), the others are still in flight when the error arrives and recreate the
+    temporary after it is removed.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+    encoding : dict, optional
+        Per-variable encoding, as :meth:`xarray.Dataset.to_zarr` takes it (its ``chunks`` are kept).
+
+    Returns
+    -------
+    xarray.Dataset
+
+    Examples
+    --------
+    >>> import numpy as np, xarray as xr
+    >>> ds = xr.Dataset({"a": (("x", "y"), np.zeros((4, 6)))}, coords={"x": np.arange(4)})
+    >>> as_write_tasks(ds, {"a": {"chunks": (2, 6)}})["a"].chunks
+    ((2, 2), (6,))
+    """
+    import dask.array as da
+
+    encoding = encoding or {}
+    changed = {}
+    for name, var in ds.variables.items():
+        if name in ds.indexes or isinstance(var.data, da.Array) or var.ndim == 0:
+            continue
+        chunks = (encoding.get(name) or {}).get("chunks") or var.encoding.get("chunks")
+        changed[name] = var.chunk(dict(zip(var.dims, chunks)) if chunks else {})
+    if not changed:
+        return ds
+    return ds.assign({n: v for n, v in changed.items() if n in ds.data_vars}).assign_coords(
+        {n: v for n, v in changed.items() if n not in ds.data_vars})
+
+
+def drain_zarr_writes(timeout: float = 60.0) -> bool:
+    """Wait until zarr's event loop in this process runs no task: the writes a failed zarr call left in flight.
+
+    zarr gathers the writes of one call concurrently; when one fails, the call raises while the others still
+    run on zarr's loop (and create their folders). A writer that removes its temporary after a failure first
+    waits here.
+
+    Parameters
+    ----------
+    timeout : float, default 60
+        Seconds to wait at most.
+
+    Returns
+    -------
+    bool
+        True once nothing runs there (or zarr has no loop in this process); False after ``timeout``.
+    """
+    import asyncio
+
+    try:
+        from zarr.core import sync
+    except ImportError:   # another zarr: nothing known to wait for
+        return True
+    loop = sync.loop[0] if getattr(sync, "loop", None) else None
+    if loop is None or not loop.is_running():
+        return True
+    try:
+        if asyncio.get_running_loop() is loop:   # called on zarr's own loop: cannot wait for it here
+            return False
+    except RuntimeError:
+        pass
+
+    async def idle():
+        me = asyncio.current_task()
+        deadline = loop.time() + timeout
+        while True:
+            pending = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
+            if not pending:
+                return True
+            if loop.time() > deadline:
+                return False
+            await asyncio.wait(pending, timeout=min(1.0, max(0.0, deadline - loop.time())))
+
+    try:
+        return asyncio.run_coroutine_threadsafe(idle(), loop).result(timeout + 5)
+    except Exception:
+        return False
 
 
 def _commit(writer: AtomicOutput, before_commit) -> Path:
@@ -651,5 +903,9 @@ def compute_writes(*collections, compute_with=None) -> tuple:
     from concurrent.futures import ThreadPoolExecutor
 
     workers = dask.config.get("num_workers", None) or os.cpu_count() or 1
-    with ThreadPoolExecutor(workers) as pool:  # __exit__ waits for running tasks, also after a failure
-        return dask.compute(*collections, scheduler="threads", pool=pool)
+    try:
+        with ThreadPoolExecutor(workers) as pool:  # __exit__ waits for running tasks, also after a failure
+            return dask.compute(*collections, scheduler="threads", pool=pool)
+    except BaseException:
+        drain_zarr_writes()   # and a task's zarr call may have left writes in flight
+        raise

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 import numpy as np
 import xarray as xr
-from .output import write_store
+from .output import checksummed_zstd, write_store
 from ..errors import BTFFormatError
 from ..model.layout import (DIMS, FLOAT_DTYPES, as_dataset, check_tile, choose_tile, column_chunked,
                                   validate_dataset)
@@ -95,13 +95,11 @@ def write_btf(ds, path, *, overwrite: bool = False, tile=None, dtype=None, compr
 
 def _compressors(name: str | None):
     """The Zarr v3 compressor list for a ``compressor`` name."""
-    import zarr.codecs
-
     name = DEFAULT_COMPRESSOR if name is None else name
     if name == "none":
         return None
     if name == "zstd":
-        return [zarr.codecs.ZstdCodec(level=0)]
+        return list(checksummed_zstd())
     raise ValueError(f"compressor must be 'none' or 'zstd', got {name!r}")
 
 

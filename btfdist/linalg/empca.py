@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import math
 import contextlib
+import math
 
 import numpy as np
 
@@ -44,57 +44,40 @@ def random_start(m: int, k: int, seed: int, block_index: int, xp=np):
     return xp.random.RandomState(state).standard_normal((m, k), dtype=xp.float64)
 
 
-def sum_of_squares(a, width: int = 4096):
-    """||a||_F^2 in float64, a slab of columns at a time so the temporary stays small.
+# Squares of magnitudes in [2**-60, 2**60] are normal float32 numbers with room for their sums; outside it a
+# float32 square underflows to 0 (data near 1e-30) or overflows to inf (near 1e30).
+_SAFE_MAGNITUDE = 2.0 ** 60
+
+
+def square_scale(peak: float) -> float:
+    """A power of two ``c`` such that ``(c x)**2`` neither underflows nor overflows for ``|x| <= peak``.
+
+    1 where no scaling is needed (and for 0 or non-finite peaks); multiplying by a power of two is exact, so
+    ``sum((c x)**2) / c**2`` is the sum of squares without the rounding a float32 square loses at the ends of
+    its range.
 
     Parameters
     ----------
-    a : array of shape (m, n)
-        NumPy or CuPy.
-    width : int
-        Columns per slab.
+    peak : float
+        The largest magnitude of the values to be squared.
 
     Returns
     -------
-    float or 0-d array
-        The sum of squares, float64 (a 0-d array of ``a``'s namespace; 0 for no columns).
-    """
-    xp = namespace(a)
-    if xp is np:   # products summed in float64 as they are made: no squared copy of the slab
-        return sum(np.einsum("ij,ij->", a[:, j:j + width], a[:, j:j + width], dtype=np.float64)
-                   for j in range(0, a.shape[1], width))
-    return sum(xp.sum(xp.square(a[:, j:j + width]), dtype=xp.float64) for j in range(0, a.shape[1], width))
-
-
-def column_sums_of_squares(a, width: int = 4096):
-    """Each column's squared norm in float64, a slab of columns at a time.
-
-    Parameters
-    ----------
-    a : array of shape (m, n)
-        NumPy or CuPy.
-    width : int
-        Columns per slab.
-
-    Returns
-    -------
-    array of shape (n,)
-        float64, on ``a``'s device.
+    float
 
     Examples
     --------
-    >>> column_sums_of_squares(np.array([[3.0, 1.0], [4.0, 0.0]]))
-    array([25.,  1.])
+    >>> square_scale(0.5), square_scale(1e-30) == 2.0 ** 100, square_scale(1e30) == 2.0 ** -100
+    (1.0, True, True)
     """
-    xp = namespace(a)
-    if xp is np:
-        return np.einsum("ij,ij->j", a, a, dtype=np.float64)
-    return xp.concatenate([xp.sum(xp.square(a[:, j:j + width]), axis=0, dtype=xp.float64)
-                           for j in range(0, a.shape[1], width)] or [xp.zeros(0)])
+    peak = float(peak)
+    if not math.isfinite(peak) or peak == 0 or 1 / _SAFE_MAGNITUDE <= peak <= _SAFE_MAGNITUDE:
+        return 1.0
+    return math.ldexp(1.0, -math.frexp(peak)[1])
 
 
-def peak(a) -> float:
-    """``max |a|`` without an absolute-value copy of ``a`` (0 for an empty array).
+def peak_magnitude(a) -> float:
+    """``max |a|`` (0 for an empty array), from the largest and smallest value: no temporary.
 
     Parameters
     ----------
@@ -107,7 +90,86 @@ def peak(a) -> float:
     """
     if a.size == 0:
         return 0.0
-    return max(float(a.max()), -float(a.min()))
+    xp = namespace(a)
+    return max(abs(float(xp.max(a))), abs(float(xp.min(a))))
+
+
+def sum_of_squares(a, width: int = 4096, peak: float | None = None):
+    """||a||_F^2 in float64, a slab of columns at a time so the temporary stays small.
+
+    Squares are taken after scaling by a power of two where float32 squares would underflow (data near
+    1e-30) or overflow (near 1e30) (:func:`square_scale`).
+
+    Parameters
+    ----------
+    a : array of shape (m, n)
+        NumPy or CuPy.
+    width : int
+        Columns per slab.
+    peak : float, optional
+        A bound on ``|a|``; default each slab's own (:func:`peak_magnitude`).
+
+    Returns
+    -------
+    float or 0-d array
+        The sum of squares, float64 (a 0-d array of ``a``'s namespace; 0 for no columns).
+
+    Examples
+    --------
+    >>> round(float(sum_of_squares(np.full((3, 2), 1e-30, np.float32))) / 6e-60, 6)   # float32 squares: 0
+    1.0
+    """
+    xp = namespace(a)
+    total = 0
+    for j in range(0, a.shape[1], width):
+        total = total + _squares(a[:, j:j + width], xp, peak, axis=None)
+    return total
+
+
+def _squares(slab, xp, peak, axis):
+    """Sum of squares of ``slab`` (all of it, or by column with ``axis=0``) in float64."""
+    if xp is np and slab.dtype.itemsize <= 4:
+        # einsum casts to float64 as it multiplies: exact squares of float32 values, no squared copy
+        return np.einsum("ij,ij->j" if axis == 0 else "ij,ij->", slab, slab, dtype=np.float64)
+    scale = square_scale(peak_magnitude(slab) if peak is None else peak)
+    if scale != 1.0:
+        slab = slab * slab.dtype.type(scale)
+    if xp is np:
+        total = np.einsum("ij,ij->j" if axis == 0 else "ij,ij->", slab, slab, dtype=np.float64)
+    else:
+        total = xp.sum(xp.square(slab), axis=axis, dtype=xp.float64)
+    return total if scale == 1.0 else total / scale**2
+
+
+def column_sums_of_squares(a, peak: float | None = None, width: int = 4096):
+    """Each column's squared norm in float64, a slab of columns at a time, without float32 underflow or
+    overflow of the squares (data near 1e-30 or 1e30: :func:`square_scale`).
+
+    Parameters
+    ----------
+    a : array of shape (m, n)
+        NumPy or CuPy.
+    peak : float, optional
+        A bound on ``|a|`` (else each slab's :func:`peak_magnitude`, where a scale is needed at all); it picks
+        the power of two :func:`square_scale`.
+    width : int
+        Columns per slab.
+
+    Returns
+    -------
+    array of shape (n,)
+        float64, on ``a``'s device.
+
+    Examples
+    --------
+    >>> column_sums_of_squares(np.array([[3.0, 1.0], [4.0, 0.0]]))
+    array([25.,  1.])
+    >>> column_sums_of_squares(np.full((2, 1), 1e30, np.float32)) / 2e60   # float32 squares: inf
+    array([1.])
+    """
+    xp = namespace(a)
+    return xp.concatenate([_squares(a[:, j:j + width], xp, peak, axis=0) for j in range(0, a.shape[1], width)]
+                          or [xp.zeros(0)])
 
 
 #: Largest estimated condition number for which :func:`orthonormal_basis` uses CholeskyQR2.

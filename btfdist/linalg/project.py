@@ -10,8 +10,7 @@ import numpy as np
 
 from ._backend import eps, namespace, svd_flip
 from ._validation import check_matrix
-from .empca import column_sums_of_squares, sum_of_squares
-from .empca import peak as largest_magnitude
+from .empca import column_sums_of_squares, peak_magnitude, sum_of_squares
 from .metrics import ErrorTerms
 
 
@@ -107,22 +106,25 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
     """
     check_matrix(block, f"block {block_index}")
     xp = namespace(block, U)
+    peak = peak_magnitude(block)
     a = _centred(block, mean)
     u = U.astype(block.dtype)
     W = a.T @ u
-    col_sq = column_sums_of_squares(a)
-    # Slabs of columns keep the temporary residual small (the block itself dominates a worker's memory).
+    # Slabs of columns keep the temporary residual small (the block itself dominates a worker's memory). The
+    # centred columns and residuals are at most about twice the block's peak: squared after the power-of-two
+    # scaling that keeps float32 squares of data near 1e-30 or 1e30 from underflowing or overflowing.
+    col_sq = column_sums_of_squares(a, 2 * peak)
     slab = SLAB if xp is not np else RESIDUAL_SLAB
     resid = xp.empty(block.shape[1], dtype=xp.float64)
     for j in range(0, block.shape[1], slab):
-        resid[j:j + slab] = column_sums_of_squares(a[:, j:j + slab] - u @ W[j:j + slab].T)
+        resid[j:j + slab] = column_sums_of_squares(a[:, j:j + slab] - u @ W[j:j + slab].T, 2 * peak)
     terms = ErrorTerms(
         n_columns=int(block.shape[1]), n_rows=int(block.shape[0]),
         sum_column_rmse=float(xp.sum(xp.sqrt(resid / block.shape[0]))),
         residual_sq=float(xp.sum(resid)),
-        data_sq=float(sum_of_squares(block)),
+        data_sq=float(sum_of_squares(block, peak=peak)),
         centred_sq=float(xp.sum(col_sq)),
-        peak=largest_magnitude(block),
+        peak=peak,
     )
     if return_residuals:
         return W, terms, resid

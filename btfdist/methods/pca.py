@@ -93,12 +93,14 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
             t2 = time.perf_counter()
             if out is None:
                 result = result.compute(scheduler=client)   # this run's cluster, not the newest client
+                inputs.check_unchanged("at the end of the run")
                 if fac.passes == 2:
                     result.attrs["timings_s"]["finish"] = time.perf_counter() - t2
                 result.attrs["timings_s"]["total"] = time.perf_counter() - fac.started
                 return result
 
             def before_commit(path):
+                inputs.check_unchanged("before the output was committed")
                 with stage("client: V read back and checked"):
                     check_written_v(path, np.asarray(fac.S), fac.dtype)
                 finish_timings(path, t2, fac.started)
@@ -110,7 +112,7 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
             if fac.checkpoint is not None:   # committed: nothing left to resume
                 fac.checkpoint.remove()
         except OSError as exc:
-            if exc.errno is None or exc.filename is not None:
+            if exc.errno is None or exc.filename is not None or "while writing" in str(exc):
                 raise
             # A worker's write error (a full disk) names no file: say which output it was.
             raise OSError(exc.errno, f"{exc.strerror} (while writing {out})") from None

@@ -13,7 +13,7 @@ from pathlib import Path
 from distributed import Client, LocalCluster
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from ..errors import LeftoverWarning
+from ..errors import CheckpointWarning, LeftoverWarning
 
 
 class _StderrToFile(WorkerPlugin):
@@ -65,7 +65,7 @@ def _start_resource_tracker(path) -> None:
 
 #: Warnings shown as they were while a RunLog holds the others' records (a missed rank target is told by
 #: the command after the run, from the output's attrs).
-USER_NOTES = (LeftoverWarning,)
+USER_NOTES = (CheckpointWarning, LeftoverWarning)
 
 # Folder of RunLog files; None: the system's temporary folder (tempfile.gettempdir()).
 LOG_FOLDER: str | None = None
@@ -111,7 +111,7 @@ class RunLog:
             self._swapped.append((logger, handler))
         _start_resource_tracker(self.path)
         # Python warnings raised here (e.g. by distributed) go to the file too.
-        # Except the notes meant for the user (a leftover removed): they keep the
+        # Except the notes meant for the user (a leftover removed, a damaged checkpoint file): they keep the
         # handler they had (the CLI's one line), from whichever thread warns (the input is checked in one of
         # its own while the cluster starts).
         shown = warnings.showwarning

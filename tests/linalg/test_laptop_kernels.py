@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from btfdist.linalg.empca import column_sums_of_squares, orthonormal_basis, peak, sum_of_squares
+from btfdist.linalg.empca import column_sums_of_squares, orthonormal_basis, peak_magnitude, sum_of_squares
 
 EPS = np.finfo(np.float64).eps
 
@@ -62,5 +62,5 @@ def test_sums_of_squares_and_peak_against_float64(shape):
     np.testing.assert_allclose(cols, exact_cols, rtol=max(shape[0], 1) * EPS, atol=0)
     total = float(sum_of_squares(a))
     assert abs(total - exact_cols.sum()) <= max(a.size, 1) * EPS * exact_cols.sum()
-    assert peak(a) == (float(np.abs(ref).max()) if a.size else 0.0)
-    assert peak(-np.abs(a)) == (float(np.abs(ref).max()) if a.size else 0.0)
+    assert peak_magnitude(a) == (float(np.abs(ref).max()) if a.size else 0.0)
+    assert peak_magnitude(-np.abs(a)) == (float(np.abs(ref).max()) if a.size else 0.0)
