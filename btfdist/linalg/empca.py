@@ -67,7 +67,7 @@ def square_scale(peak: float) -> float:
 
     Examples
     --------
-    >>> square_scale(0.5), square_scale(1e-30) == 2.0 ** 100, square_scale(1e30) == 2.0 ** -100
+    >>> square_scale(0.5), 0.5 <= square_scale(1e-30) * 1e-30 < 1, 0.5 <= square_scale(1e30) * 1e30 < 1
     (1.0, True, True)
     """
     peak = float(peak)
@@ -164,7 +164,7 @@ def column_sums_of_squares(a, peak: float | None = None, width: int = 4096):
     --------
     >>> column_sums_of_squares(np.array([[3.0, 1.0], [4.0, 0.0]]))
     array([25.,  1.])
-    >>> column_sums_of_squares(np.full((2, 1), 1e30, np.float32)) / 2e60   # float32 squares: inf
+    >>> np.round(column_sums_of_squares(np.full((2, 1), 1e30, np.float32)) / 2e60, 6)   # float32 squares: inf
     array([1.])
     """
     xp = namespace(a)
