@@ -17,7 +17,7 @@ PREFIXES = {"read-block", "empca-block", "merge-one", "merge-two", "merge-three"
             "global-mean", "project", "w", "r", "terms", "res", "r-merge-one", "r-merge-two", "error-terms",
             "residual-map", "rotate-v", "checkpoint-block", "checkpoint-merge", "node",
             # the finish: W from the scratch store into V, the prefix errors
-            "array", "from-zarr", "original-from-zarr", "store-map", "prefix_task"}
+            "array", "from-zarr", "original-from-zarr", "store-map", "prefix_task", "finalize-hlgfinalizecompute"}
 
 
 def test_an_eigenspace_weighs_its_arrays():
