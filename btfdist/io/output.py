@@ -714,7 +714,10 @@ def write_store(ds, out, *, inputs=(), overwrite: bool = False, encoding: dict |
     try:
         # consolidated=False: consolidated metadata is not part of the Zarr v3 spec (zarr warns about it).
         encoding = _with_checksums(ds, encoding)
-        delayed = as_write_tasks(ds, encoding).assign_attrs(mark(ds.attrs)).to_zarr(
+        # metadata_only: the lazy variables' chunks are before_commit's, the small in-memory ones (coordinates)
+        # xarray writes inside to_zarr (as_write_tasks would leave them to tasks that are never computed).
+        prepared = ds if metadata_only else as_write_tasks(ds, encoding)
+        delayed = prepared.assign_attrs(mark(ds.attrs)).to_zarr(
             str(writer.path), mode="w-", zarr_format=3, consolidated=False, encoding=encoding, compute=False)
         if metadata_only:
             delayed = None

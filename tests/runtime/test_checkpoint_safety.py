@@ -164,7 +164,7 @@ def test_a_second_writer_is_refused_while_the_first_runs(tmp_path):
             assert "interrupted" not in line
             assert saved <= set(ck.names()), "the live run's checkpoint lost files"
         os.killpg(first.pid, signal.SIGINT)
-        _, stderr = first.communicate(timeout=120)
+        _, stderr = first.communicate(timeout=300)   # its running block finishes first
         assert first.returncode == 130, stderr
         assert stderr.strip().splitlines()[-1] == "error: interrupted"
     finally:

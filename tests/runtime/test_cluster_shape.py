@@ -177,28 +177,36 @@ def test_interrupt_on_in_process_threads_is_one_line_and_leaves_only_the_checkpo
     the running tasks finish, the scratch store is removed, one line, no traceback."""
     import signal
 
-    from _helpers import BIN, hidden_siblings
+    from _helpers import BIN
 
     out = tmp_path / "out.zarr"
     proc = subprocess.Popen([str(BIN), "compress", str(long_raw), str(out), "-k", "2", "--iters", "1",
                              "--block-cols", "64", "--local-workers", "threads"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.monotonic() + 240
-    while time.monotonic() < deadline:
-        scratch = [n for n in hidden_siblings(out) if n.startswith(".out.zarr.scratch-")]
-        if scratch and (tmp_path / scratch[0] / "W.zarr" / "c").exists():   # pass 2 is writing W
-            break
-        if proc.poll() is not None:
-            pytest.fail(f"compress ended before pass 2 began:\n{proc.communicate()[1]}")
-        time.sleep(0.01)
-    else:
+    # The signal goes as pass 2 reports its first block done (its progress lines come one a line on a pipe):
+    # 95 blocks are left, so a loaded machine cannot finish the run before the signal lands.
+    import threading
+
+    seen, begun = [], threading.Event()
+
+    def read():
+        for text in proc.stderr:
+            seen.append(text)
+            if text.startswith("pass 2 [1/"):
+                begun.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    if not begun.wait(240):
         proc.kill()
-        pytest.fail("pass 2 did not begin")
+        pytest.fail("pass 2 did not begin:\n" + "".join(seen))
     if how.endswith("group"):
         os.killpg(proc.pid, signal.SIGINT)
     else:
         proc.send_signal(signal.SIGTERM)
-    _, stderr = proc.communicate(timeout=180)
+    proc.wait(timeout=180)
+    reader.join(timeout=30)
+    stderr = "".join(seen)
     assert proc.returncode == exit_code, stderr
     lines = [ln for ln in stderr.splitlines() if ln.startswith("error:")]
     assert lines == [line] and stderr.strip().splitlines()[-1] == line, stderr
