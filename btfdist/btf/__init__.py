@@ -17,7 +17,7 @@ _HOMES = {
     "btfdist.io.rechunk": ("rechunk_to_columns",),
     "btfdist.io.dfmf": ("export_dfmf", "import_dfmf"),
     "btfdist.io.images": ("import_images", "srgb_to_linear"),
-    "btfdist.io.reader": ("checked_variable",),
+    "btfdist.io.checked": ("checked_variable",),
     "btfdist.synth.materials": ("MATERIALS", "Material", "Mosaic", "surface_maps", "synthesize", "write_synthetic"),
     "btfdist.viz.directions": ("plot_directions",),
     "btfdist.viz.show": ("contact_sheet",),

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 from ..errors import BTFFormatError
+from .checked import checked_dataset
 from .stores import absolute, is_zarr_store
 from .output import write_store
 from ..errors import WrittenDataError
@@ -42,7 +43,7 @@ def open_compressed(path) -> xr.Dataset:
         raise FileNotFoundError(f"{path} does not exist")
     if not is_zarr_store(path):
         raise BTFFormatError(f"{path} is not a Zarr store; expected a `btfdist compress` output")
-    ds = xr.open_zarr(path, consolidated=False)
+    ds = checked_dataset(xr.open_zarr(path, consolidated=False), path)
     try:
         validate_compressed(ds)
     except BTFFormatError as err:

@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 import numpy as np
 import xarray as xr
+from .checked import checked_dataset
 from .output import checksummed_zstd, write_store
 from ..errors import BTFFormatError
 from ..model.layout import (DIMS, FLOAT_DTYPES, as_dataset, check_tile, choose_tile, column_chunked,
@@ -140,7 +141,9 @@ def open_btf(path, *, check_chunks: bool = True) -> xr.Dataset:
     Returns
     -------
     xarray.Dataset
-        Dask-backed, one dask chunk per Zarr chunk; coordinates in memory.
+        Dask-backed, one dask chunk per Zarr chunk, read through the checked reader
+        (:func:`btfdist.io.checked.checked_dataset`: a damaged chunk is one ``StoreReadError``); coordinates
+        in memory.
 
     Raises
     ------
@@ -169,4 +172,4 @@ def open_btf(path, *, check_chunks: bool = True) -> xr.Dataset:
         validate_dataset(ds, check_chunks=check_chunks)
     except BTFFormatError as err:
         raise BTFFormatError(f"{path}: {err}") from None
-    return ds
+    return checked_dataset(ds, path)  # a damaged chunk is one line naming the store, wherever it is read

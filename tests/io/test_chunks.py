@@ -16,7 +16,7 @@ from btfdist.model.layout import make_dataset
 from btfdist.io.stores import write_btf
 from btfdist.synth.lowrank import write_lowrank
 from btfdist.errors import StoreReadError
-from btfdist.io.reader import checked_variable
+from btfdist.io.checked import checked_variable
 from btfdist.graph import plan_blocks
 
 # (view, light, channel, y, x): edges on both texel axes for the tiles below
