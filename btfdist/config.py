@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import reprlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -277,6 +278,28 @@ def default(section: str, key: str):
     return OPTIONS[section][key.replace("_", "-")].default
 
 
+#: At most this many characters of a bad value go into its error message.
+_SHOWN_CHARS = 80
+_SHORT = reprlib.Repr()
+_SHORT.maxlevel, _SHORT.maxtuple, _SHORT.maxlist, _SHORT.maxdict, _SHORT.maxset = 2, 4, 4, 4, 4
+_SHORT.maxstring = _SHORT.maxother = _SHORT.maxlong = _SHOWN_CHARS
+
+
+def _shown(value) -> str:
+    """``repr(value)`` cut to about :data:`_SHOWN_CHARS` characters, without building the whole repr (a
+    nested value of a YAML alias bomb has an exponentially long one).
+
+    Examples
+    --------
+    >>> _shown([[1, 2, 3, 4, 5]] * 3)
+    '[[1, 2, 3, 4, ...], [1, 2, 3, 4, ...], [1, 2, 3, 4, ...]]'
+    >>> len(_shown("x" * 10_000)) <= _SHOWN_CHARS
+    True
+    """
+    text = _SHORT.repr(value)
+    return text if len(text) <= _SHOWN_CHARS else text[:_SHOWN_CHARS - 3] + "..."
+
+
 def _check_value(option: Option, value, where: str):
     """``value`` normalized (Python int/float), or ConfigError naming ``where``."""
     if value is None:
@@ -293,7 +316,7 @@ def _check_value(option: Option, value, where: str):
         ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
         value = float(value) if ok else value
         if ok and not math.isfinite(value):
-            raise ConfigError(f"{where} must be a finite number, got {value!r}")
+            raise ConfigError(f"{where} must be a finite number, got {_shown(value)}")
     elif kind is dict:
         ok = isinstance(value, dict)
     elif kind == "selection":
@@ -304,20 +327,20 @@ def _check_value(option: Option, value, where: str):
     else:
         ok = isinstance(value, str)
     if not ok:
-        raise ConfigError(f"{where} must be {option.describe()}, got {value!r}")
+        raise ConfigError(f"{where} must be {option.describe()}, got {_shown(value)}")
     if option.choices and value not in option.choices:
-        raise ConfigError(f"{where} must be one of {', '.join(option.choices)}, got {value!r}")
+        raise ConfigError(f"{where} must be one of {', '.join(option.choices)}, got {_shown(value)}")
     why = f" ({option.why})" if option.why else ""
     if option.minimum is not None and (value <= option.minimum if option.exclusive else value < option.minimum):
         bound = f"greater than {option.minimum:g}" if option.exclusive else f"at least {option.minimum:g}"
-        raise ConfigError(f"{where} must be {bound}, got {value!r}{why}")
+        raise ConfigError(f"{where} must be {bound}, got {_shown(value)}{why}")
     if option.maximum is not None and (value >= option.maximum if option.maximum_exclusive else value > option.maximum):
         bound = f"below {option.maximum:g}" if option.maximum_exclusive else f"at most {option.maximum:g}"
-        raise ConfigError(f"{where} must be {bound}, got {value!r}{why}")
+        raise ConfigError(f"{where} must be {bound}, got {_shown(value)}{why}")
     if option.check is not None:
         problem = option.check(value)
         if problem:
-            raise ConfigError(f"{where} must be {problem}, got {value!r}")
+            raise ConfigError(f"{where} must be {problem}, got {_shown(value)}")
     return value
 
 
@@ -364,6 +387,37 @@ def validate(options: dict, source: str) -> dict:
     return out
 
 
+#: The most bytes a config file may have, and the most values (scalars, list items, mapping entries) it may
+#: hold once YAML's aliases are expanded: a few hundred options need a few KiB; a "billion laughs" file of
+#: nested aliases is small on disk, small once loaded (its lists are shared), but exponential to walk or print.
+MAX_CONFIG_BYTES = 2**20
+MAX_CONFIG_VALUES = 100_000
+
+
+def _exceeds(data, limit: int) -> bool:
+    """Whether ``data`` (as YAML loaded it) holds more than ``limit`` values, counting a shared (aliased) list
+    or mapping once per place it appears; stops counting at ``limit``.
+
+    Examples
+    --------
+    >>> ten = list(range(10))
+    >>> _exceeds([ten] * 10, 200), _exceeds([[ten] * 10] * 10, 200)
+    (False, True)
+    """
+    count, stack = 0, [data]
+    while stack:
+        item = stack.pop()
+        count += 1
+        if count > limit:
+            return True
+        if isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, (list, tuple)):
+            stack.extend(item)
+    return False
+
+
 def load_file(path) -> dict:
     """Read and validate a YAML config file (with or without the top-level ``btfdist:`` key).
 
@@ -385,10 +439,19 @@ def load_file(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
+    size = path.stat().st_size
+    if size > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config file {path} is {size} bytes, more than a config file needs ({MAX_CONFIG_BYTES}): "
+                          "is it the right file?")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {path} is not valid YAML: {str(exc).splitlines()[0]}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {path} is not UTF-8 text (byte {exc.start}: {exc.reason})") from None
+    if _exceeds(data, MAX_CONFIG_VALUES):
+        raise ConfigError(f"config file {path} holds more than {MAX_CONFIG_VALUES} values once its YAML aliases are "
+                          "expanded (an alias bomb?): write the values out")
     if isinstance(data, dict) and set(data) == {"btfdist"}:
         data = data["btfdist"]
     return validate(data, str(path))

@@ -138,3 +138,62 @@ def test_make_client_checks_its_arguments_before_starting_anything():
         make_client(workers=0)
     with pytest.raises(ClusterError, match=r"tls://127.0.0.1:9 speaks TLS, but no TLS security configuration"):
         make_client(scheduler="tls://127.0.0.1:9")
+
+
+def _alias_bomb(levels: int = 9) -> str:
+    """A "billion laughs" config: each level a list of nine aliases of the one before, 9**levels strings
+    once expanded, under a key the table knows (so the value reaches the checks and their message)."""
+    lines = ["cluster:", "  workers:", "    - &l0 [" + ", ".join(['"lol"'] * 9) + "]"]
+    lines += [f"    - &l{i} [" + ", ".join([f"*l{i - 1}"] * 9) + "]" for i in range(1, levels)]
+    return "\n".join(lines) + "\n"
+
+
+def test_a_yaml_alias_bomb_is_one_line_that_does_not_echo_it(tmp_path):
+    # Issue 19 item 11: as users run it, under a 2 GiB address-space limit (where repr of the expanded value
+    # would raise MemoryError) and a timeout (where it would run for hours).
+    import resource
+
+    from _helpers import assert_one_error_line, env_with, run_cli, synth, tree_hash
+
+    raw = synth(tmp_path / "raw.zarr")
+    config = tmp_path / "bomb.yaml"
+    config.write_text(_alias_bomb())
+    before = tree_hash(raw), tree_hash(config)
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (2 * 2**30, 2 * 2**30))
+
+    r = run_cli("compress", raw, tmp_path / "out.zarr", "-k", 2, "--config", config, env=env_with(tmp_path),
+                preexec_fn=limit, timeout=120)
+    assert r.returncode == 1, r.stderr
+    line = assert_one_error_line(r.stderr, rf"config file {config} holds more than 100000 values once its YAML "
+                                           r"aliases are expanded \(an alias bomb\?\)")
+    assert "lol" not in r.stderr and len(line) < 300
+    assert (tree_hash(raw), tree_hash(config)) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bomb.yaml", "raw.zarr"]   # no output, no log
+
+
+@pytest.mark.parametrize("value", [
+    "[" + ", ".join(["[" + ", ".join(["1"] * 50) + "]"] * 50) + "]",   # a big nested value
+    '"' + "x" * 5000 + '"',                                           # a long string
+])
+def test_a_bad_value_is_echoed_cut_short(tmp_path, value):
+    f = tmp_path / "big.yaml"
+    f.write_text(f"cluster:\n  workers: {value}\n")
+    with pytest.raises(ConfigError, match=r"cluster.workers must be int or null, got ") as info:
+        load_file(f)
+    assert len(str(info.value)) < 200, str(info.value)
+
+
+def test_a_config_that_is_not_utf8_names_the_file(tmp_path):
+    f = tmp_path / "latin1.yaml"
+    f.write_bytes("compress:\n  k: 2  # Größe\n".encode("latin-1"))
+    with pytest.raises(ConfigError, match=rf"config file {f} is not UTF-8 text \(byte \d+: invalid start byte\)"):
+        load_file(f)
+
+
+def test_a_config_file_too_big_to_be_one_is_refused_unread(tmp_path):
+    f = tmp_path / "huge.yaml"
+    f.write_text("compress:\n  k: 2\n" + "#" * 2**20 + "\n")
+    with pytest.raises(ConfigError, match=rf"config file {f} is \d+ bytes, more than a config file needs"):
+        load_file(f)
