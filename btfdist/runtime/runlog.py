@@ -16,6 +16,37 @@ from distributed.diagnostics.plugin import WorkerPlugin
 from ..errors import CheckpointWarning, LeftoverWarning
 
 
+#: How the workers and the resource tracker open the log file that :meth:`RunLog.__enter__` created: no
+#: creating, no following a symbolic link put in its place.
+_APPEND_EXISTING = os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW
+
+
+def _create_private(path: Path) -> Path:
+    """Create a new empty file for the log at ``path`` (or, if that name is taken, ``<stem>-1.log``, ...),
+    readable by its owner only; return the path made.
+
+    ``O_EXCL`` with ``O_CREAT`` fails on any existing name, a symbolic link included (which it never
+    follows; ``O_NOFOLLOW`` says so twice): a link planted in a shared temporary folder under the name a
+    run will use cannot redirect the run's records into another file.
+    """
+    flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW
+    for n in range(100):
+        candidate = path if n == 0 else path.with_name(f"{path.stem}-{n}{path.suffix}")
+        try:
+            os.close(os.open(candidate, flags, 0o600))
+            return candidate
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"cannot create a run log beside {path}: 100 names are taken")
+
+
+class _AppendHandler(logging.FileHandler):
+    """A FileHandler that appends to the existing log file and never follows a symbolic link to another."""
+
+    def _open(self):
+        return os.fdopen(os.open(self.baseFilename, _APPEND_EXISTING), "a", encoding="utf-8")
+
+
 class _StderrToFile(WorkerPlugin):
     """Points a local worker process's standard error (its log records, tracebacks, warnings) at a file."""
 
@@ -28,7 +59,7 @@ class _StderrToFile(WorkerPlugin):
         if os.getpid() == self.client_pid:  # a worker thread in the client's own process: leave its stderr
             return
         sys.stderr.flush()
-        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        fd = os.open(self.path, _APPEND_EXISTING)   # the run's own file (RunLog made it), never a link
         os.dup2(fd, 2)
         os.close(fd)
 
@@ -53,7 +84,7 @@ def _start_resource_tracker(path) -> None:
         return
     sys.stderr.flush()
     saved = os.dup(2)
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    fd = os.open(path, _APPEND_EXISTING)
     try:
         os.dup2(fd, 2)
         resource_tracker.ensure_running()
@@ -75,7 +106,8 @@ class RunLog:
     """Where the log records of a command-line run go.
 
     A file (``btfdist-<time>-<pid>.log`` in the system temporary folder), so that the terminal shows one line
-    per failure; with ``verbose`` they stay on standard error.
+    per failure; with ``verbose`` they stay on standard error. The file is created anew (``O_EXCL``, mode
+    0600; another name if that one is taken, by a file or a planted symbolic link, which is never followed).
 
     Use as a context manager around the run; :meth:`attach` also sends the standard error of a LocalCluster's
     worker processes to the file. On a clean exit the file is removed; after a failure it is kept, and
@@ -103,7 +135,8 @@ class RunLog:
             return self
         import dask
 
-        self._handler = logging.FileHandler(self.path, delay=True)
+        self.path = _create_private(self.path)
+        self._handler = _AppendHandler(self.path, delay=True)
         self._handler.setFormatter(logging.Formatter(dask.config.get("distributed.admin.log-format")))
         for logger, handler in _stderr_handlers():
             logger.removeHandler(handler)
@@ -208,7 +241,7 @@ def _route_late_loop_records(run_handler: logging.Handler, kept_log: Path | None
     if _LATE_LOOP_HANDLER is not None:
         logger.removeHandler(_LATE_LOOP_HANDLER)
         _LATE_LOOP_HANDLER.close()
-    _LATE_LOOP_HANDLER = logging.NullHandler() if kept_log is None else logging.FileHandler(kept_log, delay=True)
+    _LATE_LOOP_HANDLER = logging.NullHandler() if kept_log is None else _AppendHandler(kept_log, delay=True)
     if kept_log is not None:
         _LATE_LOOP_HANDLER.setFormatter(run_handler.formatter)
     logger.addHandler(_LATE_LOOP_HANDLER)
