@@ -371,6 +371,37 @@ def test_interrupt_in_pass_2_cleans_up(long_raw, tmp_path, how, exit_code, line)
     assert not _reap(children), "the LocalCluster's workers outlived the command"
 
 
+def test_interrupts_at_several_points_of_pass_2_print_no_traceback(long_raw, tmp_path):
+    # Issue 19 item 10: distributed's AssertionError traceback before "error: interrupted". A race between the
+    # signal and the pass's futures, so several runs, each interrupted at another point of pass 2 (with worker
+    # processes), by Ctrl-C and by SIGTERM in turn; none may print a traceback, nor leave one in its log.
+    before = tree_hash(long_raw)
+    for i, delay in enumerate((0.1, 0.4, 1.0)):
+        folder = tmp_path / f"run{i}"
+        folder.mkdir()
+        out = folder / "out.zarr"
+        proc = _start_compress(long_raw, out)
+        _wait_for_pass_2(proc, out)
+        children = _children(proc)
+        time.sleep(delay)
+        sigint = i % 2 == 0
+        if sigint:
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=120)
+        if proc.returncode == 0:   # pass 2 ended before the signal came: nothing to check in this run
+            continue
+        line = "error: interrupted" if sigint else "error: interrupted (SIGTERM)"
+        assert (proc.returncode, error_lines(stderr)) == (130 if sigint else 143, [line]), stderr
+        assert "Traceback" not in stderr and "AssertionError" not in stderr, stderr
+        for log in re.findall(r"\(log: (\S+)\)", stderr):
+            assert "AssertionError" not in Path(log).read_text(), log
+        assert os.listdir(folder) == [".out.zarr.checkpoint"]
+        assert not _reap(children), "the LocalCluster's workers outlived the command"
+    assert tree_hash(long_raw) == before
+
+
 def test_the_run_after_a_sigkill_removes_its_leftovers(long_raw, tmp_path):
     out = tmp_path / "out.zarr"
     proc = _start_compress(long_raw, out)
