@@ -233,7 +233,7 @@ OPTIONS: dict[str, dict[str, Option]] = {
                        help="Interface a LocalCluster's scheduler and workers listen on; 0.0.0.0: every "
                             "interface."),
         "dashboard-address": Option(str, nullable=True,
-                                    help="host:port of a LocalCluster's dashboard; null: a free port on host."),
+                                    help="host:port of the dashboard of a cluster btfdist starts; null: a free port on 127.0.0.1 (whatever host is)."),
         "pause-timeout": Option(float, minimum=0, exclusive=True, default=300.0,
                                 help="Seconds every worker may stay paused (out of memory) before the run fails."),
         "jobqueue": Option(dict, nullable=True,

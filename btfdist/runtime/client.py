@@ -129,13 +129,15 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
             where = scheduler or f"the address in {scheduler_file}"
             raise ClusterError(f"no Dask scheduler answered at {where} within {timeout:g} s ({type(exc).__name__})") from None
     _check_not_bootstrapping()
-    # A batch cluster's scheduler listens where the compute nodes reach it (host), its dashboard stays on this
-    # node's loopback unless configured (an ssh tunnel reaches it).
-    address = (dashboard_address or ("127.0.0.1:0" if jobqueue else f"{host}:0")) if dashboard else None
+    # The dashboard listens on this machine's loopback unless dashboard_address says otherwise, whatever host
+    # the scheduler and workers listen on (a batch cluster's scheduler listens where the compute nodes reach
+    # it; its dashboard is reached by an ssh tunnel). The printed link names where it listens (dashboard_link).
+    address = (dashboard_address or DEFAULT_DASHBOARD_ADDRESS) if dashboard else None
     protocol = {"protocol": "tls://", "security": security} if security is not None else {}
     if jobqueue:
         cluster = jobqueue_cluster(jobqueue, host=host, dashboard_address=address, security=security)
         client = Client(cluster, security=security)
+        client.btfdist_dashboard_host = link_host(address)
         wait = float(jobqueue.get("wait", 600))
         try:
             client.wait_for_workers(1, timeout=wait)
@@ -169,8 +171,11 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
                                **where, **kwargs, **protocol)
         client = Client(cluster, security=security)
         client.btfdist_cluster = shape.record()
+        client.btfdist_dashboard_host = link_host(address)
         return client
-    return Client(cluster, security=security)
+    client = Client(cluster, security=security)
+    client.btfdist_dashboard_host = link_host(address)
+    return client
 
 
 def local_cluster_shape(data_bytes, memory_limit, workers, threads_per_worker, local_workers="auto"):
@@ -291,8 +296,48 @@ def _current_client() -> Client | None:
         return None
 
 
+#: Where the dashboard of a cluster btfdist starts listens unless ``cluster.dashboard-address`` says: a free
+#: port on the loopback interface, whatever ``cluster.host`` is.
+DEFAULT_DASHBOARD_ADDRESS = "127.0.0.1:0"
+
+
+def link_host(address: str | None) -> str | None:
+    """The host a dashboard link names for a dashboard listening at ``address`` (``host:port``): that host,
+    or this machine's address where it listens on every interface (``0.0.0.0``, ``::``, no host).
+
+    Parameters
+    ----------
+    address : str or None
+        The dashboard address given to the cluster; None: no dashboard.
+
+    Returns
+    -------
+    str or None
+
+    Examples
+    --------
+    >>> link_host("127.0.0.1:0"), link_host("[::1]:8787"), link_host(None)
+    ('127.0.0.1', '::1', None)
+    >>> link_host(":8787") == link_host("0.0.0.0:0") == link_host("[::]:0") != "0.0.0.0"
+    True
+    """
+    if address is None:
+        return None
+    host = address.rsplit(":", 1)[0] if ":" in address else address
+    host = host.removeprefix("[").removesuffix("]")
+    if host in ("", "0.0.0.0", "::"):
+        from distributed.utils import get_ip
+
+        return get_ip()
+    return host
+
+
 def dashboard_link(client: Client) -> str | None:
     """The dashboard URL, if the scheduler serves one (a scheduler started with ``--no-dashboard`` has none).
+
+    One rule for a cluster btfdist started (:func:`make_client`): the link names the host the dashboard
+    listens on (:func:`link_host`), so it always works: ``127.0.0.1`` by default, also where ``cluster.host``
+    opens the scheduler to other machines. A scheduler started elsewhere: distributed's link.
 
     Parameters
     ----------
@@ -302,12 +347,18 @@ def dashboard_link(client: Client) -> str | None:
     Returns
     -------
     str or None
-        ``client.dashboard_link``, or None without a dashboard service or when the scheduler cannot be asked.
+        The link, or None without a dashboard service or when the scheduler cannot be asked.
     """
+    from distributed.utils import format_dashboard_link
+
     try:
-        if "dashboard" not in client.scheduler_info(n_workers=0).get("services", {}):
+        services = client.scheduler_info(n_workers=0).get("services", {})
+        if "dashboard" not in services:
             return None
-        return client.dashboard_link
+        host = getattr(client, "btfdist_dashboard_host", None)
+        if host is None:
+            return client.dashboard_link
+        return format_dashboard_link(f"[{host}]" if ":" in host else host, services["dashboard"])
     except Exception:  # no dashboard service: not an error for the job
         return None
 

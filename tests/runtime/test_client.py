@@ -56,6 +56,32 @@ def test_dashboard_serves_the_bokeh_status_page_on_localhost_only():
         cluster.close()
 
 
+@pytest.mark.parametrize("local_workers", ["threads", "processes"])
+@pytest.mark.parametrize("host, dashboard_address, listens", [
+    ("127.0.0.1", None, "127.0.0.1"),   # in-process workers talk inproc://: the link named the machine's address
+    ("0.0.0.0", None, "127.0.0.1"),     # the rule: loopback only, also with cluster.host 0.0.0.0 (issue 19 item 13)
+    ("0.0.0.0", "0.0.0.0:0", "0.0.0.0"),  # asked for: every interface; the link names this machine's address
+])
+def test_the_dashboard_listens_where_configured_and_the_link_works(local_workers, host, dashboard_address, listens):
+    from distributed.utils import get_ip
+
+    client = make_client(workers=1, threads_per_worker=1, host=host, dashboard_address=dashboard_address,
+                         local_workers=local_workers)
+    try:
+        link = dashboard_link(client)
+        port = client.scheduler_info(n_workers=0)["services"]["dashboard"]
+        dashboard = [a for a in _listening(os.getpid()) if a.port == port]
+        assert dashboard and {a.ip for a in dashboard} == {listens}, dashboard
+        assert urlparse(link).hostname == ("127.0.0.1" if listens == "127.0.0.1" else get_ip()), link
+        assert urlparse(link).port == port
+        with urllib.request.urlopen(link, timeout=60) as page:   # the printed link is live
+            assert page.status == 200
+    finally:
+        cluster = client.cluster
+        client.close()
+        cluster.close()
+
+
 def test_check_fits_names_the_limit_needed():
     res = WorkerResources(memory_limit=100 * 2**20, available=0.8 * 100 * 2**20 - 60 * 2**20, in_use=60 * 2**20,
                           threads=2, total_threads=4, gpu_memory=None, fraction=0.8, tightest="tcp://w:1")
