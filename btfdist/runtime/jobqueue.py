@@ -46,6 +46,34 @@ def jobqueue_options(spec: dict) -> dict:
     return options
 
 
+#: The commands dask-jobqueue runs per batch system: submit a job, cancel it.
+BATCH_COMMANDS = {"slurm": ("sbatch", "scancel"), "pbs": ("qsub", "qdel")}
+
+
+def check_batch_commands(system: str) -> None:
+    """Raise ClusterError naming the first of ``system``'s batch commands (:data:`BATCH_COMMANDS`) that is
+    not on ``PATH``: without it no job is submitted and a run would wait ``cluster.jobqueue.wait`` for
+    nothing.
+
+    Parameters
+    ----------
+    system : {"slurm", "pbs"}
+
+    Raises
+    ------
+    ClusterError
+        Naming the missing command.
+    """
+    import shutil
+
+    from ..errors import ClusterError
+
+    for command in BATCH_COMMANDS[system]:
+        if shutil.which(command) is None:
+            raise ClusterError(f"cluster.jobqueue.system is {system}, but {command} is not on PATH: run on a node "
+                               f"that submits {system.upper()} jobs (a login node), or use a config without jobqueue")
+
+
 def jobqueue_cluster(spec: dict, *, host: str = "127.0.0.1", dashboard_address: str | None = None,
                      security=None, scale: bool = True):
     """A dask-jobqueue ``SLURMCluster`` or ``PBSCluster`` from ``cluster.jobqueue`` (:func:`jobqueue_options`).
@@ -79,6 +107,8 @@ def jobqueue_cluster(spec: dict, *, host: str = "127.0.0.1", dashboard_address: 
     ------
     ConfigError
         If ``spec`` is invalid (:func:`jobqueue_options`).
+    ClusterError
+        With ``scale``, if a batch command is not on ``PATH`` (:func:`check_batch_commands`).
     """
     from dask.utils import format_bytes, parse_bytes
 
@@ -119,6 +149,8 @@ def jobqueue_cluster(spec: dict, *, host: str = "127.0.0.1", dashboard_address: 
         kwargs["job_extra_directives"] = directives
     kwargs = {k: v for k, v in kwargs.items() if v is not None}
     kwargs["scheduler_options"] = {k: v for k, v in kwargs["scheduler_options"].items() if v is not None}
+    if scale:
+        check_batch_commands(o["system"])   # before the scheduler starts: nothing to wait for without them
     cluster = cls(**kwargs)
     if scale:
         cluster.scale(jobs=o["jobs"])
