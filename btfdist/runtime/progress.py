@@ -108,9 +108,10 @@ class PassProgress:
             self._bar.update(1)
             return
         eta = self.eta()
+        # The last block's line says the pass's blocks are done (not "0.00 us left").
+        left = "all done" if self.done >= self.n_blocks else f"{'?' if eta is None else format_time(eta)} left"
         self._line(f"{self.done}/{self.n_blocks} {self.prefix}",
-                   f"{self.rate():.2f} GB/s | {format_time(self.elapsed)} | "
-                   f"{'?' if eta is None else format_time(eta)} left")
+                   f"{self.rate():.2f} GB/s | {format_time(self.elapsed)} | {left}")
 
     def node_done(self, prefix: str) -> None:
         """One node of the tree level ``prefix`` finished; the level's line comes once all its nodes did.

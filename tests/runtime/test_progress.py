@@ -49,6 +49,17 @@ def test_lines_without_a_terminal_give_rate_and_time_left():
     ]
 
 
+def test_the_last_block_line_says_done_not_zero_left():
+    # Issue 19 item 17: a finished pass ended with "0.00 us left".
+    clock, out = Clock(), io.StringIO()
+    p = progress.PassProgress("pass 2", "project", 2, 1e9, {}, stream=out, clock=clock)
+    for _ in range(2):
+        clock.now += 1.0
+        p.block_done()
+    assert out.getvalue().splitlines()[1:] == ["pass 2 [1/2 project] 1.00 GB/s | 1.00 s | 1.00 s left",
+                                               "pass 2 [2/2 project] 1.00 GB/s | 2.00 s | all done"]
+
+
 def test_a_terminal_gets_a_bar_with_rate_and_time_left():
     out = io.StringIO()
     p = progress.PassProgress("pass 2", "project", 3, 1e9, stream=out, live=True)
