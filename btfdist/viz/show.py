@@ -173,8 +173,8 @@ def contact_sheet(source, out_path, *, pairs=None, max_texels: int = 256, exposu
     lt, lp = ds["light_theta"].values, ds["light_phi"].values
     for k, (iv, il, caption) in enumerate(pairs):
         ax = fig.add_subplot(grid[k // cols, k % cols])
-        # origin="lower": +y up, so phi runs counter-clockwise on screen as on the direction plots.
-        ax.imshow(np.moveaxis(encoded[k], 0, -1), origin="lower", interpolation="nearest")
+        # Image row 0 is texel row y = 0, at the top: the convention of decode, render and the viewer.
+        ax.imshow(np.moveaxis(encoded[k], 0, -1), origin="upper", interpolation="nearest")
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(f"{k + 1}: v({vt[iv]:g}°, {vp[iv]:g}°) l({lt[il]:g}°, {lp[il]:g}°)\n{caption}", fontsize=8)

@@ -57,3 +57,20 @@ def test_contact_sheet_custom_pairs_and_bad_pair(small_set, tmp_path):
     with pytest.raises(ValueError, match=r"pair \(0, 13\) is outside 13 views x 13 lights"):
         contact_sheet(ds, tmp_path / "bad.png", pairs=[(0, 13)])
     assert not (tmp_path / "bad.png").exists()
+
+
+def test_contact_sheet_draws_texel_row_0_at_the_top(tmp_path):
+    # Issue 19 item 17: the sheet drew y = 0 at the bottom, flipped against decode's PNGs. The texels of rows
+    # y < 8 are red, the others blue; in the panel the red pixels lie above the blue ones.
+    from btfdist.model.layout import make_dataset
+
+    data = np.zeros((1, 1, 3, 16, 16), np.float32)
+    data[0, 0, 0, :8] = 1.0    # R where y < 8
+    data[0, 0, 2, 8:] = 1.0    # B where y >= 8
+    ds = make_dataset(data, [0.0], [0.0], [0.0], [0.0])
+    image = iio.imread(contact_sheet(ds, tmp_path / "sheet.png", pairs=[(0, 0)], exposure=1.0))[..., :3].astype(int)
+    panel = image[: image.shape[0] // 2]      # the panel row (the direction plots are below it)
+    red = np.argwhere((panel[..., 0] > 200) & (panel[..., 1] < 60) & (panel[..., 2] < 60))
+    blue = np.argwhere((panel[..., 2] > 200) & (panel[..., 0] < 60) & (panel[..., 1] < 60))
+    assert len(red) > 100 and len(blue) > 100
+    assert red[:, 0].max() < blue[:, 0].min(), (red[:, 0].max(), blue[:, 0].min())
