@@ -61,7 +61,9 @@ logarithm is not linear, so it cannot be applied to factors: only refactoring th
 that is the compressor's work, not the exporter's. btfdist therefore treats the transform as a property of
 the compressed Dataset: ``attrs["value_transform"] == "log(x + 1e-5)"`` says that ``U, S, V, mean``
 reconstruct the logarithm of the radiance. Export writes colour model 12 for such a Dataset and 0 (plain
-RGB) otherwise; import sets the attribute from the colour model and keeps the factors as they are, so the
+RGB) otherwise; a per-channel Dataset (``compress --color``) is written as its decorrelated channels, each
+with its own k, under colour model 4 (btflib's YCoCg: R = Y + Co - Cg, G = Y + Cg, B = Y - Co - Cg) or, for
+another linear colour model, 3 (the colour transform holds ``to_rgb``); import sets the attribute from the colour model and keeps the factors as they are, so the
 imported Dataset's reconstruction equals the file's reconstruction, before the ``exp``, in both cases.
 """
 
@@ -239,17 +241,14 @@ def import_dfmf(path, *, orthonormalize: bool = False) -> xr.Dataset:
 
 def _from_dataset(ds: xr.Dataset, dtype: np.dtype, log_transform: bool | None) -> _DFMF:
     """Check a compressed Dataset and lay its factors out per channel, cast to ``dtype``."""
-    validate_compressed(ds, kinds=(KIND_PCA,))
-    for name in ("view_theta", "view_phi", "light_theta", "light_phi", "channel"):
+    from ..model.compressed import kind_of
+    from ..model.percolor import KIND_PER_CHANNEL
+
+    per_channel = kind_of(ds) == KIND_PER_CHANNEL
+    validate_compressed(ds, kinds=(KIND_PER_CHANNEL,) if per_channel else (KIND_PCA,))
+    for name in ("view_theta", "view_phi", "light_theta", "light_phi") + (() if per_channel else ("channel",)):
         if name not in ds.coords:
             raise ValueError(f"not a compressed BTF: coordinate {name!r} is missing")
-
-    U, S, V, mean = factors(ds)
-    n_view, n_light, n_channel, k = U.shape
-    ny, nx, _ = V.shape
-    for name, value in (("U", U), ("S", S), ("V", V), ("mean", mean)):
-        if not np.isfinite(value).all():
-            raise ValueError(f"{name} holds non-finite values: a DFMF file cannot carry them")
 
     transform = ds.attrs.get("value_transform", NO_TRANSFORM)
     if transform not in (NO_TRANSFORM, LOG_TRANSFORM):
@@ -261,16 +260,64 @@ def _from_dataset(ds: xr.Dataset, dtype: np.dtype, log_transform: bool | None) -
             f"log_transform={log_transform} but attrs['value_transform'] = {transform!r}: export only labels "
             f"the file, it does not take logarithms (compress log(x + 1e-5) data to get a log file)"
         )
+    if per_channel:
+        if is_log:
+            raise ValueError("a DFMF file has no colour model for logarithms of decorrelated channels "
+                             "(model 12 is log RGB): export a per-channel BTF of the radiance")
+        channels, names, ny, nx = _per_channel_layout(ds, dtype)
+        to_rgb = np.asarray(ds.attrs["to_rgb"], dtype=np.float64)
+        if np.allclose(to_rgb, _YCOCG_TO_RGB, rtol=0, atol=1e-9):
+            model, colour_transform = YCOCG, np.eye(3, dtype=np.float32)   # btflib's model 4, as import reads it
+        else:   # any other linear model: btflib's PCA model, rgb_row = stored_row @ transform (+ mean 0)
+            model, colour_transform = PCA, to_rgb.T.astype(np.float32)
+    else:
+        channels, names, ny, nx = _joint_layout(ds, dtype)
+        model, colour_transform = (LOG_RGB if is_log else RGB), np.eye(3, dtype=np.float32)
+    return _with_header(ds, channels, names, ny, nx, model, colour_transform)
 
+
+def _joint_layout(ds: xr.Dataset, dtype: np.dtype):
+    """(channels, names, ny, nx) of a joint RGB compressed BTF (kind "pca")."""
+    U, S, V, mean = factors(ds)
+    n_view, n_light, n_channel, k = U.shape
+    ny, nx, _ = V.shape
+    for name, value in (("U", U), ("S", S), ("V", V), ("mean", mean)):
+        if not np.isfinite(value).all():
+            raise ValueError(f"{name} holds non-finite values: a DFMF file cannot carry them")
     rows = n_view * n_light
     # One S and one SxV serve every channel: that is what makes the file joint (see the module docstring).
     s_file = _cast(np.concatenate([[1.0], S]), dtype, "S")
     sxv_file = _cast(np.hstack([np.ones((ny * nx, 1)), V.reshape(ny * nx, k) * S]), dtype, "V * S")
     channels = []
-    for c, name in enumerate(map(str, ds["channel"].values)):
+    names = [str(c) for c in ds["channel"].values]
+    for c, name in enumerate(names):
         u_file = np.hstack([mean[:, :, c].reshape(rows, 1), U[:, :, c, :].reshape(rows, k)])
         channels.append(_Channel(s_file, _cast(u_file, dtype, f"[mean, U] of channel {name!r}"), sxv_file))
+    return channels, names, ny, nx
 
+
+def _per_channel_layout(ds: xr.Dataset, dtype: np.dtype):
+    """(channels, names, ny, nx) of a per-channel compressed BTF: each decorrelated channel c its own
+    ``S = [1, S_c]``, ``U = [mean_c, U_c]`` and ``SxV = [1, V_c S_c]`` (its own k_c), as Bonn's files hold
+    them."""
+    channels, names = [], [str(c) for c in ds.attrs["color_channels"]]
+    for name in names:
+        U, S, V, mean = (np.asarray(ds[f"{v}_{name}"].values, dtype=np.float64) for v in ("U", "S", "V", "mean"))
+        for what, value in ((f"U_{name}", U), (f"S_{name}", S), (f"V_{name}", V), (f"mean_{name}", mean)):
+            if not np.isfinite(value).all():
+                raise ValueError(f"{what} holds non-finite values: a DFMF file cannot carry them")
+        n_view, n_light, k = U.shape
+        ny, nx, _ = V.shape
+        rows = n_view * n_light
+        channels.append(_Channel(
+            _cast(np.concatenate([[1.0], S]), dtype, f"S_{name}"),
+            _cast(np.hstack([mean.reshape(rows, 1), U.reshape(rows, k)]), dtype, f"[mean, U] of channel {name!r}"),
+            _cast(np.hstack([np.ones((ny * nx, 1)), V.reshape(ny * nx, k) * S]), dtype, f"V * S of channel {name!r}")))
+    return channels, names, ny, nx
+
+
+def _with_header(ds: xr.Dataset, channels, names, ny, nx, model, colour_transform) -> _DFMF:
+    """The file of ``channels`` with the header fields from ``ds``'s coordinates and attributes."""
     attrs = ds.attrs
     rgb_scale = tuple(float(v) for v in attrs.get("dfmf_rgb_scale_factor", (1.0, 1.0, 1.0)))
     if len(rgb_scale) != 3:
@@ -280,9 +327,10 @@ def _from_dataset(ds: xr.Dataset, dtype: np.dtype, log_transform: bool | None) -
         light_dirs=_radians(ds["light_theta"], ds["light_phi"], "light"),
         width=nx,
         height=ny,
-        channel_names=[_encode(str(c), None, "channel name") for c in ds["channel"].values],
+        channel_names=[_encode(name, None, "channel name") for name in names],
         channels=channels,
-        color_model=LOG_RGB if is_log else RGB,
+        color_model=model,
+        color_transform=colour_transform,
         measurement_setup=_encode(attrs.get("dfmf_measurement_setup", ""), _STRING_SIZE, "measurement setup"),
         image_sensor=_encode(attrs.get("dfmf_image_sensor", ""), _STRING_SIZE, "image sensor"),
         light_source=_encode(attrs.get("dfmf_light_source", ""), _STRING_SIZE, "light source"),

@@ -513,3 +513,48 @@ def test_write_goes_through_a_temporary_sibling(compressed, tmp_path, monkeypatc
         export_dfmf(compressed, path, overwrite=True)
     assert path.read_bytes() == before  # the old file is untouched ...
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.btf"]  # ... and no temporary is left
+
+
+def _per_channel_ycocg(rng, ranks=(3, 2, 1)):
+    """A per-channel YCoCg compressed BTF (each channel its own k) of known factors."""
+    from btfdist.model.percolor import per_channel_dataset
+
+    parts = {}
+    for name, k in zip(("Y", "Co", "Cg"), ranks):
+        U = random_orthonormal(rng, N_VIEW * N_LIGHT, k).reshape(N_VIEW, N_LIGHT, 1, k)
+        V = random_orthonormal(rng, N, k, centred=True).reshape(NY, NX, k)
+        parts[name] = xr.Dataset(
+            {"U": (("view", "light", "channel", "component"), U), "S": (("component",), np.linspace(3, 1, k)),
+             "V": (("y", "x", "component"), V), "mean": (("view", "light", "channel"), rng.uniform(0, 1, (N_VIEW, N_LIGHT, 1)))},
+            coords={"view_theta": ("view", np.linspace(0, 60, N_VIEW)), "view_phi": ("view", np.zeros(N_VIEW)),
+                    "light_theta": ("light", np.linspace(0, 60, N_LIGHT)), "light_phi": ("light", np.linspace(0, 180, N_LIGHT)),
+                    "y": np.arange(NY), "x": np.arange(NX)})
+    return per_channel_dataset(parts, "ycocg", {})
+
+
+def test_a_per_channel_ycocg_btf_exports_as_colour_model_4(tmp_path):
+    # Issue 19 item 17: export-dfmf refused YCoCg outputs, though DFMF has a YCoCg colour model (btflib's 4).
+    btf = pytest.importorskip("pysmtb.btf")
+    from btfdist.model.decode import decode
+
+    comp = _per_channel_ycocg(np.random.default_rng(4))
+    path = export_dfmf(comp, tmp_path / "ycocg.btf")
+    meta, data = btf.read_ubo_btf_dfmf(str(path))
+    assert meta.color_model == 4 and meta.channel_names == [b"Y", b"Co", b"Cg"]
+    assert (meta.num_views, meta.num_lights, meta.width, meta.height) == (N_VIEW, N_LIGHT, NX, NY)
+    stored = []
+    for c, (name, k) in enumerate(zip(("Y", "Co", "Cg"), (3, 2, 1))):
+        # Each channel its own k: S = [1, S_c], U = [mean_c, U_c], SxV = [1, V_c S_c].
+        assert np.asarray(data.S[c]).shape == (k + 1,)
+        decoded = np.asarray(data.U[c], np.float64) @ np.asarray(data.SxV[c], np.float64).T   # (rows, texels)
+        U, S, V = (comp[f"{v}_{name}"].values for v in ("U", "S", "V"))
+        expected = comp[f"mean_{name}"].values.reshape(-1, 1) + U.reshape(-1, k) @ (V.reshape(N, k) * S).T
+        np.testing.assert_allclose(decoded, expected, rtol=0, atol=tol(np.float32, 20))
+        stored.append(decoded)
+    # btflib's model 4 turns (Y, Co, Cg) into RGB: R = Y + Co - Cg, G = Y + Cg, B = Y - Co - Cg; that is the
+    # RGB BTF the per-channel model decodes to.
+    Y, Co, Cg = stored
+    rgb = np.stack([Y + Co - Cg, Y + Cg, Y - Co - Cg], axis=1).reshape(N_VIEW, N_LIGHT, 3, NY, NX)
+    np.testing.assert_allclose(rgb, decode(comp).values, rtol=0, atol=tol(np.float32, 50))
+    # And import reads it back to the same RGB BTF.
+    np.testing.assert_allclose(decode(import_dfmf(path)).values, decode(comp).values, rtol=0, atol=tol(np.float32, 50))
