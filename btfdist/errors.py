@@ -78,6 +78,11 @@ class QueryError(ValueError):
     the horizon, a NaN coordinate, an out-of-range texel; the message names the first offending entry."""
 
 
+class RechunkWarning(UserWarning):
+    """A raw store's chunks span more texels than a block can hold once their directions are joined: the
+    run rechunks them on the fly (each chunk is read more than once); the message says so and how to avoid it."""
+
+
 class CheckpointWarning(UserWarning):
     """A damaged file of a checkpoint was removed before a resume (it is recomputed), or a damaged
     ``run.json`` restored."""

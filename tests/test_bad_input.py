@@ -118,10 +118,8 @@ def _case_directions_do_not_match(tmp, rng):
     return ["compress", raw, tmp / "out.zarr", "-k", "2"], [raw], tmp / "out.zarr", r"(conflicting sizes|view)"
 
 
-def _case_chunks_split_lights(tmp, rng):
-    raw = _xarray_store(tmp, _dataset(rng), encoding={"btf": {"chunks": (3, 1, 3, 8, 6)}})
-    return ["compress", raw, tmp / "out.zarr", "-k", "2"], [raw], tmp / "out.zarr", \
-        r"chunks split the light axis.*rechunk_to_columns"
+# A store whose chunks split the light axis is no longer bad input: it is read directly (issue 19 item 18,
+# tests/io/test_plain_xarray_store.py).
 
 
 def _case_k_zero(tmp, rng):

@@ -49,9 +49,9 @@ def _interrupted(err: KeyboardInterrupt):
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None, *, default):
-    from ..errors import CheckpointWarning, LeftoverWarning, TargetWarning
+    from ..errors import CheckpointWarning, LeftoverWarning, RechunkWarning, TargetWarning
 
-    if issubclass(category, (CheckpointWarning, LeftoverWarning, TargetWarning)):  # a note for the user, not a developer: one line
+    if issubclass(category, (CheckpointWarning, LeftoverWarning, RechunkWarning, TargetWarning)):  # a note for the user, not a developer: one line
         click.echo(f"warning: {message}", err=True)
     else:
         default(message, category, filename, lineno, file, line)

@@ -49,8 +49,8 @@ def open_source(source) -> tuple:
         source = absolute(source)
         # open_btf reads the coordinates in this process (not as tasks of a cluster a current client points
         # to), without dask.config.set: that is process-wide and would undo a client's setting made meanwhile.
-        ds = open_btf(source)
-        ds["btf"] = (ds["btf"].dims, checked_variable(source, "btf"), ds["btf"].attrs)
+        ds = open_btf(source, check_chunks=False)
+        ds["btf"] = (ds["btf"].dims, whole_direction_tiles(checked_variable(source, "btf"), source), ds["btf"].attrs)
         return ds, str(source)
     if isinstance(source, xr.DataArray):
         source = source.to_dataset(name="btf")
@@ -58,6 +58,45 @@ def open_source(source) -> tuple:
         raise TypeError(f"source must be a path, an xarray Dataset or DataArray; got {type(source).__name__}")
     validate_dataset(source)
     return source, "<in-memory dataset>"
+
+
+def whole_direction_tiles(data: da.Array, name) -> da.Array:
+    """``data`` (a raw BTF, dask) in chunks that each hold every view, light and channel of a texel tile, as
+    the blocks need.
+
+    A store written by btfdist has them already. One whose chunks split the direction axes (zarr's default
+    chunks, as plain ``xarray.Dataset.to_zarr`` writes them) is read directly: a task reads all the chunks
+    of its texel tile. Only where such a tile would exceed :data:`~btfdist.model.layout.MAX_CHUNK_BYTES` are
+    the texels rechunked too, to :func:`~btfdist.model.layout.choose_tile`'s tile, and a
+    :class:`~btfdist.errors.RechunkWarning` says so (each chunk is then read more than once).
+
+    Parameters
+    ----------
+    data : dask.array.Array of shape (view, light, channel, y, x)
+    name : str or path-like
+        The store, for the warning.
+
+    Returns
+    -------
+    dask.array.Array
+    """
+    import warnings
+
+    from ..errors import RechunkWarning
+    from ..model import layout
+
+    if all(len(c) == 1 for c in data.chunks[:3]):
+        return data
+    rows = int(np.prod(data.shape[:3]))
+    ty, tx = max(data.chunks[3]), max(data.chunks[4])
+    tile = layout.choose_tile(data.shape, data.dtype.itemsize, target_bytes=layout.TARGET_CHUNK_BYTES)
+    if rows * ty * tx * data.dtype.itemsize <= layout.MAX_CHUNK_BYTES or tile[0] * tile[1] >= ty * tx:
+        return data.rechunk({0: -1, 1: -1, 2: -1})
+    warnings.warn(f"{name}: its chunks split the direction axes and span {ty} x {tx} texels, more than a block "
+                  f"holds with every direction; rechunking on the fly to {tile[0]} x {tile[1]} texel tiles (each "
+                  "chunk is read more than once): btfdist.io.rechunk.rechunk_to_columns writes a store that "
+                  "reads once", RechunkWarning, stacklevel=2)
+    return data.rechunk({0: -1, 1: -1, 2: -1, 3: tile[0], 4: tile[1]})
 
 
 def chunk_store_for(source, reader: str = "auto"):

@@ -13,7 +13,7 @@ from pathlib import Path
 from distributed import Client, LocalCluster
 from distributed.diagnostics.plugin import WorkerPlugin
 
-from ..errors import CheckpointWarning, LeftoverWarning
+from ..errors import CheckpointWarning, LeftoverWarning, RechunkWarning
 
 
 #: How the workers and the resource tracker open the log file that :meth:`RunLog.__enter__` created: no
@@ -96,7 +96,7 @@ def _start_resource_tracker(path) -> None:
 
 #: Warnings shown as they were while a RunLog holds the others' records (a missed rank target is told by
 #: the command after the run, from the output's attrs).
-USER_NOTES = (CheckpointWarning, LeftoverWarning)
+USER_NOTES = (CheckpointWarning, LeftoverWarning, RechunkWarning)
 
 # Folder of RunLog files; None: the system's temporary folder (tempfile.gettempdir()).
 LOG_FOLDER: str | None = None
