@@ -239,6 +239,11 @@ OPTIONS: dict[str, dict[str, Option]] = {
         "jobqueue": Option(dict, nullable=True,
                            help="Batch-system workers through dask-jobqueue: a mapping (system: slurm or pbs, "
                                 "jobs, gpus-per-job, ...; deploy/README.md)."),
+        "private": Option(bool, default=True,
+                          help="A cluster of local worker processes btfdist starts speaks TLS with a throw-away "
+                               "certificate made for the run, whose key only its processes hold: no other user "
+                               "of the machine can connect to its scheduler or workers (in-process workers are "
+                               "private anyway); false: plain TCP. Needs the cryptography package."),
         "tls-ca-file": Option(str, nullable=True,
                               help="TLS: CA certificate (PEM) that signed the scheduler's and workers' certificates."),
         "tls-cert": Option(str, nullable=True, help="TLS: this client's certificate (PEM)."),

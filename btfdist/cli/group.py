@@ -116,13 +116,14 @@ def cluster_options(func):
     -------
     callable
         ``func`` with the options ``--workers``, ``--threads-per-worker``, ``--local-workers``,
-        ``--memory-limit``, ``--scheduler``, ``--scheduler-file``, ``--gpu``, ``--timeout``, ``--config`` and
+        ``--private/--no-private``, ``--memory-limit``, ``--scheduler``, ``--scheduler-file``, ``--gpu``, ``--timeout``, ``--config`` and
         ``--verbose`` added, in that order.
     """
     options = [
         option("cluster", "workers"),
         option("cluster", "threads-per-worker"),
         option("cluster", "local-workers"),
+        option("cluster", "private", negatable=True),
         option("cluster", "memory-limit", metavar="SIZE"),
         option("cluster", "scheduler", metavar="ADDRESS"),
         option("cluster", "scheduler-file", type=click.Path(dir_okay=False)),

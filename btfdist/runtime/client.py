@@ -13,7 +13,7 @@ from distributed import Client, LocalCluster
 from ..errors import ClusterError
 from .jobqueue import jobqueue_cluster
 from .resources import GPU_THREADS_PER_WORKER
-from .tls import _check_security, security_from
+from .tls import _check_security, private_security, security_from
 
 
 GUARD_MESSAGE = (
@@ -49,7 +49,7 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
                 gpu: bool = False, timeout: float = 10, dashboard: bool = True, host: str = "127.0.0.1",
                 dashboard_address: str | None = None, jobqueue: dict | None = None,
                 tls_ca_file: str | None = None, tls_cert: str | None = None, tls_key: str | None = None,
-                local_workers: str = "auto", data_bytes: int | None = None) -> Client:
+                local_workers: str = "auto", private: bool = True, data_bytes: int | None = None) -> Client:
     """Start or connect to a cluster and return a client: the one place where btfdist makes a client.
 
     Every argument is checked against :data:`btfdist.config.OPTIONS` (as the ``cluster`` section) first.
@@ -84,6 +84,11 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
     local_workers : {"auto", "threads", "processes"}, default "auto"
         A LocalCluster of one in-process worker of threads or of worker processes; "auto" chooses from
         ``data_bytes``, the cores and the memory (:func:`btfdist.runtime.shape.local_shape`).
+    private : bool, default True
+        A local cluster of worker processes (LocalCluster or LocalCUDACluster) given no TLS files speaks TLS
+        with a throw-away certificate made here (:func:`btfdist.runtime.tls.private_security`), so no other
+        process than its own can connect to its scheduler or workers. An in-process worker is reached only
+        through ``inproc://`` and needs none. False: plain TCP.
     data_bytes : int, optional
         Bytes of raw data the run reads in a pass (for "auto"; None: worker processes).
 
@@ -109,7 +114,7 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
                           "memory-limit": memory_limit, "scheduler": scheduler, "scheduler-file": scheduler_file,
                           "gpu": gpu, "timeout": timeout, "host": host, "dashboard-address": dashboard_address,
                           "jobqueue": jobqueue, "tls-ca-file": tls_ca_file, "tls-cert": tls_cert,
-                          "tls-key": tls_key, "local-workers": local_workers}},
+                          "tls-key": tls_key, "local-workers": local_workers, "private": private}},
              "make_client")
     if scheduler and scheduler_file:
         raise ValueError("give --scheduler or --scheduler-file, not both")
@@ -153,6 +158,9 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
             raise ClusterError("--gpu needs dask-cuda and CuPy: pip install 'btfdist[gpu]'") from None
         # Two threads per GPU worker: one block's chunks are read while another's products run (measured on
         # an H200, 28.4 GB store: 4.5 s against 5.4 s with one thread; benchmarks/results/gpu-e2e.md).
+        if private and security is None:
+            security = private_security()
+            protocol = {"protocol": "tls://", "security": security}
         cluster = LocalCUDACluster(memory_limit=memory_limit, dashboard_address=address, host=host,
                                    threads_per_worker=threads_per_worker or GPU_THREADS_PER_WORKER, **protocol)
     else:
@@ -164,6 +172,9 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
             kwargs["threads_per_worker"] = shape.threads_per_worker
         # In-process workers talk to the scheduler in memory (inproc://), unless TLS or another interface
         # than the loopback one is asked for (then over TCP on it).
+        if private and security is None and shape.processes:
+            security = private_security()
+            protocol = {"protocol": "tls://", "security": security}
         where = {"host": host}
         if not shape.processes and not protocol:
             where = {} if host == "127.0.0.1" else {"host": host, "protocol": "tcp://"}
@@ -214,7 +225,8 @@ def local_cluster_shape(data_bytes, memory_limit, workers, threads_per_worker, l
 
 # Keys of the ``cluster`` section that make_client takes (the others: progress, pause-timeout).
 CLIENT_KEYS = ("workers", "threads-per-worker", "memory-limit", "scheduler", "scheduler-file", "gpu", "timeout",
-               "host", "dashboard-address", "jobqueue", "tls-ca-file", "tls-cert", "tls-key", "local-workers")
+               "host", "dashboard-address", "jobqueue", "tls-ca-file", "tls-cert", "tls-key", "local-workers",
+               "private")
 
 
 def client_from_options(options: dict, data_bytes: int | None = None) -> Client:

@@ -61,3 +61,31 @@ def _check_security(address: str | None, security=None) -> None:
             "distributed.comm.tls.ca-file, distributed.comm.tls.client.cert and distributed.comm.tls.client.key "
             "in the Dask config (e.g. DASK_DISTRIBUTED__COMM__TLS__CA_FILE=ca.pem, ...)"
         )
+
+
+def private_security():
+    """A throw-away TLS identity for one local cluster: only the processes that hold it can connect.
+
+    distributed's :meth:`~distributed.security.Security.temporary` makes a self-signed certificate and its
+    key in memory; the scheduler, the workers (the key reaches the worker processes through their start-up
+    pipe, never a file) and this client present it, and every connection must (mutual TLS,
+    ``require_encryption``). Another user's process on the machine can reach the ports but cannot complete
+    a handshake, so it cannot run code in the workers (``client.run``).
+
+    Returns
+    -------
+    distributed.security.Security
+
+    Raises
+    ------
+    ClusterError
+        The ``cryptography`` package is missing (it is a dependency of btfdist; ``cluster.private: false``
+        runs without it).
+    """
+    from distributed.security import Security
+
+    try:
+        return Security.temporary()
+    except ImportError:
+        raise ClusterError("a private local cluster (cluster.private, the default) needs the cryptography "
+                           "package: pip install cryptography, or set cluster.private: false") from None
