@@ -2,7 +2,8 @@
 # One device call for issue 22 (the GPU job as a user runs it), under 9 minutes on one H100 or H200:
 # the GPU twins of this issue's tests, then jobs/bench_gpu_command.py (the command as typed, one read, data
 # on disk, the capped GPU, several workers on one GPU, LocalPCA, the layouts, the 2/4/8-GPU model).
-# Run from the repo root with .whl carried (../shared/tools/device-wheels); everything lands in $OUT:
+# Run from the repo root with .whl carried (../shared/tools/device-wheels with its default list plus cryptography and cffi,
+# which the private local cluster needs: the GPU image lacks them); everything lands in $OUT:
 #   log, gpu-command.json, gpu-command.md, pytest-gpu.log
 # Knobs (environment): DEADLINE (seconds for the benchmark, default 380; it is killed 60 s after, its JSON
 # is saved after every row), PARTS (bench_gpu_command.py --parts), PYTEST_ARGS (default: this issue's GPU
