@@ -32,7 +32,8 @@ KNOWN = ALL + ("tiny",)   # --stores tiny: a smoke test of the script
 
 
 def _median(rows, store, method, where=None):
-    picked = [r for r in rows if r.store == store and r.method == method and (where is None or r.where == where)]
+    picked = [r for r in rows if r.store == store and r.method == method and (where is None or r.where == where)
+              and not r.note.startswith("failed")]
     if not picked:
         return None
     return {"seconds": statistics.median(r.seconds for r in picked),
@@ -46,6 +47,9 @@ def targets(rows, stores) -> list[str]:
         s = store.name
         peer = _median(rows, s, "dask svd_compressed q=2")
         if peer is None:
+            failed = [r.note for r in rows if r.store == s and r.method == "dask svd_compressed q=2"]
+            if failed:
+                lines.append(f"- {s}: no ratio to svd_compressed q=2: the peer did not run here ({failed[0]})")
             continue
         where = [r.where for r in rows if r.store == s and r.method == "btfdist default"][0]
         default = _median(rows, s, "btfdist default", where)

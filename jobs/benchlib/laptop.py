@@ -372,7 +372,15 @@ def run(stores, workdir, repeats, log=print):
 
         def add(method, where, rep, call, client=None, note=""):
             before, cpu0 = load(), cpu_now(client)
-            sec, factors, passes, extra = call()
+            try:
+                sec, factors, passes, extra = call()
+            except Exception as exc:   # a peer that cannot run here is a result too: kept as a failed row
+                reason = " ".join(f"{type(exc).__name__}: {exc}".split())[:160]
+                rows.append(Row(store.name, method, where, rep, float("nan"), 0, float("nan"), float("nan"),
+                                float("nan"), before, load(), round(cpu_now(client) - cpu0, 2),
+                                f"failed: {reason}", {}))
+                log(f"  {method:<42} {where:<28} rep {rep}: FAILED ({reason})")
+                return
             cpu = cpu_now(client) - cpu0
             err = factor_error(store, *factors)
             row = Row(store.name, method, where, rep, round(sec, 3), passes, round(passes * gb / sec, 3), err,
@@ -389,7 +397,10 @@ def run(stores, workdir, repeats, log=print):
                           dashboard_address=None) as cluster, Client(cluster) as client:
             # warm: the workers import btfdist and dask's array code on their first tasks (not timed)
             btfdist_api(store, client, out)
-            svd_compressed(store, client, 1)
+            try:
+                svd_compressed(store, client, 1)
+            except Exception:   # the timed rows record the failure
+                pass
             for rep in range(repeats):
                 for name, options in (("btfdist default", {}), ("btfdist --preset fast", {"preset": "fast"}),
                                       ("btfdist --preset exact", {"preset": "exact"})):
