@@ -7,6 +7,7 @@ profile of the default run on the 0.3 GB store.
 
     python jobs/bench_laptop.py                      # everything (about 30-40 minutes on a quiet 2-core laptop)
     python jobs/bench_laptop.py --stores 0.3GB --repeats 2
+    python jobs/bench_laptop.py --stores 2.4GB-out-of-core --update --no-profile   # rerun one store's rows
     python jobs/bench_laptop.py --stores tiny --repeats 1 --out /tmp/t --profile-out /tmp/tp   # smoke test
 
 Stores and exact references are made once in --workdir (default $TMPDIR/btfdist-laptop) and reused.
@@ -139,6 +140,25 @@ def write_profile(tables, meta, stem):
     return text
 
 
+def _merge_earlier(path, rows, exact, rerun, this_run, skipped=()):
+    """The rows and exact fits of the stores not rerun (and the skipped methods' rows of those rerun), from an
+    earlier run's JSON, with this run's."""
+    from benchlib.laptop import Row, Store
+
+    with open(path) as f:
+        old = json.load(f)
+    order = {name: i for i, name in enumerate(KNOWN)}
+    kept = [Row(**r) for r in old["rows"] if r["store"] not in rerun or r["method"] in skipped]
+    rows = sorted(kept + rows, key=lambda r: order.get(r.store, len(order)))   # stable: each store's own order
+    exact = {**{k: v for k, v in old["exact"].items() if k not in rerun}, **exact}
+    stores = [Store(name, "", e["m"], e["n"], int(round(e["gb"] * 1e9)), e.get("worker_memory"))
+              for name, e in sorted(exact.items(), key=lambda kv: order.get(kv[0], len(order)))]
+    earlier = old["meta"].get("runs") or [{k: old["meta"][k] for k in ("command", "started", "minutes")}
+                                          | {"stores": sorted({r.store for r in kept})}]
+    earlier = [r | {"stores": [s for s in r["stores"] if s not in rerun]} for r in earlier]
+    return rows, exact, stores, [r for r in earlier if r["stores"]] + [this_run]
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--stores", default=",".join(ALL), help=f"comma-separated, of {', '.join(ALL)}")
@@ -147,6 +167,11 @@ def main():
     p.add_argument("--out", default=os.path.join(RESULTS, "laptop-cpu"))
     p.add_argument("--profile-out", default=os.path.join(RESULTS, "laptop-profile"))
     p.add_argument("--no-profile", action="store_true")
+    p.add_argument("--skip", default="", help="comma-separated methods not to run (with --update their earlier "
+                                             "rows are kept), e.g. 'sklearn IncrementalPCA'")
+    p.add_argument("--update", action="store_true",
+                   help="rerun only --stores: the rows of the other stores are kept from the existing --out JSON "
+                        "(each row's run is named in the table's meta)")
     a = p.parse_args()
     which = [s.strip() for s in a.stores.split(",") if s.strip()]
     unknown = [s for s in which if s not in KNOWN]
@@ -156,10 +181,17 @@ def main():
     stores = make_stores(a.workdir, which)
     for s in stores:
         exact_reference(s)
-    rows, exact = run(stores, a.workdir, a.repeats, log=lambda line: print(line, flush=True))
+    skip = tuple(m.strip() for m in a.skip.split(",") if m.strip())
+    rows, exact = run(stores, a.workdir, a.repeats, log=lambda line: print(line, flush=True), skip=skip)
+    this_run = {"command": "python jobs/bench_laptop.py " + " ".join(sys.argv[1:]), "stores": which,
+                "started": started, "minutes": round((time.perf_counter() - t0) / 60, 1)}
+    runs = [this_run]
+    if a.update and os.path.exists(a.out + ".json"):
+        rows, exact, stores, runs = _merge_earlier(a.out + ".json", rows, exact, which, this_run, skip)
     loads = [r.load_before for r in rows] + [r.load_after for r in rows]
-    meta = {"command": "python jobs/bench_laptop.py " + " ".join(sys.argv[1:]), "machine": machine(),
-            "cores": len(os.sched_getaffinity(0)), "started": started, "minutes": (time.perf_counter() - t0) / 60,
+    meta = {"command": "; ".join(r["command"] for r in runs), "machine": machine(),
+            "cores": len(os.sched_getaffinity(0)), "started": ", ".join(r["started"] for r in runs),
+            "minutes": sum(r["minutes"] for r in runs), "runs": runs,
             "load_min": min(loads), "load_max": max(loads), "load_median": statistics.median(loads),
             "repeats": a.repeats}
     print(write_main(rows, exact, stores, meta, a.out))

@@ -356,7 +356,7 @@ def block_pca_memory(M, **options):
 
 # ---- the run ----------------------------------------------------------------------------------------------
 
-def run(stores, workdir, repeats, log=print):
+def run(stores, workdir, repeats, log=print, skip=()):
     from distributed import Client, LocalCluster
 
     rows: list[Row] = []
@@ -371,6 +371,8 @@ def run(stores, workdir, repeats, log=print):
         gb = store.nbytes / 1e9
 
         def add(method, where, rep, call, client=None, note=""):
+            if method in skip:
+                return
             before, cpu0 = load(), cpu_now(client)
             try:
                 sec, factors, passes, extra = call()
@@ -393,19 +395,24 @@ def run(stores, workdir, repeats, log=print):
         out = os.path.join(workdir, "out.zarr")
         memory = store.worker_memory or "auto"
         cluster_where = f"{WORKERS} x {THREADS} processes" + (f", {memory} each" if store.worker_memory else "")
+        # btfdist and svd_compressed on two clusters of the same shape, each warmed up first (the workers import
+        # btfdist and dask's array code on their first tasks; not timed): a peer whose workers die out of core
+        # (svd_compressed's rechunk in 300 MiB workers) must not leave restarted workers to the other's rows.
         with LocalCluster(n_workers=WORKERS, threads_per_worker=THREADS, processes=True, memory_limit=memory,
                           dashboard_address=None) as cluster, Client(cluster) as client:
-            # warm: the workers import btfdist and dask's array code on their first tasks (not timed)
             btfdist_api(store, client, out)
-            try:
-                svd_compressed(store, client, 1)
-            except Exception:   # the timed rows record the failure
-                pass
             for rep in range(repeats):
                 for name, options in (("btfdist default", {}), ("btfdist --preset fast", {"preset": "fast"}),
                                       ("btfdist --preset exact", {"preset": "exact"})):
                     add(name, cluster_where, rep, lambda: btfdist_api(store, client, out, **options), client,
                         "API, warm cluster")
+        with LocalCluster(n_workers=WORKERS, threads_per_worker=THREADS, processes=True, memory_limit=memory,
+                          dashboard_address=None) as cluster, Client(cluster) as client:
+            try:
+                svd_compressed(store, client, 1)
+            except Exception:   # the timed rows record the failure
+                pass
+            for rep in range(repeats):
                 for q in (1, 2, 4):
                     add(f"dask svd_compressed q={q}", cluster_where, rep, lambda: svd_compressed(store, client, q),
                         client)
