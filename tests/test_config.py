@@ -182,7 +182,9 @@ def test_a_bad_value_is_echoed_cut_short(tmp_path, value):
     f.write_text(f"cluster:\n  workers: {value}\n")
     with pytest.raises(ConfigError, match=r"cluster.workers must be int or null, got ") as info:
         load_file(f)
-    assert len(str(info.value)) < 200, str(info.value)
+    # the echoed value is cut to about 80 characters (reprlib); the file's path, which names the file, is not
+    message = str(info.value)
+    assert message.startswith(f"{f}: ") and len(message) - len(str(f)) < 130, message
 
 
 def test_a_config_that_is_not_utf8_names_the_file(tmp_path):

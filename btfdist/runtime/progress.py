@@ -304,6 +304,8 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
     from ..errors import ClusterError, WorkerMemoryError
 
     start = time.perf_counter()
+    # Taken now: once the connection is lost the client drops its scheduler handle (client.scheduler is None).
+    address = getattr(client.scheduler, "address", None) or "its address"
     tracked = []
     if show:
         keys, graph = tracked_keys(collections, prefix)
@@ -337,10 +339,10 @@ def compute(client, collections, *, label: str, prefix: str, n_blocks: int, bloc
             raise WorkerMemoryError(f"{label}: {watch.reason}") from None
         lost = getattr(exc, "reason", None) == "scheduler-connection-lost" or client.status in ("closing", "closed")
         if isinstance(exc, CancelledError) and lost:
-            raise ClusterError(f"{label}: lost the connection to the scheduler at {client.scheduler.address} "
+            raise ClusterError(f"{label}: lost the connection to the scheduler at {address} "
                                "(it stopped answering: the scheduler was lost, and the run's work with it)") from None
         if isinstance(exc, CommClosedError):
-            raise ClusterError(f"{label}: lost the connection to the scheduler at {client.scheduler.address} "
+            raise ClusterError(f"{label}: lost the connection to the scheduler at {address} "
                                f"({' '.join(str(exc).split())})") from None
         raise
     finally:
