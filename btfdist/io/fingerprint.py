@@ -12,7 +12,7 @@ files up to ``2 * SAMPLES * WINDOW`` bytes whole. Copying other data over a stor
 copying the same data back (a restore from a backup) does not. For zstd chunks written by btfdist the
 last window holds the frame's checksum of the whole decoded chunk, so every byte counts; for uncompressed
 chunks an edit that misses every window is not seen. It reads ``SAMPLES * WINDOW`` = 64 KiB per chunk file
-(the cost, measured, is in ``docs-notes/ISSUE19.md``).
+(the cost, measured, is in ``docs/cluster.md``: under a second for a store of a few hundred chunk files).
 """
 
 from __future__ import annotations
