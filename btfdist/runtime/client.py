@@ -87,8 +87,9 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
     private : bool, default True
         A local cluster of worker processes (LocalCluster or LocalCUDACluster) given no TLS files speaks TLS
         with a throw-away certificate made here (:func:`btfdist.runtime.tls.private_security`), so no other
-        process than its own can connect to its scheduler or workers. An in-process worker is reached only
-        through ``inproc://`` and needs none. False: plain TCP.
+        process than its own can connect to its scheduler or workers; so does an in-process worker on another
+        ``host`` than 127.0.0.1. An in-process worker on the loopback interface is reached only through
+        ``inproc://`` and needs none. False: plain TCP.
     data_bytes : int, optional
         Bytes of raw data the run reads in a pass (for "auto"; None: worker processes).
 
@@ -172,7 +173,9 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
             kwargs["threads_per_worker"] = shape.threads_per_worker
         # In-process workers talk to the scheduler in memory (inproc://), unless TLS or another interface
         # than the loopback one is asked for (then over TCP on it).
-        if private and security is None and shape.processes:
+        # Private wherever the cluster listens on TCP: worker processes, or in-process workers on another
+        # interface than the loopback one.
+        if private and security is None and (shape.processes or host != "127.0.0.1"):
             security = private_security()
             protocol = {"protocol": "tls://", "security": security}
         where = {"host": host}

@@ -84,3 +84,13 @@ def test_private_is_on_by_default_and_can_be_turned_off(monkeypatch):
     monkeypatch.setenv("BTFDIST_CLUSTER__PRIVATE", "false")
     assert resolve("cluster", {})["private"] is False
     assert resolve("cluster", {"private": True})["private"] is True
+
+
+def test_in_process_workers_on_every_interface_speak_tls():
+    client = make_client(workers=1, dashboard=False, local_workers="threads", host="0.0.0.0")
+    try:
+        address = client.scheduler.address
+        assert address.startswith("tls://"), address
+        assert client.submit(sum, [1, 2]).result() == 3
+    finally:
+        close_client(client)
