@@ -132,7 +132,7 @@ OPTIONS: dict[str, dict[str, Option]] = {
                          help="Knob settings from the trade-off sweep (fast, balanced, exact); options given "
                               "explicitly win over them, they win over the config and the environment."),
         "iters": Option(int, minimum=1, why=ITERS_REASON, default=numerics.ITERS,
-                        help="EM-PCA iterations per block, the cap when tol is given; at least 1 (0 would keep "
+                        help="Subspace iterations per block, the cap when tol is given; at least 1 (0 would keep "
                              "each block's random start)."),
         "tol": Option(float, nullable=True, minimum=0, maximum=1, maximum_exclusive=True, default=numerics.TOL,
                       why="it is the sine of a principal angle",

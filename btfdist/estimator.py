@@ -42,14 +42,14 @@ class BlockPCA(ClassNamePrefixFeaturesOutMixin, TransformerMixin, BaseEstimator)
     ----------
     n_components : int, default=None
         Number of components; None keeps ``min(n_samples, n_features)``.
-    iters : int, default=7
-        Most EM-PCA iterations per block, at least 1 (0 would leave each block's random start as its basis).
+    iters : int, default=3
+        Most subspace iterations per block, at least 1 (0 would leave each block's random start as its basis).
     tol : float or None, default=None
         Stop a block's iterations once its leading subspace moves by less (sine of the largest principal angle
         between successive iterates); None or 0 runs every iteration.
     oversample : int, default=20
         Extra columns per block: blocks hand ``n_components + oversample`` components to the merges.
-    solver : {"em", "randomized", "exact"}, default="em"
+    solver : {"em", "randomized", "exact"}, default="randomized"
         Per-block solver (:func:`btfdist.linalg.block_eigenspace`).
     v : {"projection", "one-pass"}, default="projection"
         Scores for the fitted samples by a second pass, or in one pass from each block's kept coordinates

@@ -137,7 +137,7 @@ def test_cli_preset_choices_and_config_defaults_match_the_code():
     assert list(choices) == list(PRESETS)
     opts = resolve("compress")
     assert (opts["iters"], opts["tol"], opts["oversample"], opts["solver"], opts["v"], opts["merge"]) == (
-        DEFAULT_ITERS, DEFAULT_TOL, DEFAULT_OVERSAMPLE, "em", "projection", "tree")
+        DEFAULT_ITERS, DEFAULT_TOL, DEFAULT_OVERSAMPLE, "randomized", "projection", "tree")
 
 
 def test_examples_in_the_knobs_docstrings_hold():

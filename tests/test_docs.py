@@ -64,7 +64,7 @@ def test_the_options_page_is_the_table(build):
 
     rows = {(row[0], row[1]): row for row in table_rows(page(build, "options.html")) if len(row) == 7}
     iters = rows[("compress", "iters")]
-    assert iters[2] == "int" and iters[3] == ">= 1" and iters[4] == "7" and iters[5] == "--iters", iters
+    assert iters[2] == "int" and iters[3] == ">= 1" and iters[4] == "3" and iters[5] == "--iters", iters
     assert rows[("compress", "k")][5] == "-k, --components"
     for section, keys in OPTIONS.items():   # every key, with its default and help as the code has them
         for key, option in keys.items():
@@ -80,7 +80,7 @@ def test_the_cli_page_documents_compress_iters(build):
     entry = re.search(r'<dt[^>]*id="cmdoption-btfdist-compress-iters"[^>]*>(.*?)</dt>\s*<dd>(.*?)</dd>', document, re.S)
     assert entry, "btfdist compress --iters is not documented"
     assert "--iters" in text(entry.group(1))
-    assert "EM-PCA iterations per block" in text(entry.group(2)) and "[7]" in text(entry.group(2))
+    assert "Subspace iterations per block" in text(entry.group(2)) and "[3]" in text(entry.group(2))
     for command in ("synth", "evaluate", "decode", "show", "demo"):
         assert f'id="btfdist-{command}"' in document, command
 

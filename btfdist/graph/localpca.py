@@ -114,13 +114,13 @@ def build_round(points, model: LocalModel, previous, *, split_every: int = defau
     return labels, changed, spaces, cands
 
 
-def _cluster_fit_task(data, block: Block, labels, row_shape, n_clusters, keep, iters, seed, backend, dtype):
+def _cluster_fit_task(data, block: Block, labels, row_shape, n_clusters, keep, iters, seed, backend, dtype, solver):
     with stage("read block"):
         matrix, _ = _load(data, block, backend, dtype)
     with stage("localpca EM-PCA", device=backend == "cupy"):
         check_block_finite(matrix, block, row_shape)
         spaces = block_cluster_eigenspaces(matrix, _device(labels.reshape(-1), backend), n_clusters, keep,
-                                           iters, seed, block.index)
+                                           iters, seed, block.index, solver)
     return [_space_to_host(s) for s in spaces]
 
 
@@ -136,7 +136,8 @@ def _merge_clusters_task(groups, keep):
 def build_cluster_fit(cube, blocks: list[Block], labels, row_shape, *, n_clusters: int, keep: int,
                       iters: int = defaults.ITERS, split_every: int = defaults.SPLIT_EVERY,
                       seed: int = defaults.SEED, backend: str = "numpy",
-                      dtype=np.float32, store: ChunkStore | None = None, blas_threads: int | None = None):
+                      dtype=np.float32, store: ChunkStore | None = None, blas_threads: int | None = None,
+                      solver: str = defaults.SOLVER):
     """Pass 3: per block, an EM-PCA eigenspace of each cluster's columns (``localpca-block`` tasks); per
     cluster, a merge tree over blocks keeping ``keep`` components (``localpca-fit-merge``).
 
@@ -155,7 +156,7 @@ def build_cluster_fit(cube, blocks: list[Block], labels, row_shape, *, n_cluster
     keep : int
         Components each block's per-cluster eigenspace has and each merge keeps.
     iters, split_every, seed : int
-        EM-PCA iterations, children per merge node, seed (as in :func:`btfdist.graph.build_fit`).
+        Subspace iterations, children per merge node, seed (as in :func:`btfdist.graph.build_fit`).
     backend : {"numpy", "cupy"}
         Array library of the blocks.
     dtype : numpy dtype
@@ -165,6 +166,8 @@ def build_cluster_fit(cube, blocks: list[Block], labels, row_shape, *, n_cluster
 
     blas_threads : int, optional
         BLAS threads of every task (:func:`btfdist.graph.compress.build_fit`).
+    solver : {"em", "randomized", "exact"}
+        Each cluster's solver (:func:`~btfdist.linalg.block_eigenspace`).
 
     Returns
     -------
@@ -173,12 +176,12 @@ def build_cluster_fit(cube, blocks: list[Block], labels, row_shape, *, n_cluster
     """
     _check_backend(backend, False)
     token = tokenize(cube, store, [(b.y, b.x) for b in blocks], labels, n_clusters, keep, iters, seed, backend,
-                     np.dtype(dtype).str)
+                     np.dtype(dtype).str, solver)
     cluster_fit = limited(_cluster_fit_task, blas_threads)
     spaces = [
         dask.delayed(cluster_fit, pure=True)(
             _block_data(cube, store, b), b, np.ascontiguousarray(labels[b.y, b.x]), tuple(row_shape), n_clusters,
-            keep, iters, seed, backend, np.dtype(dtype), dask_key_name=f"localpca-block-{token}-{b.index}")
+            keep, iters, seed, backend, np.dtype(dtype), solver, dask_key_name=f"localpca-block-{token}-{b.index}")
         for b in blocks
     ]
     counter = itertools.count()

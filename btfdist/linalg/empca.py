@@ -488,7 +488,7 @@ def products(iterations: int, solver: str = defaults.SOLVER) -> int:
 
     Examples
     --------
-    >>> products(15), products(4, "randomized"), products(0, "exact")
+    >>> products(15, "em"), products(4, "randomized"), products(0, "exact")
     (31, 10, 0)
     """
     if solver == "exact" or iterations == 0:

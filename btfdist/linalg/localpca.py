@@ -489,8 +489,8 @@ def members(labels, n_clusters: int) -> list:
 
 def block_cluster_eigenspaces(block, labels, n_clusters: int, n_components: int, iters: int = defaults.ITERS,
                               seed: int = defaults.SEED,
-                              block_index: int = 0) -> list:
-    """EM-PCA eigenspace of each cluster's columns of one block, about their own mean (None where the block
+                              block_index: int = 0, solver: str = defaults.SOLVER) -> list:
+    """Eigenspace of each cluster's columns of one block, about their own mean (None where the block
     has none of a cluster's texels).
 
     Parameters
@@ -507,6 +507,8 @@ def block_cluster_eigenspaces(block, labels, n_clusters: int, n_components: int,
         As :func:`~btfdist.linalg.block_eigenspace`.
     block_index : int
         The block's index; cluster ``j`` of block ``i`` is seeded with block index ``i * C + j``.
+    solver : {"em", "randomized", "exact"}
+        As :func:`~btfdist.linalg.block_eigenspace`.
 
     Returns
     -------
@@ -523,7 +525,7 @@ def block_cluster_eigenspaces(block, labels, n_clusters: int, n_components: int,
             out.append(None)
             continue
         out.append(block_eigenspace(block[:, index], n_components, iters, seed, block_index * n_clusters + j,
-                                    check_finite=False, overwrite_block=True))
+                                    solver=solver, check_finite=False, overwrite_block=True))
     return out
 
 

@@ -103,7 +103,8 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
     run_ = dict(n_blocks=len(blocks), block_bytes=n * m * cube.dtype.itemsize / len(blocks), show=progress,
                 pause_timeout=pause_timeout)
     fit = build_cluster_fit(cube, blocks, labels, row_shape, n_clusters=C, keep=lp.cluster_keep, iters=p["iters"],
-                            split_every=split, seed=seed, backend=backend, dtype=dtype, store=store, blas_threads=blas)
+                            split_every=split, seed=seed, backend=backend, dtype=dtype, store=store, blas_threads=blas,
+                            solver=p["solver"])
     (spaces,), t_fit = _progress.compute(client, [fit], label="pass 3 (clusters)", prefix="localpca-block", **run_)
     means, bases, S = cluster_bases(spaces, c, seed)
     means_f, bases_f, gmean_f = client.scatter([means, bases, global_mean], broadcast=True)

@@ -15,9 +15,14 @@ from btfdist.model.layout import make_dataset
 
 
 def _plain_store(path, shape=(20, 20, 3, 16, 16)):
+    # Three components far above a 1e-4 noise floor: a rank-3 factorization that any correct solver finds to
+    # float32 rounding, whatever its iterations (a flat spectrum would measure the solver's convergence).
     rng = np.random.default_rng(7)
     nv, nl = shape[:2]
-    ds = make_dataset(rng.uniform(0.1, 1.0, shape).astype(np.float32), np.linspace(0, 60, nv), np.zeros(nv),
+    m, n = int(np.prod(shape[:3])), int(np.prod(shape[3:]))
+    signal = (rng.uniform(0, 0.1, (m, 3)) * [3.0, 2.0, 1.0]) @ rng.uniform(-1, 1, (3, n))
+    values = (0.5 + signal + rng.uniform(-1e-4, 1e-4, (m, n))).reshape(shape).astype(np.float32)
+    ds = make_dataset(values, np.linspace(0, 60, nv), np.zeros(nv),
                       np.linspace(0, 60, nl), np.linspace(0, 90, nl))
     ds.to_zarr(path, zarr_format=3, consolidated=False)   # as a user would, zarr choosing the chunks
     assert zarr.open_array(str(path / "btf")).chunks[:2] != shape[:2]   # the view/light axes are split
@@ -32,11 +37,12 @@ def test_compress_reads_a_plain_xarray_store_directly(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "warning" not in r.stderr and "rechunk" not in r.stderr   # read as it is, nothing said
     assert tree_hash(tmp_path / "plain.zarr") == before
-    # The same factorization as the SVD of the matrix: S to float32 rounding of a 3-component EM-PCA.
+    # The same factorization as the SVD of the matrix: S to float32 rounding (products of 1200 rows; the
+    # noise's share of the rank-3 subspace is (1e-4 / sigma_3)^2, below that).
     M = ds["btf"].values.reshape(-1, 16 * 16).astype(np.float64)
     expected = np.linalg.svd(M - M.mean(axis=1, keepdims=True), compute_uv=False)[:3]
     S = xr.open_zarr(tmp_path / "out.zarr", consolidated=False)["S"].values
-    np.testing.assert_allclose(S, expected, rtol=0.02)
+    np.testing.assert_allclose(S, expected, rtol=1e-4)
 
 
 def test_chunks_too_wide_for_a_block_are_rechunked_saying_so(tmp_path, monkeypatch):

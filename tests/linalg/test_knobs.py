@@ -89,10 +89,13 @@ def test_block_pca_reports_iterations_products_and_options(rng):
     M, *_ = matrix_with_spectrum(rng, 40, 400, np.logspace(1, -1, 30))
     r = block_pca(M, 5, n_blocks=4, iters=6, tol=None, oversample=3)
     assert r.iterations == (6, 6, 6, 6) and r.passes == 2
-    assert r.products == 2 * 6 + 1 + 1      # per block: the EM products, then the projection
+    # per block (the default solver, randomized): A G, two products an iteration, Q^T A, then pass 2's projection
+    assert r.products == 1 + 2 * 6 + 1 + 1
     assert r.options["oversample"] == 3 and r.options["keep"] == 10 and r.options["n_blocks"] == 4
     one = block_pca(M, 5, n_blocks=4, iters=6, tol=None, oversample=3, v="one-pass")
-    assert one.passes == 1 and one.products == 2 * 6 + 1
+    assert one.passes == 1 and one.products == 1 + 2 * 6 + 1
+    em = block_pca(M, 5, n_blocks=4, iters=6, tol=None, oversample=3, solver="em")
+    assert em.products == 2 * 6 + 1 + 1     # EM from a random m x c start: no A G
 
 
 def test_oversampled_blocks_beat_blocks_cut_at_k_in_the_merges(rng):

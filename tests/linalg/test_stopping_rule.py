@@ -53,6 +53,6 @@ def test_stops_where_the_m_sized_check_stopped(rng, gap, tol):
     k, p, m, n = 6, 4, 120, 400
     spectrum = np.concatenate([np.geomspace(100, 100 / gap ** (k - 1), k), np.geomspace(100 / gap ** k, 1e-2, 40)])
     M, *_ = matrix_with_spectrum(rng, m, n, spectrum, mean=rng.uniform(1, 2, m))
-    space = block_eigenspace(M, k, 40, 0, 0, oversample=p, tol=tol)
+    space = block_eigenspace(M, k, 40, 0, 0, oversample=p, tol=tol, solver="em")
     assert space.iterations == (_old_rule_iterations(M, k, 40, tol, p),)
     assert 1 <= space.iterations[0] < 40
