@@ -25,7 +25,7 @@ tradeoff:
     seed: 0
   sweep:
     grids:
-      - {solver: [em, randomized], iters: [1, 2, 4, 7, 15, 30], oversample: [0, 10, 20], tol: [null]}
+      - {solver: [em, randomized], iters: [1, 2, 3, 4, 7, 15, 30], oversample: [0, 10, 20], tol: [null]}
       - {solver: [em], iters: [30], oversample: [0, 10, 20], tol: [1.0e-2, 1.0e-3, 1.0e-4, 1.0e-6]}
       - {solver: [em], iters: [4, 7, 15], oversample: [10, 20], tol: [1.0e-2, 1.0e-3, 1.0e-4]}
     variants:

@@ -26,12 +26,13 @@ import yaml
 
 from ..linalg import (DEFAULT_ITERS, DEFAULT_OVERSAMPLE, DEFAULT_TOL, abrdf_rmse_columns, block_pca,
                      largest_principal_angle)
+from ..linalg import defaults
 from ..linalg._backend import to_numpy
 
 __all__ = ["default_config_path", "device_name", "load_config", "rerender", "run_sweep"]
 
 
-DEFAULT_SETTING = dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE, solver="em")
+DEFAULT_SETTING = dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE, solver=defaults.SOLVER)
 TIME_BAND = ERROR_BAND = 1.05   # "on the Pareto front or within 5 % of it"
 
 
@@ -135,7 +136,7 @@ def _settings(config: dict) -> list[dict]:
 
 def _label(option: dict) -> str:
     """A setting's name in the table and the plot, e.g. ``em i15 p10 tol1e-04``."""
-    parts = [option.get("solver", "em")]
+    parts = [option.get("solver", defaults.SOLVER)]
     if option.get("solver") != "exact":
         parts.append(f"i{option['iters']}")
     parts.append(f"p{option['oversample']}")
