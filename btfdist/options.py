@@ -31,7 +31,7 @@ SECTION = "compress"
 
 # What `btfdist compress --preset` means (chosen from benchmarks/results/tradeoff-cpu.md; docs/knobs.md).
 PRESETS: dict[str, dict[str, Any]] = {
-    "fast": dict(iters=1, tol=0.0, oversample=20, solver="randomized"),
+    "fast": dict(iters=2, tol=0.0, oversample=20, solver="randomized"),
     # tol 0.0, not None: None would read as "not given" and let a configured tol through.
     "balanced": dict(iters=numerics.ITERS, tol=numerics.TOL or 0.0, oversample=numerics.OVERSAMPLE,
                      solver=numerics.SOLVER),

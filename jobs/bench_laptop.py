@@ -179,6 +179,7 @@ def main():
         p.error(f"unknown stores {unknown}; known: {', '.join(KNOWN)}")
     started, t0 = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), time.perf_counter()
     stores = make_stores(a.workdir, which)
+    measured = stores   # --update adds the earlier stores' records below; the profile runs on a store made here
     for s in stores:
         exact_reference(s)
     skip = tuple(m.strip() for m in a.skip.split(",") if m.strip())
@@ -196,7 +197,7 @@ def main():
             "repeats": a.repeats}
     print(write_main(rows, exact, stores, meta, a.out))
     if not a.no_profile:
-        tables = profile(stores[0], a.workdir, log=lambda line: print(line, flush=True))
+        tables = profile(measured[0], a.workdir, log=lambda line: print(line, flush=True))
         print(write_profile(tables, {**meta, "load_now": load()}, a.profile_out))
 
 

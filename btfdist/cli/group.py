@@ -8,8 +8,10 @@ its temporaries are removed: one line ``error: interrupted`` (exit 130) or ``err
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import functools
+import os
 import signal
 import sys
 import threading
@@ -65,6 +67,7 @@ class _Group(click.Group):
         _RUN_LOG = None
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        entry = args is None   # the process's own command line (console script, python -m), not a caller's list
         main_thread = threading.current_thread() is threading.main_thread()  # signal handlers live there
         previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
         try:
@@ -95,7 +98,30 @@ class _Group(click.Group):
             if main_thread:
                 signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
         # --help and friends return an exit code; commands return None on success.
-        sys.exit(rv if isinstance(rv, int) else 0)
+        code = rv if isinstance(rv, int) else 0
+        if entry and main_thread:
+            _leave(code)
+        sys.exit(code)
+
+
+def _leave(code: int):
+    """End the process after a command that succeeded: flush, run the exit handlers, and skip the teardown.
+
+    The interpreter's own teardown after the exit handlers (every module, then a last collection of the
+    objects dask, distributed, xarray and pandas made) took 1.0-1.4 s of a 9-11 s ``btfdist compress`` on a
+    2-core laptop (issue 20). Nothing is left to do by then: the command has written and committed its outputs
+    and closed its cluster, and the exit handlers (distributed's, zarr's, logging's, temporary files')
+    still run here; only the teardown is skipped. Failures leave through ``sys.exit`` as before.
+    """
+    try:
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        atexit._run_exitfuncs()
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+    except BaseException:   # a closed pipe or a failing handler: leave the ordinary way, which reports it
+        sys.exit(code)
+    os._exit(code)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})

@@ -68,10 +68,11 @@ def svd_flip(u, v=None):
     """scikit-learn's sign rule for singular vectors, in the namespace of ``u``: each column of ``u`` gets
     the sign that makes its largest-magnitude entry positive; the same rows of ``v`` (``vt``) flip with it.
 
-    scikit-learn's :func:`sklearn.utils.extmath.svd_flip` decides; it runs on NumPy arrays only unless its
-    array-API dispatch is on, which needs ``SCIPY_ARRAY_API=1`` before SciPy is imported. So the decision is
-    made on a host copy of ``u`` (for CuPy: an m x k transfer, once per fit) and the k signs are applied in
-    ``u``'s namespace. A column of zeros keeps its sign (scikit-learn would zero the matching row of ``v``).
+    The rule is scikit-learn's :func:`sklearn.utils.extmath.svd_flip` (``u``-based; a test holds them equal),
+    written out here: importing scikit-learn to call it took 1.5-2 s of a laptop's ``btfdist compress``. The
+    decision is made on a host copy of ``u`` (for CuPy: an m x k transfer, once per fit) and the k signs are
+    applied in ``u``'s namespace. A column of zeros keeps its sign (scikit-learn would zero the matching row of
+    ``v``).
 
     Parameters
     ----------
@@ -99,12 +100,10 @@ def svd_flip(u, v=None):
     array([[-0.6,  0.8],
            [ 0.8,  0.6]])
     """
-    from sklearn.utils.extmath import svd_flip as _svd_flip
-
     xp = namespace(u, v)
-    host = np.array(to_numpy(u), dtype=np.float64, copy=True)
-    _, signs = _svd_flip(host, np.ones((host.shape[1], 1)))
-    signs = signs[:, 0]
+    host = np.asarray(to_numpy(u), dtype=np.float64)
+    largest = np.argmax(np.abs(host), axis=0)   # the first of equal magnitudes, as scikit-learn
+    signs = np.sign(host[largest, np.arange(host.shape[1])])
     signs[signs == 0] = 1.0
     signs = xp.asarray(signs, dtype=u.dtype)
     u = u * signs[None, :]

@@ -431,8 +431,9 @@ def run(stores, workdir, repeats, log=print, skip=()):
             for n_iter in (2, 4):
                 add(f"sklearn randomized_svd n_iter={n_iter}", "in memory, this process", rep,
                     lambda: sk_randomized(M, n_iter), note="load excluded")
-            for name, options in (("block_pca default", {}), ("block_pca fast", dict(iters=4, tol=0.0, oversample=10,
-                                                                                      solver="randomized"))):
+            from btfdist.options import PRESETS
+
+            for name, options in (("block_pca default", {}), ("block_pca fast", PRESETS["fast"])):
                 add(name, "in memory, this process", rep, lambda: block_pca_memory(M, **options),
                     note="load excluded")
         M = None   # free it before the streamed peer

@@ -121,6 +121,17 @@ def test_svd_flip_is_scikit_learns_rule(xp, rng, shape):
     assert svd_flip(xp.asarray(u))[1] is None
 
 
+def test_svd_flip_breaks_ties_as_scikit_learn_and_keeps_a_zero_column(xp):
+    u = np.array([[1.0, -2.0, 0.0], [-1.0, 2.0, 0.0], [0.5, 1.0, 0.0]])   # ties in columns 0 and 1; column 2 zero
+    v = np.arange(12.0).reshape(3, 4)
+    got_u, got_v = svd_flip(xp.asarray(u), xp.asarray(v))
+    ref_u, ref_v = sklearn_svd_flip(u.copy(), v.copy())
+    np.testing.assert_array_equal(_f64(got_u)[:, :2], ref_u[:, :2])   # the first of equal magnitudes decides
+    np.testing.assert_array_equal(_f64(got_v)[:2], ref_v[:2])
+    np.testing.assert_array_equal(_f64(got_u)[:, 2], 0.0)
+    np.testing.assert_array_equal(_f64(got_v)[2], v[2])                 # kept (scikit-learn zeroes it)
+
+
 def test_svd_flip_keeps_a_zero_column_and_its_row(xp):
     u = np.array([[0.0, -1.0], [0.0, 0.5]])
     v = np.array([[1.0, 2.0], [3.0, 4.0]])
