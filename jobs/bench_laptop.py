@@ -155,7 +155,9 @@ def _merge_earlier(path, rows, exact, rerun, this_run, skipped=()):
               for name, e in sorted(exact.items(), key=lambda kv: order.get(kv[0], len(order)))]
     earlier = old["meta"].get("runs") or [{k: old["meta"][k] for k in ("command", "started", "minutes")}
                                           | {"stores": sorted({r.store for r in kept})}]
-    earlier = [r | {"stores": [s for s in r["stores"] if s not in rerun]} for r in earlier]
+    # An earlier run stays named while rows of it stay: its stores not rerun, or the methods skipped now.
+    earlier = [r | {"stores": [s if s not in rerun else f"{s} ({', '.join(skipped)} only)"
+                               for s in r["stores"] if s not in rerun or skipped]} for r in earlier]
     return rows, exact, stores, [r for r in earlier if r["stores"]] + [this_run]
 
 
