@@ -24,15 +24,13 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ..linalg import (DEFAULT_ITERS, DEFAULT_OVERSAMPLE, DEFAULT_TOL, abrdf_rmse_columns, block_pca,
-                     largest_principal_angle)
-from ..linalg import defaults
+from ..linalg import abrdf_rmse_columns, block_pca, defaults, largest_principal_angle
 from ..linalg._backend import to_numpy
 
 __all__ = ["default_config_path", "device_name", "load_config", "rerender", "run_sweep"]
 
 
-DEFAULT_SETTING = dict(iters=DEFAULT_ITERS, tol=DEFAULT_TOL, oversample=DEFAULT_OVERSAMPLE, solver=defaults.SOLVER)
+DEFAULT_SETTING = dict(iters=defaults.ITERS, tol=defaults.TOL, oversample=defaults.OVERSAMPLE, solver=defaults.SOLVER)
 TIME_BAND = ERROR_BAND = 1.05   # "on the Pareto front or within 5 % of it"
 
 

@@ -110,12 +110,15 @@ def _leave(code: int):
     The interpreter's own teardown after the exit handlers (every module, then a last collection of the
     objects dask, distributed, xarray and pandas made) took 1.0-1.4 s of a 9-11 s ``btfdist compress`` on a
     2-core laptop (issue 20). Nothing is left to do by then: the command has written and committed its outputs
-    and closed its cluster, and the exit handlers (distributed's, zarr's, logging's, temporary files')
-    still run here; only the teardown is skipped. Failures leave through ``sys.exit`` as before.
+    and closed its cluster. What an ordinary exit does before that teardown still happens, in its order:
+    threads that are not daemons are joined (``threading._shutdown``, which also stops idle executor
+    threads), then the exit handlers run (distributed's, zarr's, logging's, temporary files'). Failures leave
+    through ``sys.exit`` as before.
     """
     try:
         for stream in (sys.stdout, sys.stderr):
             stream.flush()
+        threading._shutdown()
         atexit._run_exitfuncs()
         for stream in (sys.stdout, sys.stderr):
             stream.flush()

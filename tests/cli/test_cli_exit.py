@@ -1,5 +1,6 @@
-"""How the ``btfdist`` process ends after a command that succeeded: its exit handlers run (distributed's,
-zarr's, logging's, a caller's), then the interpreter's teardown is skipped (btfdist.cli.group._leave)."""
+"""How the ``btfdist`` process ends after a command that succeeded: its threads are joined and its exit handlers
+run (distributed's, zarr's, logging's, a caller's), then the interpreter's teardown is skipped
+(btfdist.cli.group._leave)."""
 
 import subprocess
 import sys
@@ -10,13 +11,22 @@ from btfdist.cli.group import main
 
 # A process that registers an exit handler before the command runs, as distributed, zarr and logging do.
 SCRIPT = """
-import atexit, logging, sys
+import atexit, logging, os, sys, threading, time
 marker, log_file, out = sys.argv[1:4]
+from btfdist.cli import main   # its imports register their exit handlers first: this one runs before them
+# a thread that is not a daemon, still working when the command ends (the output appears once it is committed):
+# an ordinary exit joins it before the exit handlers run
+def late_work():
+    deadline = time.monotonic() + 5   # a failing command writes nothing
+    while not os.path.exists(out) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(1.0)
+    open(marker + ".thread", "w").write("done")
+threading.Thread(target=late_work).start()
 log = logging.getLogger("exit-test"); log.addHandler(logging.FileHandler(log_file)); log.setLevel(logging.INFO)
-atexit.register(lambda: open(marker, "w").write("ran"))
+atexit.register(lambda: open(marker, "w").write("ran" if os.path.exists(marker + ".thread") else "ran too early"))
 log.info("logged before the command")
 sys.argv = ["btfdist", "synth", "--size", "4", out]
-from btfdist.cli import main
 main()
 """
 
@@ -26,7 +36,8 @@ def test_a_command_that_succeeds_runs_the_exit_handlers_and_exits_0(tmp_path):
     r = subprocess.run([sys.executable, "-c", SCRIPT, str(marker), str(log), str(out)], capture_output=True,
                        text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert marker.read_text() == "ran"                             # the exit handlers ran
+    assert marker.read_text() == "ran"                             # the exit handlers ran, after the thread
+    assert (tmp_path / "handler.thread").read_text() == "done"     # was joined
     assert log.read_text() == "logged before the command\n"       # and logging's flushed its file
     assert "wrote" in r.stdout or "wrote" in r.stderr               # what the command printed came out
     assert zarr.open_group(str(out), mode="r")["btf"].shape[-2:] == (4, 4)
