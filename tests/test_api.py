@@ -155,6 +155,28 @@ def test_default_blocks_use_every_worker_thread(client, raw_store, tmp_path):
     assert report["n_blocks"] >= 2
 
 
+def test_uneven_chunks_make_as_many_blocks_as_workers(client, tmp_path, rng):
+    # 22 rows in chunks of 6, 6, 6 and 4 on 2 single-thread workers: the even split (11 rows) is no chunk
+    # boundary, and filling blocks up to it left blocks of 6, 6 and 10 rows (two merge levels, 16 rows on one
+    # worker); widened to 12 rows there are two blocks of 12 and 10.
+    shape = (4, 5, 3, 22, 20)
+    M, ds = low_rank_btf(rng, shape)
+    raw = write_btf(ds, tmp_path / "raw.zarr", tile=(6, 20))
+    out = btfdist.compress(raw, tmp_path / "c.zarr", k=4, client=client)
+    params = out.attrs["parameters"]
+    assert params["n_blocks"] == 2 and params["largest_block_cols"] == 12 * 20
+    m, n = M.shape
+    approx = reconstruct(out["mean"].values.reshape(m).astype(np.float64), out.U.values.reshape(m, 4).astype(np.float64),
+                         out.S.values.astype(np.float64), out.V.values.reshape(n, 4).astype(np.float64))
+    mean = M.mean(axis=1, dtype=np.float64)
+    u, sv, vt = np.linalg.svd(M.astype(np.float64) - mean[:, None], full_matrices=False)
+    np.testing.assert_allclose(out.S.values, sv[:4], rtol=0, atol=tol(np.float32, rounding_factor(m, n), np.abs(M).max()))
+    # the rank-6 data keeps two components beyond k = 4 (singular values 0.25 and 0.1 below 0.63): the error
+    # is the exact truncation's
+    exact = abrdf_rmse(M, reconstruct(mean, u[:, :4], sv[:4], vt[:4].T))
+    assert abrdf_rmse(M, approx) == pytest.approx(exact, rel=1e-3)
+
+
 @pytest.mark.parametrize("host, threads, total, n, expected", [
     (16 * 2**30, 1, 1, 13924, 27275),    # one thread: memory alone (0.5 * 16 GiB / (4 copies * 19683 * 4 B))
     (16 * 2**30, 1, 2, 13924, 6962),     # two threads in the cluster: two blocks

@@ -199,6 +199,61 @@ def auto_block_columns(m: int, k: int, itemsize: int, host_memory: float | None,
     return max(cols, 2 * k)
 
 
+def balanced_block_columns(y_chunks, x_chunks, max_cols: int, threads: int, *, min_cols: int = 1) -> int:
+    """The narrowest block width at most ``max_cols`` whose plan has no more blocks than the busier of
+    ``threads`` and the plan at ``max_cols``: as few blocks as the memory and the threads need, as even as
+    whole chunks allow.
+
+    Blocks are whole chunks (:func:`plan_blocks` fills each greedily up to the width). When the width is the
+    data split evenly among the threads (:func:`auto_block_columns`) but chunks do not divide it, the greedy
+    fill leaves an extra, small block: four chunks of 20, 20, 20 and 4 rows at a width of 32 rows give blocks
+    of 20, 20 and 24 rows, so one of two workers runs 44 rows and the merge tree gains a level. The
+    narrowest width for at most two blocks is 40 rows: blocks of 40 and 24, one merge. (The smallest width
+    whose greedy plan has at most g blocks is the least possible largest block of any plan of g contiguous
+    blocks, the classic linear-partition bound, found by bisection since the count only falls as the width
+    grows.)
+
+    Parameters
+    ----------
+    y_chunks, x_chunks : sequence of int
+        Chunk sizes along y and x.
+    max_cols : int
+        The widest block the memory allows.
+    threads : int
+        Tasks the cluster runs at once.
+    min_cols : int, default 1
+        The narrowest block worth making (2k: :func:`auto_block_columns`).
+
+    Returns
+    -------
+    int
+        A width between ``min_cols`` and ``max_cols`` (``max_cols`` where it is below ``min_cols``).
+
+    Examples
+    --------
+    >>> balanced_block_columns([20, 20, 20, 4], [64], 64 * 64, threads=2) // 64
+    40
+    >>> [b.n_columns // 64 for b in plan_blocks([20, 20, 20, 4], [64], 40 * 64)]
+    [40, 24]
+    >>> balanced_block_columns([20, 20, 20, 4], [64], 30 * 64, threads=2) // 64   # memory allows 30 rows
+    24
+    """
+    def count(cols):
+        return len(plan_blocks(y_chunks, x_chunks, cols))
+
+    target = max(int(threads), count(max_cols))
+    low, high = max(int(min_cols), 1), int(max_cols)
+    if low >= high:
+        return high
+    while low < high:
+        mid = (low + high) // 2
+        if count(mid) <= target:
+            high = mid
+        else:
+            low = mid + 1
+    return high
+
+
 # --------------------------------------------------------------------------------------------------------
 # one read: whether the blocks may stay in the workers' memory between pass 1 and pass 2
 

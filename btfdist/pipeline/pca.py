@@ -15,7 +15,8 @@ import dask.array as da
 import numpy as np
 
 from ..graph import build_fit, build_projection, build_reads, plan_blocks, rotate_store
-from ..graph.blocks import HOST_COPIES, KEEP_DEVICE_FRACTION, auto_block_columns, keep_block_columns, plan_keep
+from ..graph.blocks import (HOST_COPIES, KEEP_DEVICE_FRACTION, auto_block_columns, balanced_block_columns,
+                            keep_block_columns, plan_keep)
 from ..linalg import finish_pca, leading_basis, products
 from ..linalg.project import one_pass_projections, r_factor, rotate, stack_r
 from ..profiling import stage
@@ -152,7 +153,12 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
         total_threads=res.total_threads, host_available=res.available)
     resumed = ckpt is not None and ckpt.exists()
     if not resumed and not options.block_cols:
-        block_cols = _one_read_columns(cube, m, n, k, dtype, res, backend, options, block_cols)
+        narrowed = _one_read_columns(cube, m, n, k, dtype, res, backend, options, block_cols)
+        # Wider blocks with fewer, more even ones, up to what the memory allows (or the one-read rule, where
+        # it narrowed the blocks so that they stay in memory).
+        ceiling = narrowed if narrowed < block_cols else auto_block_columns(
+            m, k, dtype.itemsize, res.memory_limit, res.threads, res.gpu_memory, host_available=res.available)
+        block_cols = _balanced_columns(cube, m, k, dtype, res, backend, options, narrowed, ceiling)
     if resumed:   # the blocks of the run it continues, whatever the workers would choose now
         block_cols = options.block_cols or ckpt.identity().get("block_cols", block_cols)
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], block_cols)
@@ -291,6 +297,24 @@ def _one_read_columns(cube, m, n, k, dtype, res, backend, options, block_cols):
         return block_cols
     trial = plan_blocks(cube.chunks[1], cube.chunks[2], narrower)
     return narrower if _keep_plan(trial, m, dtype, res, backend, options).keep else block_cols
+
+
+def _balanced_columns(cube, m, k, dtype, res, backend, options, block_cols, ceiling):
+    """``block_cols`` widened, up to ``ceiling``, to the narrowest width with as few blocks as the cluster's
+    threads (or the ceiling) need, where whole chunks do not divide the data evenly among the threads
+    (:func:`~btfdist.graph.blocks.balanced_block_columns`); unchanged where that would make more blocks, or
+    blocks that no longer stay in memory between the passes while the planned ones did."""
+    y_chunks, x_chunks = cube.chunks[1], cube.chunks[2]
+    planned = plan_blocks(y_chunks, x_chunks, block_cols)
+    balanced = balanced_block_columns(y_chunks, x_chunks, max(ceiling, block_cols), res.total_threads,
+                                      min_cols=2 * k)
+    trial = plan_blocks(y_chunks, x_chunks, balanced)
+    if len(trial) > len(planned):
+        return block_cols
+    if (_keep_plan(planned, m, dtype, res, backend, options).keep
+            and not _keep_plan(trial, m, dtype, res, backend, options).keep):
+        return block_cols
+    return balanced
 
 
 def _keep_plan(blocks, m, dtype, res, backend, options):

@@ -41,6 +41,38 @@ def test_plan_blocks(y_chunks, x_chunks, max_cols, expected):
     assert sum(len(row) for row in grid) == len(blocks)
 
 
+def _best_largest_block(rows, groups):
+    """The least largest block over every split of a sequence of chunk rows into at most ``groups``
+    contiguous blocks (brute force)."""
+    from itertools import combinations
+
+    best = sum(rows)
+    for g in range(1, min(groups, len(rows)) + 1):
+        for cuts in combinations(range(1, len(rows)), g - 1):
+            edges = (0, *cuts, len(rows))
+            best = min(best, max(sum(rows[a:b]) for a, b in zip(edges, edges[1:])))
+    return best
+
+
+@pytest.mark.parametrize("rows, threads", [
+    ((20, 20, 20, 4), 2), ((20, 20, 20, 4), 3), ((7, 1, 1, 1, 7, 3), 2), ((5, 5, 5, 5, 5), 2),
+    ((3, 9, 2, 2, 8, 1, 4), 3), ((64,), 4), ((1,) * 9, 4),
+])
+def test_balanced_width_is_the_least_largest_block_for_the_threads(rows, threads):
+    from btfdist.graph.blocks import balanced_block_columns
+
+    nx = 8
+    cols = balanced_block_columns(rows, (nx,), 10_000, threads)
+    blocks = plan_blocks(rows, (nx,), cols)
+    assert len(blocks) <= max(threads, 1)
+    assert max(b.n_columns for b in blocks) == _best_largest_block(rows, threads) * nx
+    # where memory caps the width, the count the cap needs is kept and the blocks are as even as it allows
+    cap = max(rows) * nx
+    capped = plan_blocks(rows, (nx,), balanced_block_columns(rows, (nx,), cap, threads))
+    assert len(capped) <= max(threads, len(plan_blocks(rows, (nx,), cap)))
+    assert max(b.n_columns for b in capped) == cap
+
+
 def make_cube(rng, m=30, ny=12, nx=10, chunks=(3, 10)):
     M, *_ = matrix_with_spectrum(rng, m, ny * nx, np.logspace(1, -1, 5), mean=rng.uniform(1, 2, m),
                                  dtype=np.float64)
