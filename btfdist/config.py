@@ -232,6 +232,10 @@ OPTIONS: dict[str, dict[str, Option]] = {
         "host": Option(str, default="127.0.0.1",
                        help="Interface a LocalCluster's scheduler and workers listen on; 0.0.0.0: every "
                             "interface."),
+        "dashboard": Option(str, choices=("auto", "on", "off"), default="auto",
+                            help="Serve the Dask dashboard of a cluster btfdist starts; auto: on, except for a "
+                                 "local cluster of in-process threads reading at most 1 GiB (a run of seconds, "
+                                 "which the dashboard's start would slow by about a second)."),
         "dashboard-address": Option(str, nullable=True,
                                     help="host:port of the dashboard of a cluster btfdist starts; null: a free port on 127.0.0.1 (whatever host is)."),
         "pause-timeout": Option(float, minimum=0, exclusive=True, default=300.0,

@@ -55,7 +55,7 @@ _COMPRESS_OPTIONS = [
 @(lambda func: _apply(_COMPRESS_OPTIONS, func))
 @cluster_options
 def compress(raw, out, as_json, config_file, verbose, workers, threads_per_worker, local_workers, private,
-             memory_limit, scheduler, scheduler_file, gpu, timeout, **options):
+             memory_limit, scheduler, scheduler_file, gpu, timeout, dashboard, **options):
     """Compress the raw BTF store RAW into the Zarr store OUT (two passes over RAW; one with --v one-pass).
 
     With --config FILE, RAW and OUT may come from the file's job section (job.input, job.output), as
@@ -66,7 +66,7 @@ def compress(raw, out, as_json, config_file, verbose, workers, threads_per_worke
     raw, out = job_paths(raw, out, config_file)
     cluster = dict(workers=workers, threads_per_worker=threads_per_worker, local_workers=local_workers,
                    private=private, memory_limit=memory_limit, scheduler=scheduler, scheduler_file=scheduler_file, gpu=gpu,
-                   timeout=timeout)
+                   timeout=timeout, dashboard=dashboard)
     size = stored_nbytes(raw)   # from the store's metadata: the cluster's shape is known before it is opened
 
     def check():

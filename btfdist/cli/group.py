@@ -145,8 +145,8 @@ def cluster_options(func):
     -------
     callable
         ``func`` with the options ``--workers``, ``--threads-per-worker``, ``--local-workers``,
-        ``--private/--no-private``, ``--memory-limit``, ``--scheduler``, ``--scheduler-file``, ``--gpu``, ``--timeout``, ``--config`` and
-        ``--verbose`` added, in that order.
+        ``--private/--no-private``, ``--memory-limit``, ``--scheduler``, ``--scheduler-file``, ``--gpu``,
+        ``--timeout``, ``--dashboard``, ``--config`` and ``--verbose`` added, in that order.
     """
     options = [
         option("cluster", "workers"),
@@ -158,6 +158,7 @@ def cluster_options(func):
         option("cluster", "scheduler-file", type=click.Path(dir_okay=False)),
         option("cluster", "gpu"),
         option("cluster", "timeout"),
+        option("cluster", "dashboard"),
         click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
                      help="YAML file of options (sections compress, cluster, job; the keys of the options table)."),
         click.option("-v", "--verbose", is_flag=True, default=False,
@@ -232,6 +233,8 @@ def start_client(config_file, verbose=False, *, data_bytes=None, meanwhile=None,
     link = dashboard_link(client)
     if link:
         click.echo(f"dashboard: {link}", err=True)
+    elif c["dashboard"] == "auto" and getattr(client, "btfdist_cluster", None):
+        click.echo("dashboard: not started for a run this small (--dashboard on starts it)", err=True)
     return (client, c["progress"]) if job is None else (client, c["progress"], result)
 
 

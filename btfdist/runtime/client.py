@@ -46,7 +46,7 @@ def _scheduler_address(scheduler: str | None, scheduler_file: str | None) -> str
 
 def make_client(*, workers: int | None = None, threads_per_worker: int | None = None,
                 memory_limit="auto", scheduler: str | None = None, scheduler_file: str | None = None,
-                gpu: bool = False, timeout: float = 10, dashboard: bool = True, host: str = "127.0.0.1",
+                gpu: bool = False, timeout: float = 10, dashboard="auto", host: str = "127.0.0.1",
                 dashboard_address: str | None = None, jobqueue: dict | None = None,
                 tls_ca_file: str | None = None, tls_cert: str | None = None, tls_key: str | None = None,
                 local_workers: str = "auto", private: bool = True, data_bytes: int | None = None) -> Client:
@@ -69,8 +69,10 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
         Start a ``dask_cuda.LocalCUDACluster`` (one worker per visible GPU).
     timeout : float
         Seconds to wait for a scheduler: a dead address fails fast instead of hanging.
-    dashboard : bool
-        Serve the dashboard of a local cluster.
+    dashboard : {"auto", "on", "off"} or bool, default "auto"
+        Serve the dashboard of a cluster started here. "auto": on, except for a local cluster of in-process
+        threads reading at most :data:`SMALL_RUN_BYTES` (a run of seconds, which starting the dashboard's
+        server, about a second, would slow by a fifth while nobody could watch it). True/False: "on"/"off".
     host : str, default "127.0.0.1"
         Interface a local cluster's scheduler and workers listen on (``"0.0.0.0"``: every interface).
     dashboard_address : str, optional
@@ -111,9 +113,12 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
     """
     from ..config import validate
 
+    if isinstance(dashboard, bool):
+        dashboard = "on" if dashboard else "off"
     validate({"cluster": {"workers": workers, "threads-per-worker": threads_per_worker,
                           "memory-limit": memory_limit, "scheduler": scheduler, "scheduler-file": scheduler_file,
-                          "gpu": gpu, "timeout": timeout, "host": host, "dashboard-address": dashboard_address,
+                          "gpu": gpu, "timeout": timeout, "host": host, "dashboard": dashboard,
+                          "dashboard-address": dashboard_address,
                           "jobqueue": jobqueue, "tls-ca-file": tls_ca_file, "tls-cert": tls_cert,
                           "tls-key": tls_key, "local-workers": local_workers, "private": private}},
              "make_client")
@@ -138,12 +143,14 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
     # The dashboard listens on this machine's loopback unless dashboard_address says otherwise, whatever host
     # the scheduler and workers listen on (a batch cluster's scheduler listens where the compute nodes reach
     # it; its dashboard is reached by an ssh tunnel). The printed link names where it listens (dashboard_link).
-    address = (dashboard_address or DEFAULT_DASHBOARD_ADDRESS) if dashboard else None
+    # Without a dashboard the scheduler's HTTP server (/health, /metrics) still listens: on the same address.
+    address = dashboard_address or DEFAULT_DASHBOARD_ADDRESS
+    serve = dashboard != "off"
     protocol = {"protocol": "tls://", "security": security} if security is not None else {}
     if jobqueue:
-        cluster = jobqueue_cluster(jobqueue, host=host, dashboard_address=address, security=security)
+        cluster = jobqueue_cluster(jobqueue, host=host, dashboard_address=address, dashboard=serve, security=security)
         client = Client(cluster, security=security)
-        client.btfdist_dashboard_host = link_host(address)
+        client.btfdist_dashboard_host, client.btfdist_dashboard = link_host(address), serve
         wait = float(jobqueue.get("wait", 600))
         try:
             client.wait_for_workers(1, timeout=wait)
@@ -163,9 +170,12 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
             security = private_security()
             protocol = {"protocol": "tls://", "security": security}
         cluster = LocalCUDACluster(memory_limit=memory_limit, dashboard_address=address, host=host,
+                                   scheduler_kwargs={"dashboard": serve},
                                    threads_per_worker=threads_per_worker or GPU_THREADS_PER_WORKER, **protocol)
     else:
         shape = local_cluster_shape(data_bytes, memory_limit, workers, threads_per_worker, local_workers)
+        if dashboard == "auto" and not shape.processes and data_bytes is not None and data_bytes <= SMALL_RUN_BYTES:
+            serve = False
         kwargs = {}
         if shape.workers is not None:
             kwargs["n_workers"] = shape.workers
@@ -181,14 +191,23 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
         where = {"host": host}
         if not shape.processes and not protocol:
             where = {} if host == "127.0.0.1" else {"host": host, "protocol": "tcp://"}
+        if not shape.processes and not where and serve:
+            # An in-process worker's address is inproc://, so its HTTP server would take every interface:
+            # its dashboard pages (which the scheduler's link to) on a free loopback port instead.
+            kwargs["worker_dashboard_address"] = DEFAULT_DASHBOARD_ADDRESS
         cluster = LocalCluster(memory_limit=memory_limit, dashboard_address=address, processes=shape.processes,
-                               **where, **kwargs, **protocol)
+                               scheduler_kwargs={"dashboard": serve}, **where, **kwargs, **protocol)
+        if not shape.processes and not where and not serve:
+            # ... and without a dashboard nothing links to it (it serves /metrics and /health): closed. Starting
+            # it on the loopback instead would load the worker's bokeh pages (0.55 s of a run of seconds).
+            for worker in cluster.workers.values():
+                worker.http_server.stop()
         client = Client(cluster, security=security)
         client.btfdist_cluster = shape.record()
-        client.btfdist_dashboard_host = link_host(address)
+        client.btfdist_dashboard_host, client.btfdist_dashboard = link_host(address), serve
         return client
     client = Client(cluster, security=security)
-    client.btfdist_dashboard_host = link_host(address)
+    client.btfdist_dashboard_host, client.btfdist_dashboard = link_host(address), serve
     return client
 
 
@@ -226,9 +245,13 @@ def local_cluster_shape(data_bytes, memory_limit, workers, threads_per_worker, l
                        workers=workers, threads_per_worker=threads_per_worker)
 
 
+#: Data up to which an in-process local cluster starts no dashboard under ``cluster.dashboard: auto``.
+SMALL_RUN_BYTES = 2**30
+
+
 # Keys of the ``cluster`` section that make_client takes (the others: progress, pause-timeout).
 CLIENT_KEYS = ("workers", "threads-per-worker", "memory-limit", "scheduler", "scheduler-file", "gpu", "timeout",
-               "host", "dashboard-address", "jobqueue", "tls-ca-file", "tls-cert", "tls-key", "local-workers",
+               "host", "dashboard", "dashboard-address", "jobqueue", "tls-ca-file", "tls-cert", "tls-key", "local-workers",
                "private")
 
 
@@ -367,6 +390,8 @@ def dashboard_link(client: Client) -> str | None:
     from distributed.utils import format_dashboard_link
 
     try:
+        if getattr(client, "btfdist_dashboard", True) is False:
+            return None   # started without one: its scheduler's HTTP server serves /metrics and /health only
         services = client.scheduler_info(n_workers=0).get("services", {})
         if "dashboard" not in services:
             return None

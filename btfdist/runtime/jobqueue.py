@@ -75,6 +75,7 @@ def check_batch_commands(system: str) -> None:
 
 
 def jobqueue_cluster(spec: dict, *, host: str = "127.0.0.1", dashboard_address: str | None = None,
+                     dashboard: bool = True,
                      security=None, scale: bool = True):
     """A dask-jobqueue ``SLURMCluster`` or ``PBSCluster`` from ``cluster.jobqueue`` (:func:`jobqueue_options`).
 
@@ -92,7 +93,9 @@ def jobqueue_cluster(spec: dict, *, host: str = "127.0.0.1", dashboard_address: 
     host : str
         Interface the scheduler listens on (unless ``interface`` is set in ``spec``).
     dashboard_address : str, optional
-        ``host:port`` of the dashboard.
+        ``host:port`` of the dashboard (and of the scheduler's HTTP server without one).
+    dashboard : bool, default True
+        Serve the dashboard.
     security : distributed.security.Security, optional
         TLS for the scheduler and workers (:func:`security_from`).
     scale : bool
@@ -126,7 +129,8 @@ def jobqueue_cluster(spec: dict, *, host: str = "127.0.0.1", dashboard_address: 
                   job_script_prologue=list(o["environment"]), interface=o["interface"], security=security,
                   protocol="tls://" if security is not None else None,
                   scheduler_options={"host": host if o["interface"] is None else None,
-                                     "dashboard_address": dashboard_address, "interface": o["interface"]})
+                                     "dashboard_address": dashboard_address, "dashboard": dashboard,
+                                     "interface": o["interface"]})
     if gpus:
         # dask-jobqueue passes --nthreads and --memory-limit for the whole job; the later values here are the
         # ones click keeps: per GPU worker.

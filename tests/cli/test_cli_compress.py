@@ -40,7 +40,7 @@ def test_compress_on_a_running_scheduler_and_evaluate(raw, tmp_path, scheduler_f
 
 def test_compress_on_a_local_cluster_prints_a_summary(raw, tmp_path):
     """The console script in a real process, starting its own LocalCluster."""
-    r = run_cli("compress", raw, tmp_path / "c.zarr", "-k", 3, "--workers", 2)
+    r = run_cli("compress", raw, tmp_path / "c.zarr", "-k", 3, "--workers", 2, "--dashboard", "on")
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith(f"wrote {tmp_path / 'c.zarr'}: k=3")
     assert "dashboard: http" in r.stderr

@@ -5,6 +5,7 @@ import logging
 import os
 import sys
 import time
+import urllib.error
 import urllib.request
 from urllib.parse import urlparse
 
@@ -76,6 +77,36 @@ def test_the_dashboard_listens_where_configured_and_the_link_works(local_workers
         assert urlparse(link).port == port
         with urllib.request.urlopen(link, timeout=60) as page:   # the printed link is live
             assert page.status == 200
+    finally:
+        cluster = client.cluster
+        client.close()
+        cluster.close()
+
+
+@pytest.mark.parametrize("dashboard, data_bytes, local_workers, served", [
+    ("auto", 10**6, "threads", False),          # a run of seconds on in-process threads: no dashboard
+    ("auto", 2 * 2**30, "threads", True),       # more than 1 GiB: long enough to watch
+    ("auto", 10**6, "processes", True),         # worker processes: on
+    ("on", 10**6, "threads", True),
+    ("off", 10**6, "processes", False),
+])
+def test_the_dashboard_is_started_by_the_rule(dashboard, data_bytes, local_workers, served):
+    client = make_client(workers=1, threads_per_worker=1, dashboard=dashboard, data_bytes=data_bytes,
+                         local_workers=local_workers)
+    try:
+        link = dashboard_link(client)
+        assert (link is not None) == served, link
+        if served:
+            with urllib.request.urlopen(link, timeout=60) as page:
+                assert page.status == 200 and "bokeh" in page.read().decode()
+        else:   # the scheduler's HTTP server (/health) serves no status page: bokeh's server was never started
+            port = client.scheduler_info(n_workers=0)["services"]["dashboard"]
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=60) as page:
+                assert page.status == 200
+            with pytest.raises(urllib.error.HTTPError):
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/status", timeout=60)
+        # with or without a dashboard, it listens on the loopback interface, on a free port (not 8787 of all)
+        assert {a.ip for a in _listening(os.getpid())} == {"127.0.0.1"}
     finally:
         cluster = client.cluster
         client.close()
