@@ -10,7 +10,7 @@ import numpy as np
 
 from ._backend import eps, namespace, svd_flip
 from ._validation import check_matrix
-from .empca import column_sums_of_squares, peak_magnitude, sum_of_squares
+from .empca import _squares, column_sums_of_squares, peak_magnitude, sum_of_squares
 from .metrics import ErrorTerms
 
 
@@ -107,28 +107,62 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
     check_matrix(block, f"block {block_index}")
     xp = namespace(block, U)
     peak = peak_magnitude(block)
-    a = _centred(block, mean)
     u = U.astype(block.dtype)
-    W = a.T @ u
-    # Slabs of columns keep the temporary residual small (the block itself dominates a worker's memory). The
-    # centred columns and residuals are at most about twice the block's peak: squared after the power-of-two
-    # scaling that keeps float32 squares of data near 1e-30 or 1e30 from underflowing or overflowing.
-    col_sq = column_sums_of_squares(a, 2 * peak)
-    slab = SLAB if xp is not np else RESIDUAL_SLAB
-    resid = xp.empty(block.shape[1], dtype=xp.float64)
-    for j in range(0, block.shape[1], slab):
-        resid[j:j + slab] = column_sums_of_squares(a[:, j:j + slab] - u @ W[j:j + slab].T, 2 * peak)
+    if xp is np and block.flags.c_contiguous:
+        W, col_sq, data_sq, resid = _measure_by_rows(block, mean.astype(block.dtype), u, peak)
+    else:
+        a = _centred(block, mean)
+        W = a.T @ u
+        # Slabs of columns keep the temporary residual small (the block itself dominates a worker's memory).
+        # The centred columns and residuals are at most about twice the block's peak: squared after the
+        # power-of-two scaling that keeps float32 squares of data near 1e-30 or 1e30 from underflowing or
+        # overflowing.
+        col_sq = column_sums_of_squares(a, 2 * peak)
+        resid = xp.empty(block.shape[1], dtype=xp.float64)
+        for j in range(0, block.shape[1], SLAB):
+            resid[j:j + SLAB] = column_sums_of_squares(a[:, j:j + SLAB] - u @ W[j:j + SLAB].T, 2 * peak)
+        data_sq = sum_of_squares(block, peak=peak)
     terms = ErrorTerms(
         n_columns=int(block.shape[1]), n_rows=int(block.shape[0]),
         sum_column_rmse=float(xp.sum(xp.sqrt(resid / block.shape[0]))),
         residual_sq=float(xp.sum(resid)),
-        data_sq=float(sum_of_squares(block, peak=peak)),
+        data_sq=float(data_sq),
         centred_sq=float(xp.sum(col_sq)),
         peak=peak,
     )
     if return_residuals:
         return W, terms, resid
     return W, terms
+
+
+def _measure_by_rows(block, mean, u, peak):
+    """W, the centred columns' and the residuals' squared norms and the data's, for a C-ordered host block,
+    in two sweeps of :data:`ROW_SLAB` rows.
+
+    On the host the column-slab path streamed the block through memory six times (peak aside: the centred
+    copy, W, its column norms, the residual's product, its norms, the data's norm); here each slab of rows
+    (a few MB: it stays in the caches) is centred, squared and multiplied while it is there, and no centred
+    copy of the block is made. W sums the slabs' float32 products in float64 (no less accurate than one
+    float32 product over all m rows). The squares are those of :func:`column_sums_of_squares` (float64
+    sums, scaled where float32 squares would underflow or overflow).
+    """
+    m, s = block.shape
+    W = np.zeros((s, u.shape[1]))
+    col_sq = np.zeros(s)
+    data_sq = 0.0
+    for i in range(0, m, ROW_SLAB):
+        rows = block[i:i + ROW_SLAB]
+        data_sq += float(_squares(rows, np, peak, axis=None))
+        centred = rows - mean[i:i + ROW_SLAB, None]
+        col_sq += _squares(centred, np, 2 * peak, axis=0)
+        W += centred.T @ u[i:i + ROW_SLAB]
+    W = W.astype(block.dtype)
+    resid = np.zeros(s)
+    for i in range(0, m, ROW_SLAB):
+        centred = block[i:i + ROW_SLAB] - mean[i:i + ROW_SLAB, None]
+        centred -= u[i:i + ROW_SLAB] @ W.T
+        resid += _squares(centred, np, 2 * peak, axis=0)
+    return W, col_sq, data_sq, resid
 
 
 def r_factor(W):
@@ -168,7 +202,7 @@ def stack_r(factors):
 
 RANK_TOL = 8.0
 SLAB = 4096  # columns per slab when temporaries would otherwise be the size of a block
-RESIDUAL_SLAB = 512  # columns per slab of the residual on the host (its temporary stays in the caches)
+ROW_SLAB = 64  # rows per slab of a host block's pass-2 sweeps (a slab of 64 x 2560 float32 is 0.6 MB)
 
 
 @dataclass(frozen=True)
