@@ -142,26 +142,38 @@ def _measure_by_rows(block, mean, u, peak):
     On the host the column-slab path streamed the block through memory six times (peak aside: the centred
     copy, W, its column norms, the residual's product, its norms, the data's norm); here each slab of rows
     (a few MB: it stays in the caches) is centred, squared and multiplied while it is there, and no centred
-    copy of the block is made. W sums the slabs' float32 products in float64 (no less accurate than one
+    copy of the block is made. The slabs' temporaries are allocated once: distributed's workers run with
+    ``MALLOC_TRIM_THRESHOLD_`` set, which pins glibc's mmap threshold at 128 KiB, so a fresh slab-sized
+    temporary per step would be a fresh mapping and its page faults (measured: pass 2 half again slower in
+    worker processes than in one). W sums the slabs' float32 products in float64 (no less accurate than one
     float32 product over all m rows). The squares are those of :func:`column_sums_of_squares` (float64
     sums, scaled where float32 squares would underflow or overflow).
     """
     m, s = block.shape
-    W = np.zeros((s, u.shape[1]))
+    k = u.shape[1]
+    W = np.zeros((s, k))
     col_sq = np.zeros(s)
+    resid = np.zeros(s)
     data_sq = 0.0
+    centred = np.empty((min(ROW_SLAB, m), s), block.dtype)
+    product = np.empty_like(centred)
+    partial = np.empty((s, k), block.dtype)
     for i in range(0, m, ROW_SLAB):
         rows = block[i:i + ROW_SLAB]
+        c = centred[:rows.shape[0]]
         data_sq += float(_squares(rows, np, peak, axis=None))
-        centred = rows - mean[i:i + ROW_SLAB, None]
-        col_sq += _squares(centred, np, 2 * peak, axis=0)
-        W += centred.T @ u[i:i + ROW_SLAB]
+        np.subtract(rows, mean[i:i + ROW_SLAB, None], out=c)
+        col_sq += _squares(c, np, 2 * peak, axis=0)
+        np.matmul(c.T, u[i:i + ROW_SLAB], out=partial)
+        W += partial
     W = W.astype(block.dtype)
-    resid = np.zeros(s)
     for i in range(0, m, ROW_SLAB):
-        centred = block[i:i + ROW_SLAB] - mean[i:i + ROW_SLAB, None]
-        centred -= u[i:i + ROW_SLAB] @ W.T
-        resid += _squares(centred, np, 2 * peak, axis=0)
+        rows = block[i:i + ROW_SLAB]
+        c, p = centred[:rows.shape[0]], product[:rows.shape[0]]
+        np.subtract(rows, mean[i:i + ROW_SLAB, None], out=c)
+        np.matmul(u[i:i + ROW_SLAB], W.T, out=p)
+        c -= p
+        resid += _squares(c, np, 2 * peak, axis=0)
     return W, col_sq, data_sq, resid
 
 

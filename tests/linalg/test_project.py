@@ -43,6 +43,32 @@ def test_project_and_measure_equals_error_terms_of_the_reconstruction(xp, rng):
         assert getattr(terms, name) == pytest.approx(getattr(ref, name), rel=tol(np.float64, rounding_factor(m, s)))
 
 
+@pytest.mark.parametrize("dtype, scale", [(np.float64, 1.0), (np.float32, 1.0), (np.float32, 1e-30),
+                                          (np.float32, 1e30)])
+@pytest.mark.parametrize("order", ["C", "F"])
+def test_project_and_measure_by_row_slabs_or_column_slabs_is_the_reference(rng, dtype, scale, order):
+    """A C-ordered host block goes through two sweeps of 64-row slabs (150 rows: a short last slab), an
+    F-ordered one through column slabs: both give the float64 reference's W and error terms, at scales where
+    float32 squares would underflow or overflow."""
+    m, s, k = 150, 70, 4
+    base = rng.uniform(0.5, 1.5, m)[:, None] + random_orthonormal(rng, m, 6) @ rng.standard_normal((6, s))
+    block = np.asarray(base * scale, dtype=dtype, order=order)
+    exact = block.astype(np.float64)
+    mean = exact.mean(axis=1)
+    U = random_orthonormal(rng, m, k)
+    W, terms, resid = project_and_measure(block, mean, U, return_residuals=True)
+    ref_W = (exact - mean[:, None]).T @ U
+    eps = tol(dtype, rounding_factor(m, s))
+    np.testing.assert_allclose(W.astype(np.float64), ref_W, rtol=0, atol=eps * np.abs(ref_W).max())
+    approx = mean[:, None] + U @ ref_W.T
+    ref = error_terms(exact, approx, mean)
+    # the residual in the block's dtype: off by its rounding relative to the centred columns it is taken from
+    assert terms.residual_sq == pytest.approx(ref.residual_sq, rel=eps * ref.centred_sq / ref.residual_sq)
+    np.testing.assert_allclose(resid, ((exact - approx) ** 2).sum(axis=0), rtol=eps * ref.centred_sq / ref.residual_sq)
+    for name in ("data_sq", "centred_sq", "peak"):
+        assert getattr(terms, name) == pytest.approx(getattr(ref, name), rel=eps), name
+
+
 def test_stacked_r_factors_are_the_r_factor_of_the_stack(xp, rng):
     """TSQR: R of the stacked blocks has R^T R = W^T W, whatever the split."""
     parts = [rng.standard_normal((n, 5)) for n in (7, 2, 30, 5)]
