@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from ._backend import eps, namespace
 from .eigenspace import Eigenspace
 from . import defaults
@@ -56,14 +58,19 @@ def merge(a: Eigenspace, b: Eigenspace, keep: int | None = None) -> Eigenspace:
     coef = u1.T @ factor
     h = factor - u1 @ coef
 
-    qh, rh = xp.linalg.qr(h)
-    ur, sh, vht = xp.linalg.svd(rh, full_matrices=False)
+    if xp is np:
+        # The SVD of H itself: the same factors as QR then the SVD of R, in less time on the host (LAPACK's
+        # tall SVD, 48 ms for 19683 x 53, against 70 ms for Householder QR with its Q formed).
+        qh, (ur, sh, vht) = None, xp.linalg.svd(h, full_matrices=False)
+    else:   # cuSOLVER's QR is the fast one on a GPU
+        qh, rh = xp.linalg.qr(h)
+        ur, sh, vht = xp.linalg.svd(rh, full_matrices=False)
     # ||[U_a S_a, B]||_2 is at least the larger of S_a[0] and a bound on ||B||_2; no m-sized SVD needed.
     b_top = float(b.S[0]) if b.S.shape[0] else 0.0
     scale = max(float(s1[0]) if c1 else 0.0, math.sqrt(b_top**2 + weight * delta_sq))
     tol = eps(xp.float64) * max(m, c1 + c2) * scale
     kept = int(xp.count_nonzero(sh > tol))
-    q = qh @ ur[:, :kept]
+    q = ur[:, :kept] if qh is None else qh @ ur[:, :kept]
     rfac = sh[:kept, None] * vht[:kept]
     overlap = u1.T @ q
     uq, sq, vqt = xp.linalg.svd(q - u1 @ overlap, full_matrices=False)
