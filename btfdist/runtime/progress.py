@@ -200,9 +200,19 @@ def graph_of(collections) -> dict:
     dict
         Key to task.
     """
-    import dask
+    from dask.base import collections_to_expr
 
-    return dict(dask.delayed(list(collections)).__dask_graph__())
+    # Unoptimized, as the passes compute them (optimize_graph=False): wrapping the collections in
+    # dask.delayed would fuse a dask array's chunk tasks with the tasks they read (pass 2's V assembled from
+    # the project tasks), and futures tracked from such a graph ran every projection a second time.
+    def flat(items):
+        for item in items:
+            if isinstance(item, (list, tuple)):
+                yield from flat(item)
+            else:
+                yield item
+
+    return dict(collections_to_expr(list(flat(collections)), optimize_graph=False).__dask_graph__())
 
 
 class PauseWatch:

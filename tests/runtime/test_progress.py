@@ -113,6 +113,29 @@ def _task_stream_names(link: str) -> set:
 
 
 @pytest.mark.timeout(300)
+def test_with_progress_every_task_of_a_compress_runs_once(client, tmp_path, rng, capsys):
+    """The futures the bars watch come from the graph the passes compute: a graph that fused V's chunk tasks
+    with the project tasks ran every projection twice (once for the bar, once for V)."""
+    from dask.utils import key_split
+    from distributed import get_task_stream
+
+    _, ds = low_rank_btf(rng)
+    raw = write_btf(ds, tmp_path / "raw.zarr", tile=(4, 20))
+    btfdist.compress(raw, tmp_path / "warm.zarr", k=4, block_cols=160, client=client)
+    for shown in (False, True):
+        with client.as_current(), get_task_stream(client) as stream:
+            out = btfdist.compress(raw, tmp_path / f"out-{shown}.zarr", k=4, block_cols=160, client=client,
+                                   progress=shown)
+        counts = {}
+        for task in stream.data:
+            counts[key_split(task["key"])] = counts.get(key_split(task["key"]), 0) + 1
+        n_blocks = out.attrs["parameters"]["n_blocks"]
+        # a fused task ("concatenate-from-value-project-w-...") would run a projection inside it again
+        assert counts.get("empca-block") == n_blocks, (shown, counts)
+        assert sum(c for name, c in counts.items() if "project" in name.split("-")) == n_blocks, (shown, counts)
+    assert "pass 2 [" in capsys.readouterr().err
+
+
 def test_dashboard_status_and_task_stream_show_the_prefixes_during_a_run(tmp_path, rng, capsys):
     _, ds = low_rank_btf(rng)
     raw = write_btf(ds, tmp_path / "raw.zarr", tile=(4, 20))     # 6 chunks of 80 texels
