@@ -1,7 +1,8 @@
-"""``btfdist render`` and ``btfdist view`` as users run them (issue 21): the real console script in a
-subprocess, real Zarr stores written by ``btfdist synth`` and the library's compress, PNG/EXR/GIF/MP4 files read
-back, the viewer's server over HTTP on 127.0.0.1, and bad input giving one ``error:`` line with nothing
-written."""
+"""``btfdist render`` and ``btfdist view`` as users run them (issue 21): real Zarr stores written by ``btfdist
+synth`` and the library's compress, PNG/EXR/GIF/MP4 files read back, the viewer's server over HTTP on 127.0.0.1,
+and bad input giving one ``error:`` line with nothing written. The console script runs in a subprocess where the
+process is the point (the entry point itself, signals, a file-size limit); the rest through click's CliRunner
+on the same error path (``_helpers.cli``)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import urllib.request
 import numpy as np
 import pytest
 
-from _helpers import BIN, assert_one_error_line, run_cli
+from _helpers import BIN, assert_one_error_line, cli, run_cli
 from btfdist.model.directions import to_vectors
 
 
@@ -26,8 +27,8 @@ def stores(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("render")
     raw = folder / "raw.zarr"
-    r = run_cli("synth", raw, "--size", 16)
-    assert r.returncode == 0, r.stderr
+    r = cli("synth", raw, "--size", 16)
+    assert r.exit_code == 0, r.stderr
     client = make_client(workers=1, threads_per_worker=2, dashboard=False)
     try:
         btfdist.compress(raw, folder / "c.zarr", k=12, client=client)
@@ -67,9 +68,9 @@ def test_frontal_plane_at_texel_resolution_is_the_decoded_image(stores, tmp_path
     il = int(np.argmax(to_vectors(ds["light_theta"].values, ds["light_phi"].values) @ to_vectors(45, 60)))
     lt, lp = float(ds["light_theta"][il]), float(ds["light_phi"][il])
     out = tmp_path / "plane.png"
-    r = run_cli("render", comp, out, "--shape", "plane", "--size", 16, "--light", f"{lt},{lp}", "--view", "0,0",
+    r = cli("render", comp, out, "--shape", "plane", "--size", 16, "--light", f"{lt},{lp}", "--view", "0,0",
                 "--exposure", 5)
-    assert r.returncode == 0, r.stderr
+    assert r.exit_code == 0, r.stderr
     import imageio.v3 as iio
 
     decoded = decode(ds, view=0, light=il).values[0, 0]          # (channel, y, x), view 0 is the normal
@@ -79,8 +80,8 @@ def test_frontal_plane_at_texel_resolution_is_the_decoded_image(stores, tmp_path
 def test_render_against_raw_writes_the_comparison_and_the_numbers(stores, tmp_path):
     _, raw, comp = stores
     out, exr = tmp_path / "cmp.png", tmp_path / "cmp.exr"
-    r = run_cli("render", comp, out, "--raw", raw, "--size", 48, "--exr", exr, "--json")
-    assert r.returncode == 0, r.stderr
+    r = cli("render", comp, out, "--raw", raw, "--size", 48, "--exr", exr, "--json")
+    assert r.exit_code == 0, r.stderr
     info = json.loads(r.stdout)
     assert 0 < info["rmse"] <= info["max"] and 0 < info["relative_rmse"] < 0.1 and info["pixels"] > 500
     import OpenEXR
@@ -107,8 +108,8 @@ def test_turntable(stores, tmp_path, suffix, magic):
     if suffix == ".mp4":
         pytest.importorskip("imageio_ffmpeg", reason="MP4 needs imageio-ffmpeg (the test extra installs it)")
     out = tmp_path / f"turn{suffix}"
-    r = run_cli("render", comp, out, "--turntable", 6, "--size", 32, "--raw", raw)
-    assert r.returncode == 0, r.stderr
+    r = cli("render", comp, out, "--turntable", 6, "--size", 32, "--raw", raw)
+    assert r.exit_code == 0, r.stderr
     assert magic in out.read_bytes()[:12]
     import imageio.v3 as iio
 
@@ -128,8 +129,8 @@ def test_turntable(stores, tmp_path, suffix, magic):
 def test_render_bad_input_is_one_line_and_writes_nothing(stores, tmp_path, args, pattern):
     _, _, comp = stores
     out = tmp_path / "x.png"
-    r = run_cli("render", comp, out, *args)
-    assert r.returncode != 0
+    r = cli("render", comp, out, *args)
+    assert r.exit_code != 0
     assert_one_error_line(r.stderr, pattern)
     assert list(tmp_path.iterdir()) == []
 
@@ -144,19 +145,19 @@ def test_render_mip_level_is_the_box_filtered_store(stores, tmp_path):
 
     _, _, comp = stores
     out = tmp_path / "far.png"
-    r = run_cli("render", comp, out, "--mip", 2, "--size", 32, "--exposure", 6)
-    assert r.returncode == 0, r.stderr
+    r = cli("render", comp, out, "--mip", 2, "--size", 32, "--exposure", 6)
+    assert r.exit_code == 0, r.stderr
     ref = pixels(render(mip(open_compressed(comp), 2), size=32).rgb(), 6.0)
     assert np.array_equal(iio.imread(out), ref)
 
 
 def test_render_refuses_an_output_inside_the_store_and_a_missing_store(stores, tmp_path):
     folder, raw, comp = stores
-    r = run_cli("render", comp, comp / "x.png")
-    assert r.returncode == 1 and not (comp / "x.png").exists()
+    r = cli("render", comp, comp / "x.png")
+    assert r.exit_code == 1 and not (comp / "x.png").exists()
     assert_one_error_line(r.stderr, r"inside|is, contains")
-    r = run_cli("render", tmp_path / "none.zarr", tmp_path / "x.png")
-    assert r.returncode == 1
+    r = cli("render", tmp_path / "none.zarr", tmp_path / "x.png")
+    assert r.exit_code == 1
     assert_one_error_line(r.stderr, r"does not exist")
 
 
@@ -231,6 +232,6 @@ def test_view_listens_only_on_localhost(stores):
 
 
 def test_view_of_a_missing_store_is_one_line(tmp_path):
-    r = run_cli("view", tmp_path / "none.zarr", "--port", 0)
-    assert r.returncode == 1
+    r = cli("view", tmp_path / "none.zarr", "--port", 0)
+    assert r.exit_code == 1
     assert_one_error_line(r.stderr, r"does not exist")
