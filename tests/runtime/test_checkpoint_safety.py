@@ -1,6 +1,7 @@
 """The checkpoint folder is an output like every other (issue 19, items 1, 3 and 9).
 
-Run as users run it: the ``btfdist`` console script in a subprocess, real stores on disk, real signals. Each
+Run as users run it: the ``btfdist`` command (in a subprocess where the process is the point: signals, a second
+writer, worker memory; else through click's CliRunner on the same error path), real stores on disk. Each
 case asserts the exit status, the one ``error:`` line, that every input is intact (hashed) and that nothing
 is left behind (the folder's entries, hidden ones included, listed before and after).
 """
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
-from _helpers import BIN, assert_one_error_line, env_with, low_rank_btf, run_cli, tree_hash
+from _helpers import BIN, assert_one_error_line, cli, env_with, low_rank_btf, run_cli, tree_hash
 
 from btfdist.errors import CheckpointError
 from btfdist.io.stores import write_btf
@@ -47,8 +48,8 @@ def test_an_input_named_like_the_checkpoint_is_refused_and_kept(tmp_path):
     """`btfdist synth .out.zarr.checkpoint`, then compress it to out.zarr: the input was deleted whole (exit 0)."""
     raw = _raw(tmp_path, ".out.zarr.checkpoint")
     before = _snapshot(tmp_path)
-    r = run_cli("compress", raw, tmp_path / "out.zarr", "-k", "4", "--workers", "1", env=_env(tmp_path))
-    assert r.returncode == 1, r.stderr
+    r = cli("compress", raw, tmp_path / "out.zarr", "-k", "4", "--workers", "1")
+    assert r.exit_code == 1, r.stderr
     assert_one_error_line(r.stderr, r"refusing to use .*/\.out\.zarr\.checkpoint as the checkpoint of .*out\.zarr: "
                                     r"it is the input .*\.out\.zarr\.checkpoint$")
     assert _snapshot(tmp_path) == before
@@ -60,8 +61,8 @@ def test_a_link_at_the_checkpoint_is_refused_and_its_target_untouched(tmp_path, 
     raw = _raw(tmp_path)
     (tmp_path / ".out.zarr.checkpoint").symlink_to(raw)
     before = _snapshot(tmp_path)
-    r = run_cli("compress", raw, tmp_path / "out.zarr", "-k", "4", "--workers", "1", *flags, env=_env(tmp_path))
-    assert r.returncode == 1, r.stderr
+    r = cli("compress", raw, tmp_path / "out.zarr", "-k", "4", "--workers", "1", *flags)
+    assert r.exit_code == 1, r.stderr
     assert_one_error_line(r.stderr, r"refusing to use .*\.out\.zarr\.checkpoint as the checkpoint of .*: it is a "
                                     r"symbolic link \(to .*raw\.zarr\); btfdist keeps checkpoints only in a folder it "
                                     r"made: remove the link$")
@@ -75,8 +76,8 @@ def test_a_folder_btfdist_did_not_make_is_not_discarded_by_overwrite(tmp_path):
     (folder / "run.json").write_text("{}")
     (folder / "notes.txt").write_text("mine")
     before = _snapshot(tmp_path)
-    r = run_cli("compress", raw, tmp_path / "out.zarr", "-k", "4", "--workers", "1", "--overwrite", env=_env(tmp_path))
-    assert r.returncode == 1, r.stderr
+    r = cli("compress", raw, tmp_path / "out.zarr", "-k", "4", "--workers", "1", "--overwrite")
+    assert r.exit_code == 1, r.stderr
     assert_one_error_line(r.stderr, r"\.out\.zarr\.checkpoint as the checkpoint of .*: it holds files btfdist does "
                                     r"not write there \(notes\.txt\); move them out first$")
     assert _snapshot(tmp_path) == before
