@@ -156,9 +156,11 @@ def test_a_second_writer_is_refused_while_the_first_runs(tmp_path):
         _wait_for(lambda: any(n.startswith("block-") for n in ck.names()), first)
         saved = set(ck.names())
         for flags in [(), ("--overwrite",), ("--resume",)]:
-            r = run_cli("compress", raw, out, *SLOW, "--block-cols", "80", "--workers", "1", *flags,
-                        env=_env(tmp_path))
-            assert r.returncode == 1, r.stderr
+            # In this process (CliRunner): a refusal is quick, and the first run must still be running after
+            # all three (a subprocess each took long enough on a loaded machine for it to finish first).
+            assert first.poll() is None, "the first run ended before the refusals were tried"
+            r = cli("compress", raw, out, *SLOW, "--block-cols", "80", "--workers", "1", *flags)
+            assert r.exit_code == 1, r.stderr
             line = assert_one_error_line(r.stderr, rf"{out} is being written by a running btfdist \(pid {first.pid} "
                                                    rf"on .*\), which uses the checkpoint .*\.out\.zarr\.checkpoint: "
                                                    r"wait for it to end, or stop it first$")

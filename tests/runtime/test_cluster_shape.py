@@ -155,13 +155,14 @@ def test_help_loads_no_data_model_libraries():
 
 @pytest.fixture(scope="module")
 def long_raw(tmp_path_factory):
-    """A store whose pass 2 lasts a second or more: 96 blocks of one chunk each."""
+    """A store whose pass 2 lasts a second or more: 384 blocks of one chunk each (pass 2's tasks are
+    cheap, so their count sets its length: 96 blocks lasted 0.25 s once pass 2 ran each projection once)."""
     import numpy as np
 
     from btfdist.io.stores import write_btf
     from btfdist.model.layout import make_dataset
 
-    nv, nl, nc, ny, nx = 9, 9, 3, 96, 64
+    nv, nl, nc, ny, nx = 9, 9, 3, 384, 16
     data = np.random.default_rng(5).uniform(0.1, 1.0, (nv, nl, nc, ny, nx)).astype(np.float32)
     ds = make_dataset(data, np.linspace(0, 80, nv), np.zeros(nv), np.linspace(0, 80, nl), np.zeros(nl))
     return write_btf(ds, tmp_path_factory.mktemp("long") / "raw.zarr", tile=(1, nx))
@@ -181,10 +182,10 @@ def test_interrupt_on_in_process_threads_is_one_line_and_leaves_only_the_checkpo
 
     out = tmp_path / "out.zarr"
     proc = subprocess.Popen([str(BIN), "compress", str(long_raw), str(out), "-k", "2", "--iters", "1",
-                             "--block-cols", "64", "--local-workers", "threads"],
+                             "--block-cols", "16", "--local-workers", "threads"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     # The signal goes as pass 2 reports its first block done (its progress lines come one a line on a pipe):
-    # 95 blocks are left, so a loaded machine cannot finish the run before the signal lands.
+    # 383 blocks are left, so a loaded machine cannot finish the run before the signal lands.
     import threading
 
     seen, begun = [], threading.Event()
