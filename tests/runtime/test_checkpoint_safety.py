@@ -163,7 +163,11 @@ def test_a_second_writer_is_refused_while_the_first_runs(tmp_path):
             assert r.exit_code == 1, r.stderr
             line = assert_one_error_line(r.stderr, rf"{out} is being written by a running btfdist \(pid {first.pid} "
                                                    rf"on .*\), which uses the checkpoint .*\.out\.zarr\.checkpoint: "
-                                                   r"wait for it to end, or stop it first$")
+                                                   # records that reach this process's loggers meanwhile
+                                                   # make the line name the run's log (in CI: asyncio's
+                                                   # "Future exception was never retrieved", a timeout of
+                                                   # another client in the test process)
+                                                   r"wait for it to end, or stop it first( \(log: .*\))?$")
             assert "interrupted" not in line
             assert saved <= set(ck.names()), "the live run's checkpoint lost files"
         os.killpg(first.pid, signal.SIGINT)
