@@ -118,9 +118,10 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
         # power-of-two scaling that keeps float32 squares of data near 1e-30 or 1e30 from underflowing or
         # overflowing.
         col_sq = column_sums_of_squares(a, 2 * peak)
+        slab = SLAB if xp is not np else RESIDUAL_SLAB
         resid = xp.empty(block.shape[1], dtype=xp.float64)
-        for j in range(0, block.shape[1], SLAB):
-            resid[j:j + SLAB] = column_sums_of_squares(a[:, j:j + SLAB] - u @ W[j:j + SLAB].T, 2 * peak)
+        for j in range(0, block.shape[1], slab):
+            resid[j:j + slab] = column_sums_of_squares(a[:, j:j + slab] - u @ W[j:j + slab].T, 2 * peak)
         data_sq = sum_of_squares(block, peak=peak)
     terms = ErrorTerms(
         n_columns=int(block.shape[1]), n_rows=int(block.shape[0]),
@@ -214,7 +215,8 @@ def stack_r(factors):
 
 RANK_TOL = 8.0
 SLAB = 4096  # columns per slab when temporaries would otherwise be the size of a block
-ROW_SLAB = 64  # rows per slab of a host block's pass-2 sweeps (a slab of 64 x 2560 float32 is 0.6 MB)
+RESIDUAL_SLAB = 512  # columns per slab of the residual of an F-ordered host block (its temporary stays small)
+ROW_SLAB = 64  # rows per slab of a C-ordered host block's pass-2 sweeps (64 x 2560 float32 is 0.6 MB)
 
 
 @dataclass(frozen=True)

@@ -201,18 +201,13 @@ def graph_of(collections) -> dict:
         Key to task.
     """
     from dask.base import collections_to_expr
+    from dask.core import flatten
 
     # Unoptimized, as the passes compute them (optimize_graph=False): wrapping the collections in
     # dask.delayed would fuse a dask array's chunk tasks with the tasks they read (pass 2's V assembled from
     # the project tasks), and futures tracked from such a graph ran every projection a second time.
-    def flat(items):
-        for item in items:
-            if isinstance(item, (list, tuple)):
-                yield from flat(item)
-            else:
-                yield item
-
-    return dict(collections_to_expr(list(flat(collections)), optimize_graph=False).__dask_graph__())
+    flat = list(flatten(collections, container=(list, tuple)))
+    return dict(collections_to_expr(flat, optimize_graph=False).__dask_graph__())
 
 
 class PauseWatch:
