@@ -106,11 +106,14 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
     """
     check_matrix(block, f"block {block_index}")
     xp = namespace(block, U)
-    peak = peak_magnitude(block)
     u = U.astype(block.dtype)
-    if xp is np and block.flags.c_contiguous:
+    if xp is np and block.flags.c_contiguous and block.dtype == np.float32:
+        W, col_sq, data_sq, resid, peak = _measure_float32_by_rows(block, np.asarray(mean, np.float64), u)
+    elif xp is np and block.flags.c_contiguous:
+        peak = peak_magnitude(block)
         W, col_sq, data_sq, resid = _measure_by_rows(block, mean.astype(block.dtype), u, peak)
     else:
+        peak = peak_magnitude(block)
         a = _centred(block, mean)
         W = a.T @ u
         # Slabs of columns keep the temporary residual small (the block itself dominates a worker's memory).
@@ -138,7 +141,7 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
 
 def _measure_by_rows(block, mean, u, peak):
     """W, the centred columns' and the residuals' squared norms and the data's, for a C-ordered host block,
-    in two sweeps of :data:`ROW_SLAB` rows.
+    in two sweeps of :data:`ROW_SLAB` rows (float64 blocks; float32 ones: :func:`_measure_float32_by_rows`).
 
     On the host the column-slab path streamed the block through memory six times (peak aside: the centred
     copy, W, its column norms, the residual's product, its norms, the data's norm); here each slab of rows
@@ -176,6 +179,64 @@ def _measure_by_rows(block, mean, u, peak):
         c -= p
         resid += _squares(c, np, 2 * peak, axis=0)
     return W, col_sq, data_sq, resid
+
+
+def _measure_float32_by_rows(block, mean, u):
+    """:func:`_measure_by_rows` for a C-ordered float32 host block, each slab squared in float64 once.
+
+    A slab of rows is copied into a float64 buffer (exact) and centred there about the float64 mean; the
+    centred columns' squares, the slab's peak and its row sums come from that buffer while it is in cache,
+    and the float32 slab the product needs is the buffer rounded once. The data's own squared norm follows
+    without a third squaring: with ``c = a - mu`` row by row, ``sum a^2 = sum c^2 + 2 mu . (c 1) + s mu . mu``
+    (every term a float64 sum of exact float64 values; float32 squares lie far inside float64's range, so
+    no scaling is needed for data near 1e-30 or 1e30). The residual is formed in float32, as the product's
+    inputs are, and squared in float64 the same way. Measured on a 19683 x 2560 block on one core of the
+    laptop benchmark's machine (medians of 7): 0.227-0.240 s against 0.264-0.288 s for the float32 path this
+    replaced (:func:`_measure_by_rows` in 64-row slabs, whose float32-to-float64 einsum casts through a buffer
+    element by element; 128-row slabs, whose products are more efficient than 64-row ones).
+
+    Returns
+    -------
+    W, col_sq, data_sq, resid, peak
+    """
+    m, s = block.shape
+    k = u.shape[1]
+    rows_per = min(ROW_SLAB, m)
+    W = np.zeros((s, k))
+    col_sq = np.zeros(s)
+    resid = np.zeros(s)
+    cross = 0.0
+    peak = 0.0
+    wide = np.empty((rows_per, s))
+    narrow = np.empty((rows_per, s), np.float32)
+    product = np.empty_like(narrow)
+    partial = np.empty((s, k), np.float32)
+    mean32 = mean.astype(np.float32)
+    for i in range(0, m, ROW_SLAB):
+        rows = block[i:i + ROW_SLAB]
+        n_rows = rows.shape[0]
+        w, c, mu = wide[:n_rows], narrow[:n_rows], mean[i:i + ROW_SLAB]
+        if rows.size:
+            peak = max(peak, abs(float(rows.max())), abs(float(rows.min())))
+        np.copyto(w, rows)
+        w -= mu[:, None]
+        col_sq += np.einsum("ij,ij->j", w, w)
+        cross += float(mu @ w.sum(axis=1))
+        np.copyto(c, w, casting="same_kind")
+        np.matmul(c.T, u[i:i + ROW_SLAB], out=partial)
+        W += partial
+    data_sq = float(col_sq.sum()) + 2 * cross + s * float(mean @ mean)
+    W = W.astype(np.float32)
+    for i in range(0, m, ROW_SLAB):
+        rows = block[i:i + ROW_SLAB]
+        n_rows = rows.shape[0]
+        w, c, p = wide[:n_rows], narrow[:n_rows], product[:n_rows]
+        np.subtract(rows, mean32[i:i + ROW_SLAB, None], out=c)
+        np.matmul(u[i:i + ROW_SLAB], W.T, out=p)
+        c -= p
+        np.copyto(w, c)
+        resid += np.einsum("ij,ij->j", w, w)
+    return W, col_sq, data_sq, resid, peak
 
 
 def r_factor(W):
@@ -216,7 +277,7 @@ def stack_r(factors):
 RANK_TOL = 8.0
 SLAB = 4096  # columns per slab when temporaries would otherwise be the size of a block
 RESIDUAL_SLAB = 512  # columns per slab of the residual of an F-ordered host block (its temporary stays small)
-ROW_SLAB = 64  # rows per slab of a C-ordered host block's pass-2 sweeps (64 x 2560 float32 is 0.6 MB)
+ROW_SLAB = 128  # rows per slab of a C-ordered host block's pass-2 sweeps (128 x 2560 float32 is 1.3 MB)
 
 
 @dataclass(frozen=True)

@@ -218,9 +218,13 @@ def as_dataset(obj) -> xr.Dataset:
 def choose_tile(shape, itemsize: int = 4, target_bytes: int = TARGET_CHUNK_BYTES) -> tuple[int, int]:
     """Default (y, x) tile of a chunk holding the whole (view, light, channel) extent.
 
-    Whole image rows while a row fits in :data:`MAX_CHUNK_BYTES` (as many rows as make ``target_bytes``),
-    else a piece of one image row. Either way a chunk is a contiguous range of matrix columns, and chunks
-    come out between 64 and 128 MiB unless the whole BTF is smaller.
+    Whole image rows while a row fits in :data:`MAX_CHUNK_BYTES`, else a piece of one image row; either way
+    a chunk is a contiguous range of matrix columns. The count of chunks is the one ``target_bytes`` makes
+    (rows, or columns of a piece, rounded to the nearest); the image is then cut into that many as even
+    chunks as whole rows (or columns) allow, so that the last chunk is not a remainder a fraction of the others'
+    size: column blocks are unions of whole chunks, and a runt leaves one worker with more columns than
+    another (a 64-row image of 5 MB rows: 4 chunks of 16 rows, not 20, 20, 20 and 4). Chunks come out at most
+    :data:`MAX_CHUNK_BYTES` and, unless the whole BTF is smaller, at least about half of ``target_bytes``.
 
     Parameters
     ----------
@@ -243,13 +247,25 @@ def choose_tile(shape, itemsize: int = 4, target_bytes: int = TARGET_CHUNK_BYTES
 
     >>> choose_tile((81, 81, 3, 256, 256))
     (5, 256)
+
+    A 64 x 64 texel brick (rows of 5 MB): 4 even chunks of 16 rows (80 MB) instead of 20, 20, 20 and 4.
+
+    >>> choose_tile((81, 81, 3, 64, 64))
+    (16, 64)
     """
     n_view, n_light, n_channel, ny, nx = (int(s) for s in shape)
     column = n_view * n_light * n_channel * itemsize
     row = column * nx
     if row <= MAX_CHUNK_BYTES:
-        return max(1, min(ny, round(target_bytes / row))), nx
-    return 1, max(1, min(nx, round(target_bytes / column)))
+        return _even(ny, round(target_bytes / row)), nx
+    return 1, _even(nx, round(target_bytes / column))
+
+
+def _even(extent: int, per_chunk: int) -> int:
+    """The chunk length that cuts ``extent`` into as many chunks as ``per_chunk`` would, as evenly as whole
+    units allow (never longer than ``per_chunk``)."""
+    per_chunk = max(1, min(extent, per_chunk))
+    return -(-extent // -(-extent // per_chunk))
 
 
 def check_tile(tile, ny: int | None = None, nx: int | None = None) -> tuple[int, int]:

@@ -47,7 +47,7 @@ def test_project_and_measure_equals_error_terms_of_the_reconstruction(xp, rng):
                                           (np.float32, 1e30)])
 @pytest.mark.parametrize("order", ["C", "F"])
 def test_project_and_measure_by_row_slabs_or_column_slabs_is_the_reference(rng, dtype, scale, order):
-    """A C-ordered host block goes through two sweeps of 64-row slabs (150 rows: a short last slab), an
+    """A C-ordered host block goes through two sweeps of 128-row slabs (150 rows: a short last slab), an
     F-ordered one through column slabs: both give the float64 reference's W and error terms, at scales where
     float32 squares would underflow or overflow."""
     m, s, k = 150, 70, 4

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from btfdist.model.layout import (DIMS, MAX_CHUNK_BYTES, as_matrix, choose_tile, columns_to_image, from_matrix,
-                                  make_dataset, rows_to_directions, validate_dataset)
+from btfdist.model.layout import (DIMS, MAX_CHUNK_BYTES, TARGET_CHUNK_BYTES, as_matrix, choose_tile, columns_to_image,
+                                  from_matrix, make_dataset, rows_to_directions, validate_dataset)
 from btfdist.errors import BTFFormatError
 from btfdist.io.stores import open_btf, write_btf
 
@@ -53,23 +53,32 @@ def test_make_dataset_layout(ds, data, small_set):
 
 @pytest.mark.parametrize("shape, itemsize, expected", [
     ((81, 81, 3, 256, 256), 4, (5, 256)),       # row 20.2 MB: 5 rows make ~96 MiB
-    ((151, 151, 3, 1024, 1024), 4, (1, 368)),   # row 280 MB > 128 MiB: a piece of one row
-    ((151, 151, 3, 1024, 1024), 2, (1, 736)),   # float16: twice the columns
+    ((81, 81, 3, 64, 64), 4, (16, 64)),         # rows of 5 MB: 20 rows make 96 MiB, so 4 chunks: of 16 rows
+    ((151, 151, 3, 1024, 1024), 4, (1, 342)),   # row 280 MB > 128 MiB: 3 pieces of one row (368 make 96 MiB)
+    ((151, 151, 3, 1024, 1024), 2, (1, 512)),   # float16: 736 columns make 96 MiB, so 2 pieces
     ((13, 13, 3, 6, 10), 4, (6, 10)),           # tiny: one chunk
     ((81, 81, 3, 2, 1700), 4, (1, 1700)),       # one row of 127.6 MiB: just under the limit, whole
-    ((81, 81, 3, 2, 1800), 4, (1, 1279)),       # one row of 135 MiB: over the limit, split
+    ((81, 81, 3, 2, 1800), 4, (1, 900)),        # one row of 135 MiB: over the limit, in two halves
 ])
 def test_choose_tile_known(shape, itemsize, expected):
     assert choose_tile(shape, itemsize) == expected
 
 
 @pytest.mark.parametrize("shape", [(81, 81, 3, 512, 512), (151, 151, 3, 800, 600), (81, 81, 3, 64, 3000),
-                                   (13, 13, 3, 4000, 4000), (151, 151, 1, 300, 7)])
+                                   (13, 13, 3, 4000, 4000), (151, 151, 1, 300, 7), (81, 81, 3, 21, 64),
+                                   (81, 81, 3, 64, 64), (81, 81, 3, 70, 64), (151, 151, 3, 3, 400)])
 def test_choose_tile_sizes(shape):
     ty, tx = choose_tile(shape)
-    nbytes = np.prod(shape[:3]) * ty * tx * 4
-    assert 64 * 2**20 <= nbytes <= MAX_CHUNK_BYTES or (ty, tx) == shape[3:]
+    column = int(np.prod(shape[:3])) * 4
+    nbytes = column * ty * tx
+    assert TARGET_CHUNK_BYTES / 2 - column * tx / 2 <= nbytes <= MAX_CHUNK_BYTES or (ty, tx) == shape[3:]
     assert tx == shape[4] or ty == 1  # a chunk is a contiguous range of matrix columns
+    # As many chunks as the target size makes, as even as whole units allow: the last one is never a runt
+    # (no shorter than the others by as many units as there are chunks).
+    extent, length, unit = (shape[3], ty, column * tx) if tx == shape[4] else (shape[4], tx, column)
+    count = -(-extent // length)
+    assert count == -(-extent // max(1, min(extent, round(TARGET_CHUNK_BYTES / unit))))
+    assert extent - (count - 1) * length > length - count
 
 
 def test_as_matrix_c_order(store, data):
