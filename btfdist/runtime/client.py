@@ -71,8 +71,10 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
         Seconds to wait for a scheduler: a dead address fails fast instead of hanging.
     dashboard : {"auto", "on", "off"} or bool, default "auto"
         Serve the dashboard of a cluster started here. "auto": on, except for a local cluster of in-process
-        threads reading at most :data:`SMALL_RUN_BYTES` (a run of seconds, which starting the dashboard's
-        server, about a second, would slow by a fifth while nobody could watch it). True/False: "on"/"off".
+        threads reading data that is small for the machine by the rule that chose threads (at most
+        :data:`~btfdist.runtime.shape.THREAD_BYTES_PER_CORE` per core: a run of seconds, which starting the
+        dashboard's server, about a second, would slow by a fifth while nobody could watch it). True/False:
+        "on"/"off".
     host : str, default "127.0.0.1"
         Interface a local cluster's scheduler and workers listen on (``"0.0.0.0"``: every interface).
     dashboard_address : str, optional
@@ -174,7 +176,7 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
                                    threads_per_worker=threads_per_worker or GPU_THREADS_PER_WORKER, **protocol)
     else:
         shape = local_cluster_shape(data_bytes, memory_limit, workers, threads_per_worker, local_workers)
-        if dashboard == "auto" and not shape.processes and data_bytes is not None and data_bytes <= SMALL_RUN_BYTES:
+        if dashboard == "auto" and not shape.processes and small_for_threads(data_bytes):
             serve = False
         kwargs = {}
         if shape.workers is not None:
@@ -245,8 +247,24 @@ def local_cluster_shape(data_bytes, memory_limit, workers, threads_per_worker, l
                        workers=workers, threads_per_worker=threads_per_worker)
 
 
-#: Data up to which an in-process local cluster starts no dashboard under ``cluster.dashboard: auto``.
-SMALL_RUN_BYTES = 2**30
+def small_for_threads(data_bytes) -> bool:
+    """Whether ``data_bytes`` is data that the local-cluster rule would give in-process threads on this
+    machine (:data:`~btfdist.runtime.shape.THREAD_BYTES_PER_CORE` per core; the memory check aside): a run of
+    seconds, which under ``cluster.dashboard: auto`` starts no dashboard.
+
+    Parameters
+    ----------
+    data_bytes : int or None
+        Bytes of raw data a pass reads (None: not known, never small).
+
+    Returns
+    -------
+    bool
+    """
+    from ..linalg.threads import available_cores
+    from .shape import THREAD_BYTES_PER_CORE
+
+    return data_bytes is not None and data_bytes <= THREAD_BYTES_PER_CORE * available_cores()
 
 
 # Keys of the ``cluster`` section that make_client takes (the others: progress, pause-timeout).

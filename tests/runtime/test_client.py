@@ -20,7 +20,9 @@ from btfdist.io.stores import write_btf
 from btfdist.runtime.runlog import RunLog
 from btfdist.errors import WorkerMemoryError
 from btfdist.runtime.resources import WorkerResources
+from btfdist.linalg.threads import available_cores
 from btfdist.runtime.client import dashboard_link, make_client
+from btfdist.runtime.shape import THREAD_BYTES_PER_CORE
 from _helpers import low_rank_btf
 
 
@@ -85,12 +87,14 @@ def test_the_dashboard_listens_where_configured_and_the_link_works(local_workers
 
 @pytest.mark.parametrize("dashboard, data_bytes, local_workers, served", [
     ("auto", 10**6, "threads", False),          # a run of seconds on in-process threads: no dashboard
-    ("auto", 2 * 2**30, "threads", True),       # more than 1 GiB: long enough to watch
+    ("auto", "large", "threads", True),         # more than threads are chosen for: long enough to watch
     ("auto", 10**6, "processes", True),         # worker processes: on
     ("on", 10**6, "threads", True),
     ("off", 10**6, "processes", False),
 ])
 def test_the_dashboard_is_started_by_the_rule(dashboard, data_bytes, local_workers, served):
+    if data_bytes == "large":   # 1 GiB a core of this machine, and a byte more
+        data_bytes = THREAD_BYTES_PER_CORE * available_cores() + 1
     client = make_client(workers=1, threads_per_worker=1, dashboard=dashboard, data_bytes=data_bytes,
                          local_workers=local_workers)
     try:
