@@ -22,7 +22,7 @@ from ..linalg._validation import first_non_finite
 from ..linalg.threads import limit_blas
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
-from ..linalg.empca import column_sums_of_squares, peak_magnitude, sum_of_squares
+from ..linalg.empca import centre_rows, column_sums_of_squares, peak_magnitude, sum_of_squares
 from .blocks import Block, block_grid
 from ..linalg import defaults
 
@@ -147,6 +147,27 @@ def check_block_finite(data, block: Block, row_shape) -> None:
     )
 
 
+def magnitude_limit(dtype, m: int) -> float:
+    """The largest magnitude a block of ``m`` rows may hold for products in ``dtype``
+    (:func:`check_block_magnitude`).
+
+    Parameters
+    ----------
+    dtype : numpy dtype
+    m : int
+
+    Returns
+    -------
+    float
+    """
+    return float(np.finfo(np.dtype(dtype)).max) / (2 * math.sqrt(max(m, 1)))
+
+
+def _host_float32(matrix) -> bool:
+    """A C-ordered float32 NumPy block: centred, checked and measured in one sweep (``centre_rows``)."""
+    return isinstance(matrix, np.ndarray) and matrix.dtype == np.float32 and matrix.flags.c_contiguous
+
+
 def check_block_magnitude(peak: float, dtype, m: int, block: Block) -> None:
     """Raise ValueError when a block's values are too large for products in ``dtype``.
 
@@ -178,7 +199,7 @@ def check_block_magnitude(peak: float, dtype, m: int, block: Block) -> None:
     ...
     ValueError: block 0 (y 0:1, x 0:8) holds values up to 3e+38: too large for float32 products (a centred column of 100 rows overflows them above 1.7e+37); scale the data down, or compress with --dtype float64
     """
-    limit = float(np.finfo(np.dtype(dtype)).max) / (2 * math.sqrt(max(m, 1)))
+    limit = magnitude_limit(dtype, m)
     if peak > limit:
         raise ValueError(f"{block.label()} holds values up to {peak:.3g}: too large for {np.dtype(dtype).name} products "
                          f"(a centred column of {m} rows overflows them above {limit:.2g}); scale the data down, or "
@@ -198,11 +219,22 @@ def _eigenspace(data, block, row_shape, k, iters, seed, backend, dtype, tf32, ov
     with _reading(data):
         matrix, owned = _load(data, block, backend, dtype)
     device = backend == "cupy"
+    timer = partial(stage, device=device)
+    if not coordinates and _host_float32(matrix):
+        # Checks, mean and energy in the centring's one sweep (linalg.empca.centre_rows).
+        with stage("centre"):
+            centred = matrix if owned else np.empty_like(matrix)
+            moments = centre_rows(matrix, out=centred, limit=magnitude_limit(matrix.dtype, matrix.shape[0]))
+            if moments.stopped == "non-finite":   # the slabs before the first bad one are finite, centred or not
+                check_block_finite(matrix, block, row_shape)
+            check_block_magnitude(moments.peak, matrix.dtype, matrix.shape[0], block)
+        with stage("EM-PCA"):
+            return block_eigenspace(centred, k, iters, seed, block.index, oversample=oversample, tol=tol,
+                                    solver=solver, centred=moments, timer=timer)
     with stage("finite check", device=device):
         check_block_finite(matrix, block, row_shape)   # on the device: a host pass would cost more than EM-PCA
         peak = peak_magnitude(matrix)
         check_block_magnitude(peak, matrix.dtype, matrix.shape[0], block)
-    timer = partial(stage, device=device)
     with stage("EM-PCA", device=device):
         if not coordinates:
             return block_eigenspace(matrix, k, iters, seed, block.index, oversample=oversample, tol=tol,

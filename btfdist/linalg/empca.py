@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -172,6 +173,95 @@ def column_sums_of_squares(a, peak: float | None = None, width: int = 4096):
                           or [xp.zeros(0)])
 
 
+#: Rows per slab of :func:`centre_rows` (32 x 8960 float64 is 2.3 MB; 0.334 s for a 19683 x 8960 block against
+#: 0.353 s with 8 rows and 0.364 s with 128, on one core of the laptop benchmark's machine).
+CENTRE_SLAB = 32
+
+
+@dataclass(frozen=True)
+class RowMoments:
+    """What :func:`centre_rows` measured of a block while centring it.
+
+    Parameters
+    ----------
+    mean : numpy.ndarray of shape (m,)
+        Row means, float64.
+    energy : float
+        ``||block - mean 1^T||_F^2``, float64.
+    peak : float
+        ``max |block|`` of the values as given.
+    stopped : str or None
+        None when every row was centred; "non-finite" or "too large" when a slab held a NaN/Inf or a value
+        above ``limit``: that slab and those after it are left as given (the rows before it are centred),
+        ``mean`` and ``energy`` are then incomplete and ``peak`` is the largest magnitude from that slab on.
+    """
+
+    mean: np.ndarray
+    energy: float
+    peak: float
+    stopped: str | None = None
+
+
+def centre_rows(block, out=None, limit: float = math.inf) -> RowMoments:
+    """Centre a C-ordered float32 host block about its row means, in one sweep of :data:`CENTRE_SLAB` rows.
+
+    Each slab of whole rows is copied to a float64 buffer (exactly) while it is in cache; its row sums give the
+    means and tell whether it is finite (a float64 sum of float32 values is finite exactly when they all are:
+    no overflow is possible), its extreme values the peak; it is centred in float64, squared there for the
+    energy, and rounded once into ``out``. The separate sweeps this replaces read the block from memory five
+    times: on a 19683 x 8960 block on one core, 0.334 s against 0.56 s for the finite check, the peak, the mean,
+    the subtraction and the energy.
+
+    Parameters
+    ----------
+    block : numpy.ndarray of shape (m, s), float32, C-ordered
+        Not modified unless it is ``out``.
+    out : numpy.ndarray like ``block``, optional
+        Where the centred values go (``block`` itself to centre in place); default a new array.
+    limit : float, default inf
+        Stop at the first slab holding a magnitude above it, before that slab is changed (the caller's
+        bound for safe products, e.g. :func:`btfdist.graph.compress.check_block_magnitude`'s).
+
+    Returns
+    -------
+    RowMoments
+        The centred block is in ``out`` (where ``stopped`` is None).
+
+    Examples
+    --------
+    >>> a = np.array([[1, 2, 3], [4, 4, 4]], np.float32)
+    >>> moments = centre_rows(a, out=a)
+    >>> moments.mean, moments.energy, moments.peak, a[0]
+    (array([2., 4.]), 2.0, 4.0, array([-1.,  0.,  1.], dtype=float32))
+    """
+    if not (isinstance(block, np.ndarray) and block.dtype == np.float32 and block.flags.c_contiguous
+            and block.ndim == 2):
+        raise TypeError("centre_rows takes a C-ordered 2-D float32 NumPy array")
+    m, s = block.shape
+    out = np.empty_like(block) if out is None else out
+    mean = np.zeros(m)
+    energy = 0.0
+    peak = 0.0
+    wide = np.empty((min(CENTRE_SLAB, m), s))
+    for i in range(0, m, CENTRE_SLAB):
+        rows = block[i:i + CENTRE_SLAB]
+        w = wide[:rows.shape[0]]
+        slab_peak = max(abs(float(rows.max())), abs(float(rows.min()))) if rows.size else 0.0
+        np.copyto(w, rows)
+        sums = w.sum(axis=1)
+        if not np.isfinite(sums).all():   # NaN propagates; max/min above may have skipped it
+            return RowMoments(mean, energy, peak_magnitude(block[i:]), "non-finite")
+        if slab_peak > limit:
+            return RowMoments(mean, energy, peak_magnitude(block[i:]), "too large")
+        peak = max(peak, slab_peak)
+        mu = mean[i:i + CENTRE_SLAB]
+        np.divide(sums, s, out=mu)
+        w -= mu[:, None]
+        energy += float(np.einsum("ij,ij->", w, w))
+        np.copyto(out[i:i + CENTRE_SLAB], w, casting="same_kind")
+    return RowMoments(mean, energy, peak)
+
+
 #: Largest estimated condition number for which :func:`orthonormal_basis` uses CholeskyQR2.
 CHOLESKY_QR_COND = 1e4
 
@@ -329,7 +419,7 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
                      *, oversample: int = defaults.OVERSAMPLE, tol: float | None = defaults.TOL,
                      solver: str = defaults.SOLVER,
                      coordinates: bool = False, column_offset: int = 0, check_finite: bool = True,
-                     overwrite_block: bool = False, timer=None):
+                     overwrite_block: bool = False, centred: RowMoments | None = None, timer=None):
     """Leading eigenspace of one column block, about the block's own mean.
 
     Parameters
@@ -367,6 +457,9 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
     overwrite_block : bool, default False
         Centre ``block`` in place instead of in a copy (saves a block of memory and a pass; the caller must
         own the buffer: it holds the centred block afterwards).
+    centred : RowMoments, optional
+        ``block`` already holds the centred columns, about ``centred.mean``, whose energy is
+        ``centred.energy`` (:func:`centre_rows`); no centring is done (nor the finite check).
     timer : callable, optional
         ``timer(name)`` returns a context manager that times the steps by name ("centre", "E step", "M step",
         "QR", "Rayleigh-Ritz"), e.g. :func:`btfdist.profiling.stage`; None times nothing.
@@ -395,7 +488,7 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
     everything of size c x c, c x s or m x c in float64.
     """
     check_matrix(block, "block")
-    if check_finite:
+    if check_finite and centred is None:
         _check_finite(block, f"block {block_index}", column_offset=column_offset)
     iters = check_iters(iters)
     tol = check_tol(tol)
@@ -407,14 +500,13 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
     c = int(k) + oversample
 
     timer = _no_timer if timer is None else timer
-    with timer("centre"):
-        mean = xp.mean(block, axis=1, dtype=xp.float64)
-        if overwrite_block:
-            block -= mean.astype(dtype)[:, None]
-            a = block
-        else:
-            a = block - mean.astype(dtype)[:, None]
-        energy = sum_of_squares(a)
+    if centred is not None:
+        if centred.stopped is not None:
+            raise ValueError(f"block {block_index} was not centred: a slab was {centred.stopped}")
+        mean, energy, a = centred.mean, centred.energy, block
+    else:
+        with timer("centre"):
+            mean, energy, a = _centre(block, overwrite_block, xp, block_index)
 
     if min(m, s) <= c or solver == "exact":
         # The block's whole column space fits in c components, or an exact SVD is asked for.
@@ -464,6 +556,23 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
         u = q @ up
     space = Eigenspace(n=s, mean=mean, U=u, S=sp, energy=energy, iterations=(used,))
     return (space, up.T.astype(dtype) @ x) if coordinates else space
+
+
+def _centre(block, overwrite_block, xp, block_index):
+    """The block's row means (float64), the centred block (in place where allowed) and its energy."""
+    if xp is np and block.dtype == np.float32 and block.flags.c_contiguous:
+        a = block if overwrite_block else np.empty_like(block)
+        moments = centre_rows(block, out=a)
+        if moments.stopped is not None:   # only without check_finite: the caller said it had checked
+            raise ValueError(f"block {block_index} contains non-finite values")
+        return moments.mean, moments.energy, a
+    mean = xp.mean(block, axis=1, dtype=xp.float64)
+    if overwrite_block:
+        block -= mean.astype(block.dtype)[:, None]
+        a = block
+    else:
+        a = block - mean.astype(block.dtype)[:, None]
+    return mean, sum_of_squares(a), a
 
 
 @contextlib.contextmanager

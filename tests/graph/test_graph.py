@@ -155,6 +155,21 @@ def test_nan_is_named_by_view_light_channel_and_texel(rng):
         build_fit(cube, blocks, (2, 5, 3), k=3, dtype=np.float64, oversample=0, iters=15).compute()
 
 
+def test_nan_past_the_first_slab_of_a_float32_block_is_counted_and_named(rng):
+    """float32 blocks are checked in the centring's sweep (linalg.empca.centre_rows), 32 rows a slab: a NaN in
+    row 70 and an Inf in row 90 of a 100-row block are both counted and the NaN named, as the separate check
+    named them."""
+    cube_np = rng.uniform(0.1, 1.0, (100, 12, 10)).astype(np.float32)
+    cube_np[70, 7, 3] = np.nan   # row 70 = view 2, light 4, channel 0 for row_shape (4, 5, 5)
+    cube_np[90, 8, 1] = np.inf
+    cube = da.from_array(cube_np, chunks=(100, 3, 10))
+    blocks = plan_blocks(cube.chunks[1], cube.chunks[2], 30)
+    with dask.config.set(scheduler="sync"), pytest.raises(
+            ValueError, match=r"block 2 \(y 6:9, x 0:10\) contains 2 non-finite value\(s\); the first is NaN at "
+                              r"view 2, light 4, channel 0, texel y=7, x=3"):
+        build_fit(cube, blocks, (4, 5, 5), k=3, dtype=np.float32, oversample=0, iters=2).compute()
+
+
 @pytest.mark.parametrize("to_disk", [True, False])
 def test_pass_two_runs_each_projection_once(tmp_path, rng, to_disk):
     """W (stored), R and the error terms come from the same project task: computing them together must run it

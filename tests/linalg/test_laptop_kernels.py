@@ -1,12 +1,13 @@
 """The kernels issue 20 made faster, against exact references: CholeskyQR2 bases (and the Householder fallback
-where the input is ill conditioned), sums of squares, column norms and max |x| without temporaries."""
+where the input is ill conditioned), sums of squares, column norms, max |x| without temporaries, and the
+one-sweep centring of a float32 block (its checks, mean, energy and peak)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from btfdist.linalg.empca import column_sums_of_squares, orthonormal_basis, peak_magnitude, sum_of_squares
+from btfdist.linalg.empca import centre_rows, column_sums_of_squares, orthonormal_basis, peak_magnitude, sum_of_squares
 
 EPS = np.finfo(np.float64).eps
 
@@ -64,3 +65,65 @@ def test_sums_of_squares_and_peak_against_float64(shape):
     assert abs(total - exact_cols.sum()) <= max(a.size, 1) * EPS * exact_cols.sum()
     assert peak_magnitude(a) == (float(np.abs(ref).max()) if a.size else 0.0)
     assert peak_magnitude(-np.abs(a)) == (float(np.abs(ref).max()) if a.size else 0.0)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-30, 1e30])
+@pytest.mark.parametrize("m", [1, 31, 32, 77])   # fewer rows than a slab, exactly one, a short last slab
+@pytest.mark.parametrize("in_place", [False, True])
+def test_centre_rows_is_the_float64_centring(scale, m, in_place):
+    """Means, energy, peak and centred values against float64: each centred value is the exact float64
+    difference rounded once to float32; the sums are float64 sums of exact terms (at most the count of terms
+    times eps64 off), at scales where float32 squares would underflow or overflow."""
+    rng = np.random.default_rng(m)
+    s = 301
+    a = ((rng.standard_normal((m, s)) + rng.uniform(-3, 3, (m, 1))) * scale).astype(np.float32)
+    given = a.copy()
+    exact = a.astype(np.float64)
+    mean = exact.mean(axis=1)
+    centred = exact - mean[:, None]
+    out = a if in_place else None
+    moments = centre_rows(a, out=out)
+    result = a if in_place else None
+    assert moments.stopped is None
+    np.testing.assert_allclose(moments.mean, mean, rtol=s * EPS, atol=0)
+    energy = float(np.sum(centred**2))
+    assert abs(moments.energy - energy) <= 4 * s * m * EPS * energy
+    assert moments.peak == float(np.abs(exact).max())
+    if in_place:
+        np.testing.assert_array_equal(result, centred.astype(np.float32))
+    else:
+        np.testing.assert_array_equal(a, given)   # not modified
+
+
+def test_centre_rows_writes_into_out_and_leaves_the_block():
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    out = np.full_like(a, np.nan)
+    moments = centre_rows(a, out=out)
+    np.testing.assert_array_equal(out, a - a.mean(axis=1, keepdims=True))
+    np.testing.assert_array_equal(a, np.arange(12, dtype=np.float32).reshape(3, 4))
+    np.testing.assert_array_equal(moments.mean, [1.5, 5.5, 9.5])
+
+
+@pytest.mark.parametrize("bad, stopped", [(np.nan, "non-finite"), (np.inf, "non-finite"), (-np.inf, "non-finite"),
+                                          (3e38, "too large")])
+def test_centre_rows_stops_before_the_first_bad_slab(bad, stopped):
+    """A NaN/Inf, or a value above the limit, in row 40 (the second slab of 32 rows): the first slab is
+    centred, the second and later are left as given, and the peak is that of the rows left as given."""
+    rng = np.random.default_rng(1)
+    a = rng.uniform(1, 2, (70, 50)).astype(np.float32)
+    a[40, 7] = bad
+    given = a.copy()
+    moments = centre_rows(a, out=a, limit=1e30)
+    assert moments.stopped == stopped
+    np.testing.assert_array_equal(a[32:], given[32:])
+    np.testing.assert_allclose(a[:32].mean(axis=1), 0, atol=1e-6)
+    if stopped == "too large":
+        assert moments.peak == float(np.float32(3e38)) and np.isfinite(a).all()
+    else:
+        assert int((~np.isfinite(a)).sum()) == 1   # the first slab's centring made no Inf of its own
+
+
+def test_centre_rows_takes_only_c_ordered_float32():
+    for bad in (np.zeros((3, 4)), np.zeros((3, 4), np.float32, order="F")[:, :3], np.zeros(4, np.float32)):
+        with pytest.raises(TypeError, match="C-ordered 2-D float32"):
+            centre_rows(bad)
