@@ -173,9 +173,31 @@ def column_sums_of_squares(a, peak: float | None = None, width: int = 4096):
                           or [xp.zeros(0)])
 
 
-#: Rows per slab of :func:`centre_rows` (32 x 8960 float64 is 2.3 MB; 0.334 s for a 19683 x 8960 block against
-#: 0.353 s with 8 rows and 0.364 s with 128, on one core of the laptop benchmark's machine).
-CENTRE_SLAB = 32
+#: Bytes of the float64 copy of one slab of rows in the host sweeps (:func:`centre_rows`, pass 2's
+#: measurement): about what stays in a core's share of the caches. Measured on the laptop benchmark's machine
+#: (one core, 19683-row blocks, the variants interleaved, medians of 7): pass 2 of 8960 columns 0.974 s with
+#: slabs of this size (36 rows) against 1.559 s in 128-row slabs; of 2560 columns 0.276 s (128 rows).
+SLAB_BYTES = 5 * 2**19
+
+
+def slab_rows(columns: int) -> int:
+    """Rows per slab of a host sweep over a block of ``columns`` columns: a float64 slab of about
+    :data:`SLAB_BYTES`, 16 to 256 rows (fewer rows make the slab products inefficient).
+
+    Parameters
+    ----------
+    columns : int
+
+    Returns
+    -------
+    int
+
+    Examples
+    --------
+    >>> slab_rows(2560), slab_rows(8960), slab_rows(10**6), slab_rows(1)
+    (128, 36, 16, 256)
+    """
+    return max(16, min(256, SLAB_BYTES // (8 * max(int(columns), 1))))
 
 
 @dataclass(frozen=True)
@@ -203,14 +225,15 @@ class RowMoments:
 
 
 def centre_rows(block, out=None, limit: float = math.inf) -> RowMoments:
-    """Centre a C-ordered float32 host block about its row means, in one sweep of :data:`CENTRE_SLAB` rows.
+    """Centre a C-ordered float32 host block about its row means, in one sweep of slabs of rows
+    (:func:`slab_rows`).
 
     Each slab of whole rows is copied to a float64 buffer (exactly) while it is in cache; its row sums give the
     means and tell whether it is finite (a float64 sum of float32 values is finite exactly when they all are:
     no overflow is possible), its extreme values the peak; it is centred in float64, squared there for the
     energy, and rounded once into ``out``. The separate sweeps this replaces read the block from memory five
-    times: on a 19683 x 8960 block on one core, 0.334 s against 0.56 s for the finite check, the peak, the mean,
-    the subtraction and the energy.
+    times: on one core (19683 rows, interleaved, medians of 7) 0.374 s against 0.726 s for 8960 columns and
+    0.090 s against 0.144 s for 2048, for the finite check, the peak, the mean, the subtraction and the energy.
 
     Parameters
     ----------
@@ -242,9 +265,10 @@ def centre_rows(block, out=None, limit: float = math.inf) -> RowMoments:
     mean = np.zeros(m)
     energy = 0.0
     peak = 0.0
-    wide = np.empty((min(CENTRE_SLAB, m), s))
-    for i in range(0, m, CENTRE_SLAB):
-        rows = block[i:i + CENTRE_SLAB]
+    step = slab_rows(s)
+    wide = np.empty((min(step, m), s))
+    for i in range(0, m, step):
+        rows = block[i:i + step]
         w = wide[:rows.shape[0]]
         slab_peak = max(abs(float(rows.max())), abs(float(rows.min()))) if rows.size else 0.0
         np.copyto(w, rows)
@@ -254,11 +278,11 @@ def centre_rows(block, out=None, limit: float = math.inf) -> RowMoments:
         if slab_peak > limit:
             return RowMoments(mean, energy, peak_magnitude(block[i:]), "too large")
         peak = max(peak, slab_peak)
-        mu = mean[i:i + CENTRE_SLAB]
+        mu = mean[i:i + step]
         np.divide(sums, s, out=mu)
         w -= mu[:, None]
         energy += float(np.einsum("ij,ij->", w, w))
-        np.copyto(out[i:i + CENTRE_SLAB], w, casting="same_kind")
+        np.copyto(out[i:i + step], w, casting="same_kind")
     return RowMoments(mean, energy, peak)
 
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from ._backend import eps, namespace, svd_flip
 from ._validation import check_matrix
-from .empca import _squares, column_sums_of_squares, peak_magnitude, sum_of_squares
+from .empca import _squares, column_sums_of_squares, peak_magnitude, slab_rows, sum_of_squares
 from .metrics import ErrorTerms
 
 
@@ -141,7 +141,8 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
 
 def _measure_by_rows(block, mean, u, peak):
     """W, the centred columns' and the residuals' squared norms and the data's, for a C-ordered host block,
-    in two sweeps of :data:`ROW_SLAB` rows (float64 blocks; float32 ones: :func:`_measure_float32_by_rows`).
+    in two sweeps of slabs of rows (:func:`~btfdist.linalg.empca.slab_rows`; float64 blocks; float32 ones:
+    :func:`_measure_float32_by_rows`).
 
     On the host the column-slab path streamed the block through memory six times (peak aside: the centred
     copy, W, its column norms, the residual's product, its norms, the data's norm); here each slab of rows
@@ -155,27 +156,28 @@ def _measure_by_rows(block, mean, u, peak):
     """
     m, s = block.shape
     k = u.shape[1]
+    step = slab_rows(s)
     W = np.zeros((s, k))
     col_sq = np.zeros(s)
     resid = np.zeros(s)
     data_sq = 0.0
-    centred = np.empty((min(ROW_SLAB, m), s), block.dtype)
+    centred = np.empty((min(step, m), s), block.dtype)
     product = np.empty_like(centred)
     partial = np.empty((s, k), block.dtype)
-    for i in range(0, m, ROW_SLAB):
-        rows = block[i:i + ROW_SLAB]
+    for i in range(0, m, step):
+        rows = block[i:i + step]
         c = centred[:rows.shape[0]]
         data_sq += float(_squares(rows, np, peak, axis=None))
-        np.subtract(rows, mean[i:i + ROW_SLAB, None], out=c)
+        np.subtract(rows, mean[i:i + step, None], out=c)
         col_sq += _squares(c, np, 2 * peak, axis=0)
-        np.matmul(c.T, u[i:i + ROW_SLAB], out=partial)
+        np.matmul(c.T, u[i:i + step], out=partial)
         W += partial
     W = W.astype(block.dtype)
-    for i in range(0, m, ROW_SLAB):
-        rows = block[i:i + ROW_SLAB]
+    for i in range(0, m, step):
+        rows = block[i:i + step]
         c, p = centred[:rows.shape[0]], product[:rows.shape[0]]
-        np.subtract(rows, mean[i:i + ROW_SLAB, None], out=c)
-        np.matmul(u[i:i + ROW_SLAB], W.T, out=p)
+        np.subtract(rows, mean[i:i + step, None], out=c)
+        np.matmul(u[i:i + step], W.T, out=p)
         c -= p
         resid += _squares(c, np, 2 * peak, axis=0)
     return W, col_sq, data_sq, resid
@@ -190,10 +192,10 @@ def _measure_float32_by_rows(block, mean, u):
     without a third squaring: with ``c = a - mu`` row by row, ``sum a^2 = sum c^2 + 2 mu . (c 1) + s mu . mu``
     (every term a float64 sum of exact float64 values; float32 squares lie far inside float64's range, so
     no scaling is needed for data near 1e-30 or 1e30). The residual is formed in float32, as the product's
-    inputs are, and squared in float64 the same way. Measured on a 19683 x 2560 block on one core of the
-    laptop benchmark's machine (medians of 7): 0.227-0.240 s against 0.264-0.288 s for the float32 path this
-    replaced (:func:`_measure_by_rows` in 64-row slabs, whose float32-to-float64 einsum casts through a buffer
-    element by element; 128-row slabs, whose products are more efficient than 64-row ones).
+    inputs are, and squared in float64 the same way. Measured on one core of the laptop benchmark's machine
+    (19683 rows, interleaved with the float32 path it replaced, :func:`_measure_by_rows` in 64-row slabs,
+    medians of 7): 0.276 s against 0.299 s for 2560 columns, 0.974 s against 1.016 s for 8960; the slabs are
+    sized by :func:`~btfdist.linalg.empca.slab_rows` (in 128-row slabs 8960 columns took 1.559 s).
 
     Returns
     -------
@@ -201,7 +203,8 @@ def _measure_float32_by_rows(block, mean, u):
     """
     m, s = block.shape
     k = u.shape[1]
-    rows_per = min(ROW_SLAB, m)
+    step = slab_rows(s)
+    rows_per = min(step, m)
     W = np.zeros((s, k))
     col_sq = np.zeros(s)
     resid = np.zeros(s)
@@ -212,10 +215,10 @@ def _measure_float32_by_rows(block, mean, u):
     product = np.empty_like(narrow)
     partial = np.empty((s, k), np.float32)
     mean32 = mean.astype(np.float32)
-    for i in range(0, m, ROW_SLAB):
-        rows = block[i:i + ROW_SLAB]
+    for i in range(0, m, step):
+        rows = block[i:i + step]
         n_rows = rows.shape[0]
-        w, c, mu = wide[:n_rows], narrow[:n_rows], mean[i:i + ROW_SLAB]
+        w, c, mu = wide[:n_rows], narrow[:n_rows], mean[i:i + step]
         if rows.size:
             peak = max(peak, abs(float(rows.max())), abs(float(rows.min())))
         np.copyto(w, rows)
@@ -223,16 +226,16 @@ def _measure_float32_by_rows(block, mean, u):
         col_sq += np.einsum("ij,ij->j", w, w)
         cross += float(mu @ w.sum(axis=1))
         np.copyto(c, w, casting="same_kind")
-        np.matmul(c.T, u[i:i + ROW_SLAB], out=partial)
+        np.matmul(c.T, u[i:i + step], out=partial)
         W += partial
     data_sq = float(col_sq.sum()) + 2 * cross + s * float(mean @ mean)
     W = W.astype(np.float32)
-    for i in range(0, m, ROW_SLAB):
-        rows = block[i:i + ROW_SLAB]
+    for i in range(0, m, step):
+        rows = block[i:i + step]
         n_rows = rows.shape[0]
         w, c, p = wide[:n_rows], narrow[:n_rows], product[:n_rows]
-        np.subtract(rows, mean32[i:i + ROW_SLAB, None], out=c)
-        np.matmul(u[i:i + ROW_SLAB], W.T, out=p)
+        np.subtract(rows, mean32[i:i + step, None], out=c)
+        np.matmul(u[i:i + step], W.T, out=p)
         c -= p
         np.copyto(w, c)
         resid += np.einsum("ij,ij->j", w, w)
@@ -277,7 +280,6 @@ def stack_r(factors):
 RANK_TOL = 8.0
 SLAB = 4096  # columns per slab when temporaries would otherwise be the size of a block
 RESIDUAL_SLAB = 512  # columns per slab of the residual of an F-ordered host block (its temporary stays small)
-ROW_SLAB = 128  # rows per slab of a C-ordered host block's pass-2 sweeps (128 x 2560 float32 is 1.3 MB)
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from btfdist.linalg import empca
 from btfdist.linalg.empca import centre_rows, column_sums_of_squares, orthonormal_basis, peak_magnitude, sum_of_squares
 
 EPS = np.finfo(np.float64).eps
@@ -70,12 +71,13 @@ def test_sums_of_squares_and_peak_against_float64(shape):
 @pytest.mark.parametrize("scale", [1.0, 1e-30, 1e30])
 @pytest.mark.parametrize("m", [1, 31, 32, 77])   # fewer rows than a slab, exactly one, a short last slab
 @pytest.mark.parametrize("in_place", [False, True])
-def test_centre_rows_is_the_float64_centring(scale, m, in_place):
+def test_centre_rows_is_the_float64_centring(scale, m, in_place, monkeypatch):
     """Means, energy, peak and centred values against float64: each centred value is the exact float64
     difference rounded once to float32; the sums are float64 sums of exact terms (at most the count of terms
-    times eps64 off), at scales where float32 squares would underflow or overflow."""
+    times eps64 off), at scales where float32 squares would underflow or overflow. Slabs of 32 rows here."""
     rng = np.random.default_rng(m)
     s = 301
+    monkeypatch.setattr(empca, "SLAB_BYTES", 32 * 8 * s)
     a = ((rng.standard_normal((m, s)) + rng.uniform(-3, 3, (m, 1))) * scale).astype(np.float32)
     given = a.copy()
     exact = a.astype(np.float64)
@@ -106,9 +108,10 @@ def test_centre_rows_writes_into_out_and_leaves_the_block():
 
 @pytest.mark.parametrize("bad, stopped", [(np.nan, "non-finite"), (np.inf, "non-finite"), (-np.inf, "non-finite"),
                                           (3e38, "too large")])
-def test_centre_rows_stops_before_the_first_bad_slab(bad, stopped):
+def test_centre_rows_stops_before_the_first_bad_slab(bad, stopped, monkeypatch):
     """A NaN/Inf, or a value above the limit, in row 40 (the second slab of 32 rows): the first slab is
     centred, the second and later are left as given, and the peak is that of the rows left as given."""
+    monkeypatch.setattr(empca, "SLAB_BYTES", 32 * 8 * 50)
     rng = np.random.default_rng(1)
     a = rng.uniform(1, 2, (70, 50)).astype(np.float32)
     a[40, 7] = bad

@@ -8,6 +8,7 @@ from sklearn.utils.extmath import svd_flip as sklearn_svd_flip
 from _reference import matrix_with_spectrum, orthonormality_error, random_orthonormal, rounding_factor, tol
 from btfdist.linalg import (block_eigenspace, error_terms, finish_pca, finish_projection, leading_basis, project,
                             project_and_measure, r_factor, reconstruct, rotate, stack_r)
+from btfdist.linalg import empca
 from btfdist.linalg._backend import svd_flip, to_numpy
 from btfdist.linalg.project import RANK_TOL
 
@@ -46,11 +47,13 @@ def test_project_and_measure_equals_error_terms_of_the_reconstruction(xp, rng):
 @pytest.mark.parametrize("dtype, scale", [(np.float64, 1.0), (np.float32, 1.0), (np.float32, 1e-30),
                                           (np.float32, 1e30)])
 @pytest.mark.parametrize("order", ["C", "F"])
-def test_project_and_measure_by_row_slabs_or_column_slabs_is_the_reference(rng, dtype, scale, order):
-    """A C-ordered host block goes through two sweeps of 128-row slabs (150 rows: a short last slab), an
+def test_project_and_measure_by_row_slabs_or_column_slabs_is_the_reference(rng, dtype, scale, order, monkeypatch):
+    """A C-ordered host block goes through two sweeps of 64-row slabs here (150 rows: a short last slab), an
     F-ordered one through column slabs: both give the float64 reference's W and error terms, at scales where
     float32 squares would underflow or overflow."""
     m, s, k = 150, 70, 4
+    monkeypatch.setattr(empca, "SLAB_BYTES", 64 * 8 * s)
+    assert empca.slab_rows(s) == 64
     base = rng.uniform(0.5, 1.5, m)[:, None] + random_orthonormal(rng, m, 6) @ rng.standard_normal((6, s))
     block = np.asarray(base * scale, dtype=dtype, order=order)
     exact = block.astype(np.float64)
