@@ -32,7 +32,7 @@ import numpy as np
 
 from ..linalg import block_eigenspace, merge_all, project_and_measure, r_factor, stack_r
 from ..linalg._validation import first_non_finite
-from ..linalg.empca import column_sums_of_squares, sum_of_squares
+from ..linalg.empca import column_sums_of_squares, peak_magnitude, sum_of_squares
 from ..linalg.project import one_pass_projections
 
 __all__ = ["cache_dir", "prepare_here", "prepare_workers", "warm_up", "warm_up_pieces"]
@@ -115,8 +115,9 @@ def warm_up_pieces(xp, dtype="float32", folder: Path | None = None) -> dict:
         column_sq = column_sums_of_squares(matrix - space.mean.astype(dtype)[:, None])
         one_pass_projections([(space, coords, column_sq, data_sq, peak)], space.mean, space.U[:, :k])
 
-    def finite():
+    def finite():   # the block task's checks before EM-PCA: the scan and the peak (its max and min kernels)
         first_non_finite(block())
+        peak_magnitude(block())
         bad = block()
         bad[1, 2] = float("nan")
         first_non_finite(bad)
