@@ -7,6 +7,7 @@ import numbers
 import numpy as np
 
 from ._backend import namespace
+from .defaults import SOLVERS
 
 
 def check_matrix(array, what: str = "M") -> None:
@@ -99,7 +100,6 @@ def check_iters(iters) -> int:
     return int(iters)
 
 
-SOLVERS = ("em", "randomized", "exact")
 
 
 def check_solver(solver) -> str:
