@@ -22,7 +22,8 @@ from ..linalg._validation import first_non_finite
 from ..linalg.threads import limit_blas
 from ..profiling import stage
 from ..linalg.eigenspace import Eigenspace
-from ..linalg.empca import centre_rows, column_sums_of_squares, peak_magnitude, sum_of_squares
+from ..linalg.empca import (centre_rows, column_sums_of_squares, peak_magnitude, sum_of_squares,
+                            takes_row_sweeps)
 from .blocks import Block, block_grid
 from ..linalg import defaults
 
@@ -163,11 +164,6 @@ def magnitude_limit(dtype, m: int) -> float:
     return float(np.finfo(np.dtype(dtype)).max) / (2 * math.sqrt(max(m, 1)))
 
 
-def _host_float32(matrix) -> bool:
-    """A C-ordered float32 NumPy block: centred, checked and measured in one sweep (``centre_rows``)."""
-    return isinstance(matrix, np.ndarray) and matrix.dtype == np.float32 and matrix.flags.c_contiguous
-
-
 def check_block_magnitude(peak: float, dtype, m: int, block: Block) -> None:
     """Raise ValueError when a block's values are too large for products in ``dtype``.
 
@@ -220,7 +216,7 @@ def _eigenspace(data, block, row_shape, k, iters, seed, backend, dtype, tf32, ov
         matrix, owned = _load(data, block, backend, dtype)
     device = backend == "cupy"
     timer = partial(stage, device=device)
-    if not coordinates and _host_float32(matrix):
+    if not coordinates and takes_row_sweeps(matrix):
         # Checks, mean and energy in the centring's one sweep (linalg.empca.centre_rows).
         with stage("centre"):
             centred = matrix if owned else np.empty_like(matrix)

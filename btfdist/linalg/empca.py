@@ -200,6 +200,21 @@ def slab_rows(columns: int) -> int:
     return max(16, min(256, SLAB_BYTES // (8 * max(int(columns), 1))))
 
 
+def takes_row_sweeps(a) -> bool:
+    """Whether ``a`` is a C-ordered 2-D float32 NumPy array: the host kernels that sweep slabs of rows once
+    (:func:`centre_rows`, pass 2's ``_measure_float32_by_rows``) take it; other arrays take the general path.
+
+    Parameters
+    ----------
+    a : array
+
+    Returns
+    -------
+    bool
+    """
+    return isinstance(a, np.ndarray) and a.dtype == np.float32 and a.ndim == 2 and a.flags.c_contiguous
+
+
 @dataclass(frozen=True)
 class RowMoments:
     """What :func:`centre_rows` measured of a block while centring it.
@@ -257,8 +272,7 @@ def centre_rows(block, out=None, limit: float = math.inf) -> RowMoments:
     >>> moments.mean, moments.energy, moments.peak, a[0]
     (array([2., 4.]), 2.0, 4.0, array([-1.,  0.,  1.], dtype=float32))
     """
-    if not (isinstance(block, np.ndarray) and block.dtype == np.float32 and block.flags.c_contiguous
-            and block.ndim == 2):
+    if not takes_row_sweeps(block):
         raise TypeError("centre_rows takes a C-ordered 2-D float32 NumPy array")
     m, s = block.shape
     out = np.empty_like(block) if out is None else out
@@ -584,7 +598,7 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
 
 def _centre(block, overwrite_block, xp, block_index):
     """The block's row means (float64), the centred block (in place where allowed) and its energy."""
-    if xp is np and block.dtype == np.float32 and block.flags.c_contiguous:
+    if takes_row_sweeps(block):
         a = block if overwrite_block else np.empty_like(block)
         moments = centre_rows(block, out=a)
         if moments.stopped is not None:   # only without check_finite: the caller said it had checked

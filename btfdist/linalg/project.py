@@ -10,7 +10,7 @@ import numpy as np
 
 from ._backend import eps, namespace, svd_flip
 from ._validation import check_matrix
-from .empca import _squares, column_sums_of_squares, peak_magnitude, slab_rows, sum_of_squares
+from .empca import _squares, column_sums_of_squares, peak_magnitude, slab_rows, sum_of_squares, takes_row_sweeps
 from .metrics import ErrorTerms
 
 
@@ -107,7 +107,7 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
     check_matrix(block, f"block {block_index}")
     xp = namespace(block, U)
     u = U.astype(block.dtype)
-    if xp is np and block.flags.c_contiguous and block.dtype == np.float32:
+    if takes_row_sweeps(block):
         W, col_sq, data_sq, resid, peak = _measure_float32_by_rows(block, np.asarray(mean, np.float64), u)
     elif xp is np and block.flags.c_contiguous:
         peak = peak_magnitude(block)

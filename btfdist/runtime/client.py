@@ -175,8 +175,11 @@ def make_client(*, workers: int | None = None, threads_per_worker: int | None = 
                                    scheduler_kwargs={"dashboard": serve},
                                    threads_per_worker=threads_per_worker or GPU_THREADS_PER_WORKER, **protocol)
     else:
+        from ..linalg.threads import available_cores
+        from .shape import small_for_threads
+
         shape = local_cluster_shape(data_bytes, memory_limit, workers, threads_per_worker, local_workers)
-        if dashboard == "auto" and not shape.processes and small_for_threads(data_bytes):
+        if dashboard == "auto" and not shape.processes and small_for_threads(data_bytes, available_cores()):
             serve = False
         kwargs = {}
         if shape.workers is not None:
@@ -245,26 +248,6 @@ def local_cluster_shape(data_bytes, memory_limit, workers, threads_per_worker, l
         memory = psutil.virtual_memory().available
     return local_shape(data_bytes=data_bytes, cores=available_cores(), memory=memory, mode=local_workers,
                        workers=workers, threads_per_worker=threads_per_worker)
-
-
-def small_for_threads(data_bytes) -> bool:
-    """Whether ``data_bytes`` is data that the local-cluster rule would give in-process threads on this
-    machine (:data:`~btfdist.runtime.shape.THREAD_BYTES_PER_CORE` per core; the memory check aside): a run of
-    seconds, which under ``cluster.dashboard: auto`` starts no dashboard.
-
-    Parameters
-    ----------
-    data_bytes : int or None
-        Bytes of raw data a pass reads (None: not known, never small).
-
-    Returns
-    -------
-    bool
-    """
-    from ..linalg.threads import available_cores
-    from .shape import THREAD_BYTES_PER_CORE
-
-    return data_bytes is not None and data_bytes <= THREAD_BYTES_PER_CORE * available_cores()
 
 
 # Keys of the ``cluster`` section that make_client takes (the others: progress, pause-timeout).

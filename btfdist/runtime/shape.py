@@ -25,7 +25,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-__all__ = ["LOCAL_WORKERS", "ClusterShape", "THREAD_BYTES_PER_CORE", "THREAD_MEMORY_FRACTION", "local_shape"]
+__all__ = ["LOCAL_WORKERS", "ClusterShape", "THREAD_BYTES_PER_CORE", "THREAD_MEMORY_FRACTION", "local_shape",
+           "small_for_threads"]
 
 #: Raw data per core up to which a local cluster is one in-process worker of threads.
 THREAD_BYTES_PER_CORE = 1 << 30
@@ -65,6 +66,24 @@ class ClusterShape:
             ``kind`` ("local threads" or "local processes") and the fields.
         """
         return {"kind": "local processes" if self.processes else "local threads", **asdict(self)}
+
+
+def small_for_threads(data_bytes: int | None, cores: int) -> bool:
+    """Whether ``data_bytes`` of raw data is at most :data:`THREAD_BYTES_PER_CORE` per core of ``cores``: the
+    size part of the rule that gives a run in-process threads (and, under ``cluster.dashboard: auto``, no
+    dashboard: a run of seconds).
+
+    Parameters
+    ----------
+    data_bytes : int or None
+        None (not known) is never small.
+    cores : int
+
+    Returns
+    -------
+    bool
+    """
+    return data_bytes is not None and data_bytes <= THREAD_BYTES_PER_CORE * cores
 
 
 def _gib(nbytes: float) -> str:
@@ -123,8 +142,7 @@ def local_shape(*, data_bytes: int | None, cores: int, memory: float | None, mod
         return processes(f"{workers} workers asked for")
     if data_bytes is None:
         return processes("the data size is not known")
-    per_core = THREAD_BYTES_PER_CORE * cores
-    if data_bytes > per_core:
+    if not small_for_threads(data_bytes, cores):
         return processes(f"{_gib(data_bytes)} of data is more than {_gib(THREAD_BYTES_PER_CORE)} per core "
                          f"x {cores} cores")
     if memory is not None and data_bytes > THREAD_MEMORY_FRACTION * memory:

@@ -143,31 +143,27 @@ def test_graph_passes_equal_in_memory_block_pca(rng):
     np.testing.assert_allclose(root.mean, M.mean(axis=1), rtol=tol(np.float64, 16))
 
 
-def test_nan_is_named_by_view_light_channel_and_texel(rng):
-    M, _ = make_cube(rng)
-    cube_np = M.reshape(30, 12, 10).copy()
-    cube_np[17, 7, 3] = np.nan  # row 17 = view 1, light 0, channel 2 for row_shape (2, 5, 3)
-    cube = da.from_array(cube_np, chunks=(30, 3, 10))
+@pytest.mark.parametrize("dtype, m, row_shape, bad, message", [
+    # float64: the separate scan; row 17 = view 1, light 0, channel 2 for row_shape (2, 5, 3)
+    (np.float64, 30, (2, 5, 3), [(17, 7, 3, np.nan)],
+     r"contains 1 non-finite value\(s\); the first is NaN at view 1, light 0, channel 2, texel y=7, x=3"),
+    # float32: checked in the centring's sweep (linalg.empca.centre_rows), a slab of rows at a time: a NaN in
+    # row 70 (view 2, light 4, channel 0 for (4, 5, 5)) and an Inf in row 90, past the first slab, both counted
+    (np.float32, 100, (4, 5, 5), [(70, 7, 3, np.nan), (90, 8, 1, np.inf)],
+     r"contains 2 non-finite value\(s\); the first is NaN at view 2, light 4, channel 0, texel y=7, x=3"),
+], ids=["float64", "float32-past-the-first-slab"])
+def test_nan_is_named_by_view_light_channel_and_texel(rng, monkeypatch, dtype, m, row_shape, bad, message):
+    from btfdist.linalg import empca
+
+    monkeypatch.setattr(empca, "SLAB_BYTES", 32 * 8 * 30)   # slabs of 32 rows of the 30-texel blocks
+    cube_np = rng.uniform(0.1, 1.0, (m, 12, 10)).astype(dtype)
+    for row, y, x, value in bad:
+        cube_np[row, y, x] = value
+    cube = da.from_array(cube_np, chunks=(m, 3, 10))
     blocks = plan_blocks(cube.chunks[1], cube.chunks[2], 30)
     with dask.config.set(scheduler="sync"), pytest.raises(
-            ValueError, match=r"block 2 \(y 6:9, x 0:10\) contains 1 non-finite value\(s\); the first is NaN at "
-                              r"view 1, light 0, channel 2, texel y=7, x=3"):
-        build_fit(cube, blocks, (2, 5, 3), k=3, dtype=np.float64, oversample=0, iters=15).compute()
-
-
-def test_nan_past_the_first_slab_of_a_float32_block_is_counted_and_named(rng):
-    """float32 blocks are checked in the centring's sweep (linalg.empca.centre_rows), 32 rows a slab: a NaN in
-    row 70 and an Inf in row 90 of a 100-row block are both counted and the NaN named, as the separate check
-    named them."""
-    cube_np = rng.uniform(0.1, 1.0, (100, 12, 10)).astype(np.float32)
-    cube_np[70, 7, 3] = np.nan   # row 70 = view 2, light 4, channel 0 for row_shape (4, 5, 5)
-    cube_np[90, 8, 1] = np.inf
-    cube = da.from_array(cube_np, chunks=(100, 3, 10))
-    blocks = plan_blocks(cube.chunks[1], cube.chunks[2], 30)
-    with dask.config.set(scheduler="sync"), pytest.raises(
-            ValueError, match=r"block 2 \(y 6:9, x 0:10\) contains 2 non-finite value\(s\); the first is NaN at "
-                              r"view 2, light 4, channel 0, texel y=7, x=3"):
-        build_fit(cube, blocks, (4, 5, 5), k=3, dtype=np.float32, oversample=0, iters=2).compute()
+            ValueError, match=r"block 2 \(y 6:9, x 0:10\) " + message):
+        build_fit(cube, blocks, row_shape, k=3, dtype=dtype, oversample=0, iters=2).compute()
 
 
 @pytest.mark.parametrize("to_disk", [True, False])
