@@ -105,8 +105,8 @@ def _peak_rss():
 @pytest.mark.slow
 @pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="peak RSS read from /proc (Linux)")
 def test_out_of_core_store_four_times_a_workers_memory(tmp_path):
-    limit = 600 * 2**20
-    m, ny, nx = 600, 1664, 640          # 600 x 1064960 float32 = 2.56 GB: 4.07 times one worker's limit
+    limit = 400 * 2**20
+    m, ny, nx = 600, 1104, 640          # 600 x 706560 float32 = 1.70 GB: 4.04 times one worker's limit
     rank = 8
     rng = np.random.default_rng(5)
     basis = np.linalg.qr(rng.standard_normal((m, rank)))[0] * np.logspace(1, 0, rank)

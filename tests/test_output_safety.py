@@ -313,7 +313,8 @@ def _start_compress(raw: Path, out: Path) -> subprocess.Popen:
     # Its own session: a signal to its process group reaches the CLI and its LocalCluster, nothing else.
     # Worker processes (a store this small would get in-process threads): the signals must not reach them.
     return subprocess.Popen([str(BIN), "compress", str(raw), str(out), "-k", "2", "--iters", "1", "--workers", "1",
-                             "--threads-per-worker", "1", "--block-cols", "64", "--local-workers", "processes"],
+                             "--threads-per-worker", "1", "--block-cols", "64", "--local-workers", "processes",
+                             "--dashboard", "off"],   # bokeh's second of import is not what these runs test
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 

@@ -124,7 +124,9 @@ def test_a_run_refused_for_its_memory_limit_leaves_no_checkpoint(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["out.zarr", "raw.zarr"]
 
 
-SLOW = ["-k", "4", "--iters", "40000", "--tol", "0"]   # seconds per block of 80 texels
+# About 3.5 s per block of 80 texels here (1.2 s per 4000 iterations, one core): long enough for three
+# refusals while the first run holds its second block, short enough that its interrupt does not wait long.
+SLOW = ["-k", "4", "--iters", "12000", "--tol", "0"]
 
 
 def _slow_compress(raw, out, tmp_path, *extra):
