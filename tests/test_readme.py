@@ -31,9 +31,9 @@ def test_the_readme_example_runs_as_a_script(tmp_path):
 
 
 def test_a_script_without_the_main_guard_fails_fast_and_says_why(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "btfdist.cli", "synth", str(tmp_path / "raw.zarr"), "--size", "8"],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
+    from btfdist.synth.materials import write_synthetic
+
+    write_synthetic(tmp_path / "raw.zarr", size=8)   # what `btfdist synth --size 8` writes; the script is the point
     script = tmp_path / "unguarded.py"
     script.write_text(textwrap.dedent("""\
         import btfdist
