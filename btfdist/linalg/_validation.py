@@ -100,8 +100,6 @@ def check_iters(iters) -> int:
     return int(iters)
 
 
-
-
 def check_solver(solver) -> str:
     """Return ``solver`` after checking it is one of :data:`SOLVERS`."""
     if solver not in SOLVERS:
