@@ -81,14 +81,31 @@ def targets(rows, stores) -> list[str]:
                          f"{default['seconds']:.2f} s: ratio {ip['seconds'] / default['seconds']:.2f} (target <= 1.2): "
                          f"{verdict(ip['seconds'] <= 1.2 * default['seconds'])}")
         rs = _median(rows, s, "sklearn randomized_svd n_iter=4")
-        for name in ("block_pca fast", "block_pca default"):
-            bp = _median(rows, s, name)
+        presets = {name: _median(rows, s, name) for name in IN_MEMORY_PRESETS}
+        for name, bp in presets.items():
             if rs and bp:
                 lines.append(f"- {s}: {name} in memory {bp['seconds']:.2f} s at {bp['excess']:+.3f} % against "
                              f"randomized_svd n_iter=4 {rs['seconds']:.2f} s at {rs['excess']:+.3f} %: ratio "
                              f"{bp['seconds'] / rs['seconds']:.2f} (target <= 2 at no more error): "
-                             f"{verdict(bp['seconds'] <= 2 * rs['seconds'] and bp['excess'] <= rs['excess'] + 0.005)}")
+                             f"{verdict(bp['seconds'] <= 2 * rs['seconds'] and bp['excess'] <= rs['excess'] + EQUAL_ERROR)}")
+        # "At equal error": the fastest preset whose error is the peer's or less, the comparison a user makes.
+        equal = sorted((bp["seconds"], name) for name, bp in presets.items()
+                       if rs and bp and bp["excess"] <= rs["excess"] + EQUAL_ERROR)
+        if rs and any(presets.values()):
+            if equal:
+                sec, name = equal[0]
+                lines.append(f"- {s}: block_pca at randomized_svd n_iter=4's error or less: {name}, {sec:.2f} s, "
+                             f"ratio {sec / rs['seconds']:.2f} (target <= 2): {verdict(sec <= 2 * rs['seconds'])}")
+            else:
+                lines.append(f"- {s}: no block_pca preset reached randomized_svd n_iter=4's error "
+                             f"({rs['excess']:+.3f} %): NOT met")
     return lines
+
+
+#: The in-memory presets compared with scikit-learn's randomized_svd.
+IN_MEMORY_PRESETS = ("block_pca fast", "block_pca default", "block_pca exact")
+#: Percentage points of error excess that count as equal (the excess's own rounding in the tables is 0.001).
+EQUAL_ERROR = 0.005
 
 
 def write_main(rows, exact, stores, meta, stem):

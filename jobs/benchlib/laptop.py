@@ -433,7 +433,8 @@ def run(stores, workdir, repeats, log=print, skip=()):
                     lambda: sk_randomized(M, n_iter), note="load excluded")
             from btfdist.options import PRESETS
 
-            for name, options in (("block_pca default", {}), ("block_pca fast", PRESETS["fast"])):
+            for name, options in (("block_pca default", {}), ("block_pca fast", PRESETS["fast"]),
+                                  ("block_pca exact", PRESETS["exact"])):
                 add(name, "in memory, this process", rep, lambda: block_pca_memory(M, **options),
                     note="load excluded")
         M = None   # free it before the streamed peer
