@@ -261,7 +261,8 @@ def _passes(inputs, options, client, blocks, keep_plan, held, params, backend, d
     with stage("client: finish (S, V rotation, every prefix's error)"):
         final = finish_pca(root, basis, R_val, dtype, data_norm=math.sqrt(terms_val.data_sq))
         # Every prefix's error from W and each texel's residual (no data read), then the rank delivered.
-        choice = targets.rank_from_pass2(client, W, resid_val, final, terms_val, target, k_estimate, k)
+        choice = targets.rank_from_pass2(client, W, resid_val, final, terms_val, target, k_estimate, k,
+                                         in_memory=scratch is None)
     final = targets.truncate(final, choice.k)
     report = choice.report
     report["computed_in"] = "pass 2 (residual of the projection on U, per block)"

@@ -182,14 +182,15 @@ def truncate(final, k: int):
     return dataclasses.replace(final, U=final.U[:, :k], S=final.S[:k], rotation=final.rotation[:, :k])
 
 
-def rank_from_pass2(client, W, residual_sq, final, terms, target, k_estimate, k_cap) -> RankChoice:
+def rank_from_pass2(client, W, residual_sq, final, terms, target, k_estimate, k_cap, *,
+                    in_memory: bool = False) -> RankChoice:
     """Every prefix's exact ABRDF RMSE from pass 2's outputs (W and each texel's residual; no data read),
     then :func:`choose_rank`; warns with :class:`~btfdist.errors.TargetWarning` when it says so.
 
     Parameters
     ----------
     client : distributed.Client
-        Where the prefix errors are computed.
+        Where the prefix errors are computed when W is not in this process's memory.
     W : dask.array.Array of shape (ny, nx, k_project)
         Pass 2's projections.
     residual_sq : numpy.ndarray of shape (ny, nx)
@@ -204,12 +205,18 @@ def rank_from_pass2(client, W, residual_sq, final, terms, target, k_estimate, k_
         Pass 1's estimate.
     k_cap : int
         The run's k.
+    in_memory : bool, default False
+        W's chunks are NumPy arrays in this process (pass 2 brought them here): the same graph runs here,
+        synchronously, in the same order (the same sums to the bit), instead of sending W back to the
+        cluster: a round trip and a task per block (on 96 blocks 1.1 s against a few ms).
 
     Returns
     -------
     RankChoice
     """
     import warnings
+
+    import dask
 
     import dask.array as da
 
@@ -218,7 +225,8 @@ def rank_from_pass2(client, W, residual_sq, final, terms, target, k_estimate, k_
     S = np.asarray(final.S, dtype=np.float64)
     scaled = np.asarray(final.rotation, dtype=np.float64) * S[None, :]   # W @ scaled = V S in the final basis
     residual = da.from_array(np.asarray(residual_sq, dtype=np.float64), chunks=W.chunks[:2])
-    prefix_sum = client.compute(build_prefix_rmse(W, residual, scaled, terms.n_rows)).result()
+    prefix = build_prefix_rmse(W, residual, scaled, terms.n_rows)
+    prefix_sum = dask.compute(prefix, scheduler="sync")[0] if in_memory else client.compute(prefix).result()
     choice = choose_rank(terms, S, prefix_sum, target, k_estimate, k_cap)
     if choice.warning:
         warnings.warn(choice.warning, TargetWarning, stacklevel=3)

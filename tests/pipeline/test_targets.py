@@ -37,6 +37,17 @@ def test_target_rmse_delivers_the_smallest_rank_that_meets_it(client, raw, tmp_p
     assert np.allclose(U.T @ U, np.eye(rank), atol=tol(np.float64, rounding_factor(*M.shape)))
 
 
+def test_prefix_errors_are_the_same_whether_w_stays_in_memory_or_goes_to_the_scratch_store(client, raw, tmp_path):
+    # Without an output W comes to this process and the prefix errors are summed here (same graph, same order);
+    # with one, W goes to the scratch store and the cluster sums them. The same numbers to the bit.
+    _, path = raw
+    in_memory = btfdist.compress(path, None, k=6, client=client, dtype="float64", block_cols=48)
+    on_disk = btfdist.compress(path, tmp_path / "c.zarr", k=6, client=client, dtype="float64", block_cols=48)
+    assert in_memory.attrs["parameters"]["n_blocks"] > 1
+    assert in_memory.attrs["error_report"]["abrdf_rmse_prefix"] == on_disk.attrs["error_report"]["abrdf_rmse_prefix"]
+    np.testing.assert_array_equal(in_memory["V"].values, on_disk["V"].values)
+
+
 def test_energy_target(client, raw, tmp_path):
     M, path = raw
     _, captured = exact_rank_errors(M)
