@@ -88,10 +88,10 @@ def targets(rows, stores) -> list[str]:
                              f"randomized_svd n_iter=4 {rs['seconds']:.2f} s at {rs['excess']:+.3f} %: ratio "
                              f"{bp['seconds'] / rs['seconds']:.2f} (target <= 2 at no more error): "
                              f"{verdict(bp['seconds'] <= 2 * rs['seconds'] and bp['excess'] <= rs['excess'] + EQUAL_ERROR)}")
-        # "At equal error": the fastest preset whose error is the peer's or less, the comparison a user makes.
-        equal = sorted((bp["seconds"], name) for name, bp in presets.items()
-                       if rs and bp and bp["excess"] <= rs["excess"] + EQUAL_ERROR)
         if rs and any(presets.values()):
+            # "At equal error": the fastest preset whose error is the peer's or less, the comparison a user makes.
+            equal = sorted((bp["seconds"], name) for name, bp in presets.items()
+                           if bp and bp["excess"] <= rs["excess"] + EQUAL_ERROR)
             if equal:
                 sec, name = equal[0]
                 lines.append(f"- {s}: block_pca at randomized_svd n_iter=4's error or less: {name}, {sec:.2f} s, "
