@@ -203,6 +203,32 @@ def test_refused_output(case, tmp_path, rng):
     assert _snapshot(tmp_path) == before  # inputs, earlier outputs and foreign files untouched, nothing added
 
 
+def test_a_refusal_found_while_the_cluster_starts_points_to_no_log(tmp_path, rng):
+    """The input checks run while the cluster starts; what the start logs is not the refusal's cause.
+
+    Here the start logs for sure: the dashboard is asked for on a port this test holds. The refusal's line
+    carries no ``(log: ...)`` and no log file is kept (a CI run once failed on exactly that suffix).
+    """
+    from btfdist.runtime import runlog
+
+    raw = _raw(tmp_path, rng)
+    busy = socket.socket()
+    try:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        logs_before = set(os.listdir(runlog.LOG_FOLDER))
+        result = cli("compress", raw, raw, "-k", "2", "--workers", "1", "--overwrite", "--dashboard", "on",
+                     env={"BTFDIST_CLUSTER__DASHBOARD_ADDRESS": f"127.0.0.1:{port}"})
+    finally:
+        busy.close()
+    assert result.exit_code == 1, result.stderr
+    errors = error_lines(result.stderr)
+    assert errors == [f"error: refusing to write {raw}: it is the input {raw}"], result.stderr
+    assert result.stderr.strip().splitlines()[-1] == errors[0] and "Traceback" not in result.stderr
+    assert set(os.listdir(runlog.LOG_FOLDER)) == logs_before
+
+
 def test_overwrite_of_a_store_btfdist_wrote(tmp_path, rng):
     """The rule that refuses the rest still replaces btfdist's own store, and leaves nothing beside it."""
     store = tmp_path / "mine.zarr"

@@ -209,16 +209,22 @@ def start_client(config_file, verbose=False, *, data_bytes=None, meanwhile=None,
                 client = client_from_options(c, data_bytes)
         except BaseException:
             if job is not None:
-                job.result()   # an input error is the one to report
+                try:
+                    job.result()
+                except BaseException:   # an input error is the one to report
+                    _discard_run_log()
+                    raise
             raise
         if job is not None:
             try:
                 result = job.result()
             except BaseException:
                 close_client(client)
+                _discard_run_log()
                 raise
     except BaseException:
-        _RUN_LOG.__exit__(*sys.exc_info())
+        if _RUN_LOG is not None:
+            _RUN_LOG.__exit__(*sys.exc_info())
         raise
     try:
         _RUN_LOG.attach(client)
@@ -236,6 +242,18 @@ def start_client(config_file, verbose=False, *, data_bytes=None, meanwhile=None,
     elif c["dashboard"] == "auto" and getattr(client, "btfdist_cluster", None):
         click.echo("dashboard: not started for a run this small (--dashboard on starts it)", err=True)
     return (client, c["progress"]) if job is None else (client, c["progress"], result)
+
+
+def _discard_run_log():
+    """Close the run log as after a clean run (its file removed), and point no error line to it.
+
+    For an input error found while the cluster started: whatever the log holds by then came from the cluster's
+    start or close (a busy dashboard port, a slow close under load), not from the error being reported.
+    """
+    global _RUN_LOG
+    if _RUN_LOG is not None:
+        _RUN_LOG.__exit__(None, None, None)
+        _RUN_LOG = None
 
 
 class _Meanwhile:
