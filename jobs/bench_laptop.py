@@ -1,5 +1,6 @@
 """The laptop path (issue 20): btfdist default, --preset fast and exact against dask svd_compressed (q = 1, 2,
-4) on the same LocalCluster of 2 single-thread worker processes, an in-process client, the `btfdist compress`
+4) on the same LocalCluster of 2 single-thread worker processes (btfdist's default and fast also with the
+result left in memory, out=None, as the peer leaves its own), an in-process client, the `btfdist compress`
 command as a whole process, and scikit-learn randomized_svd and IncrementalPCA, on three stores (0.3 GB,
 1.3 GB and 2.4 GB, the last with 2 workers of 300 MiB: four times their memory); every row with its time,
 GB/s, error above the exact rank-32 fit and the machine's load before and after. Then a stage-by-stage
@@ -25,7 +26,7 @@ import tempfile
 import time
 from dataclasses import asdict
 
-from benchlib.laptop import K, exact_reference, load, machine, make_stores, profile, run
+from benchlib.laptop import IN_MEMORY_RESULT, K, exact_reference, load, machine, make_stores, profile, run
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "results")
 ALL = ("0.3GB", "1.3GB", "2.4GB-out-of-core")
@@ -67,6 +68,17 @@ def targets(rows, stores) -> list[str]:
         lines.append(f"- {s}: --preset fast {fast['seconds']:.2f} s at {fast['excess']:+.3f} %: time ratio "
                      f"{fast['seconds'] / peer['seconds']:.2f} (target <= 0.6), error target <= {peer['excess']:+.3f} %: "
                      f"{verdict(fast['seconds'] <= 0.6 * peer['seconds'] and fast['excess'] <= peer['excess'])}")
+        # The same two targets with btfdist's factors left in memory, where the peer leaves its own.
+        d_mem = _median(rows, s, IN_MEMORY_RESULT["btfdist default"], where)
+        f_mem = _median(rows, s, IN_MEMORY_RESULT["btfdist --preset fast"], where)
+        if d_mem and f_mem:
+            lines.append(f"- {s}: result in memory, as the peer's: default {d_mem['seconds']:.2f} s at "
+                         f"{d_mem['excess']:+.3f} % (time ratio {d_mem['seconds'] / peer['seconds']:.2f}, target <= 1 "
+                         f"at <= {tenth:.3f} %): "
+                         f"{verdict(d_mem['seconds'] <= peer['seconds'] and d_mem['excess'] <= tenth)}; --preset fast "
+                         f"{f_mem['seconds']:.2f} s at {f_mem['excess']:+.3f} % (time ratio "
+                         f"{f_mem['seconds'] / peer['seconds']:.2f}, target <= 0.6): "
+                         f"{verdict(f_mem['seconds'] <= 0.6 * peer['seconds'] and f_mem['excess'] <= peer['excess'])}")
         cli = _median(rows, s, "btfdist compress (CLI, whole process)")
         if cli:
             api = min(default["seconds"], (_median(rows, s, "btfdist default",

@@ -248,11 +248,17 @@ def factor_error(store: Store, mean, U, S, V) -> float:
 
 # ---- methods --------------------------------------------------------------------------------------------
 
+#: The rows of btfdist's runs that write no output store, as the peer's rows write none.
+IN_MEMORY_RESULT = {"btfdist default": "btfdist default, result in memory",
+                    "btfdist --preset fast": "btfdist --preset fast, result in memory"}
+
+
 def btfdist_api(store, client, out, **options):
+    """btfdist's API on the store: written to ``out``, or returned in memory where ``out`` is None."""
     from btfdist.api import compress
 
     t = time.perf_counter()
-    ds = compress(store.path, out, k=K, client=client, overwrite=True, **options)
+    ds = compress(store.path, out, k=K, client=client, overwrite=out is not None, **options)
     sec = time.perf_counter() - t
     k = ds.sizes["component"]
     factors = (ds["mean"].values, ds["U"].values.reshape(store.m, k), ds["S"].values, ds["V"].values)
@@ -406,6 +412,11 @@ def run(stores, workdir, repeats, log=print, skip=()):
                                       ("btfdist --preset exact", {"preset": "exact"})):
                     add(name, cluster_where, rep, lambda: btfdist_api(store, client, out, **options), client,
                         "API, warm cluster")
+                # The peer's factors end in this process's memory; so do these (no output store written).
+                for name, options in ((IN_MEMORY_RESULT["btfdist default"], {}),
+                                      (IN_MEMORY_RESULT["btfdist --preset fast"], {"preset": "fast"})):
+                    add(name, cluster_where, rep, lambda: btfdist_api(store, client, None, **options), client,
+                        "API, warm cluster, out=None")
         with LocalCluster(n_workers=WORKERS, threads_per_worker=THREADS, processes=True, memory_limit=memory,
                           dashboard_address=None) as cluster, Client(cluster) as client:
             try:
