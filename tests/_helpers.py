@@ -21,6 +21,9 @@ import xarray as xr
 
 #: The real console script of this environment (the one users run).
 BIN = Path(sys.executable).with_name("btfdist")
+#: The same command with pass 2's projections always in the scratch store beside the output
+#: (tests/_btfdist_w_scratch.py).
+BIN_W_SCRATCH = [sys.executable, str(Path(__file__).with_name("_btfdist_w_scratch.py"))]
 #: The ``dask`` command of this environment (``dask scheduler``, ``dask worker``).
 DASK = Path(sys.executable).with_name("dask")
 
@@ -56,13 +59,15 @@ def all_hidden(folder) -> list[str]:
     return sorted(str(p.relative_to(folder)) for p in folder.rglob(".*"))
 
 
-def run_cli(*args, timeout: float = 240, **kwargs) -> subprocess.CompletedProcess:
+def run_cli(*args, timeout: float = 240, w_scratch: bool = False, **kwargs) -> subprocess.CompletedProcess:
     """Run the real ``btfdist`` console script in a subprocess; text output captured.
 
     For tests where the process is the point: signals, kills, the console entry point itself, workers in
     another working directory, TLS, a lost scheduler, resource limits. Everything else runs :func:`cli`.
+    ``w_scratch`` runs :data:`BIN_W_SCRATCH` instead.
     """
-    return subprocess.run([str(BIN), *map(str, args)], capture_output=True, text=True, timeout=timeout, **kwargs)
+    command = BIN_W_SCRATCH if w_scratch else [str(BIN)]
+    return subprocess.run([*command, *map(str, args)], capture_output=True, text=True, timeout=timeout, **kwargs)
 
 
 def cli(*args, env=None):

@@ -27,7 +27,7 @@ import psutil
 import pytest
 import xarray as xr
 import zarr
-from _helpers import (BIN, all_hidden, cli, compressed_dataset, error_lines, hidden_siblings, raw_dataset,
+from _helpers import (BIN_W_SCRATCH, all_hidden, cli, compressed_dataset, error_lines, hidden_siblings, raw_dataset,
                       run_cli, tree_hash)
 
 from btfdist.io.compressed import write_compressed
@@ -338,8 +338,8 @@ def long_raw(tmp_path_factory):
 def _start_compress(raw: Path, out: Path) -> subprocess.Popen:
     # Its own session: a signal to its process group reaches the CLI and its LocalCluster, nothing else.
     # Worker processes (a store this small would get in-process threads): the signals must not reach them.
-    return subprocess.Popen([str(BIN), "compress", str(raw), str(out), "-k", "2", "--iters", "1", "--workers", "1",
-                             "--threads-per-worker", "1", "--block-cols", "64", "--local-workers", "processes",
+    return subprocess.Popen([*BIN_W_SCRATCH, "compress", str(raw), str(out), "-k", "2", "--iters", "1", "--workers",
+                             "1", "--threads-per-worker", "1", "--block-cols", "64", "--local-workers", "processes",
                              "--dashboard", "off"],   # bokeh's second of import is not what these runs test
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
 
@@ -504,7 +504,7 @@ def test_full_disk_in_pass_2(tmp_path, rng):
     out = tmp_path / "out.zarr"
     # (--oversample 0: pass 1's checkpoint file, ~18 KB, fits the limit; W's 32 KB chunk does not)
     result = run_cli("compress", raw, out, "-k", "8", "--iters", "1", "--oversample", "0", "--workers", "1",
-                     preexec_fn=_file_size_limit(24 * 1024))
+                     preexec_fn=_file_size_limit(24 * 1024), w_scratch=True)
     assert result.returncode == 1, result.stderr
     errors = error_lines(result.stderr)
     assert len(errors) == 1 and result.stderr.strip().splitlines()[-1] == errors[0]

@@ -13,7 +13,7 @@ from ..io.compressed import check_written_v, write_compressed
 from ..io.output import Scratch
 from ..model.compressed import KIND_PCA, build_compressed
 from ..pipeline.evaluate import evaluate_pca
-from ..pipeline.pca import run_pca
+from ..pipeline.pca import run_pca, w_in_memory
 from ..pipeline.record import output_attrs
 from ..profiling import stage
 from ..runtime.checkpoint import DiscardOnBadInput
@@ -81,7 +81,9 @@ def run(inputs, options, client, *, progress: bool = False, pause_timeout=None) 
         The compressed BTF: in memory without an output, else opened lazily from it.
     """
     out = inputs.out
-    scratch = None if out is None else Scratch(out, "W.zarr")  # marked: a killed run's is cleaned up later
+    _, ny, nx = inputs.cube.shape
+    keep_w = out is None or w_in_memory(ny * nx, options.k, options.dtype)
+    scratch = None if keep_w else Scratch(out, "W.zarr")  # marked: a killed run's is cleaned up later
     with DiscardOnBadInput() as guard:
         try:
             fac = run_pca(inputs, options, client, progress=progress, pause_timeout=pause_timeout,

@@ -26,7 +26,39 @@ from ..runtime.writes import stop_futures
 from ..runtime.resources import keep_fraction, worker_resources
 from . import targets
 
-__all__ = ["Factorization", "run_pca"]
+__all__ = ["W_IN_MEMORY_BYTES", "Factorization", "run_pca", "w_in_memory"]
+
+#: Pass 2's projections W (texels x k) of at most this many bytes come to this process even when the run
+#: writes an output; larger ones go to a scratch store beside it, written and read by the workers. On the
+#: laptop benchmark's stores (2 worker processes, interleaved, medians) the scratch store cost 0.09 s of
+#: 2.26 s on 0.3 GB (W 0.5 MiB, 8 rounds) and 0.23 s of 6.20 s on 1.3 GB (W 2 MiB, 4 rounds); the seed's GPU
+#: job (262144 texels x 120, 126 MB) keeps its scratch store.
+W_IN_MEMORY_BYTES = 64 * 2**20
+
+
+def w_in_memory(n_texels: int, k: int, dtype) -> bool:
+    """Whether pass 2's projections W (``n_texels`` x ``k`` of ``dtype``) stay in this process's memory.
+
+    Parameters
+    ----------
+    n_texels : int
+        Columns of the matrix (after any crop).
+    k : int
+        Components asked for (a rank target projects on at most this many).
+    dtype : numpy dtype
+        The compute dtype.
+
+    Returns
+    -------
+    bool
+        True where W takes at most :data:`W_IN_MEMORY_BYTES`.
+
+    Examples
+    --------
+    >>> w_in_memory(4096, 32, "float32"), w_in_memory(262144, 120, "float32")
+    (True, False)
+    """
+    return n_texels * k * np.dtype(dtype).itemsize <= W_IN_MEMORY_BYTES
 
 
 
@@ -118,7 +150,8 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     pause_timeout : float, optional
         ``cluster.pause-timeout``: fail once every worker stayed paused on memory this long.
     scratch : btfdist.io.output.Scratch, optional
-        Where pass 2's projections go (else into this process's memory).
+        Where pass 2's projections go (else into this process's memory; :func:`w_in_memory` is the rule
+        the "pca" method chooses by). Recorded as ``parameters.projections_in``.
     guard : btfdist.runtime.checkpoint.DiscardOnBadInput, optional
         The caller's guard around the whole run (and its write), told of the checkpoint; else one of its own.
 
@@ -182,7 +215,8 @@ def run_pca(inputs, options, client, *, progress: bool = False, pause_timeout: f
     params = {**options.parameters(), "block_cols": block_cols, "n_blocks": len(blocks),
               "largest_block_cols": largest, "backend": backend,
               "reader": "chunks" if store is not None else "zarr", "one_read": keep_plan.record(),
-              "gpu_setup": gpu_setup, "blas_threads": blas_threads, "cluster": cluster_record(client, res)}
+              "gpu_setup": gpu_setup, "blas_threads": blas_threads, "cluster": cluster_record(client, res),
+              "projections_in": "memory" if scratch is None else "scratch store"}
     run = dict(n_blocks=len(blocks), block_bytes=n * m * cube.dtype.itemsize / len(blocks), show=progress,
                pause_timeout=pause_timeout)
 
@@ -252,7 +286,7 @@ def _passes(inputs, options, client, blocks, keep_plan, held, params, backend, d
         # persisted W could release the project results before a second compute asks for them).
         (W_val, R_val, terms_val, resid_val), t_proj = _progress.compute(
             client, [W, R, terms, resid], label="pass 2", prefix="project", **run)
-        W = da.from_array(W_val, chunks=W.chunks)
+        W = da.from_array(W_val, chunks=_w_tile(cube, W_val.shape[2]))   # as the scratch store's, for V's write
     else:
         w_write = _scratch_writer(W, scratch.path, cube)
         (_, R_val, terms_val, resid_val), t_proj = _progress.compute(
@@ -355,6 +389,11 @@ def _prepare_gpus(client, options):
             "errors": sorted({e for w in warm for e in w.get("errors", {}).values()})}
 
 
+def _w_tile(cube, k: int) -> tuple[int, int, int]:
+    """W's chunks, in memory and in the scratch store: the store's tiles (V is written with them)."""
+    return int(cube.chunks[1][0]), int(cube.chunks[2][0]), int(k)
+
+
 def _scratch_writer(W, path, cube):
     """A delayed write of W into a scratch Zarr array chunked like the store's tiles.
 
@@ -364,7 +403,7 @@ def _scratch_writer(W, path, cube):
     """
     import zarr
 
-    tile = (int(cube.chunks[1][0]), int(cube.chunks[2][0]), int(W.shape[2]))
+    tile = _w_tile(cube, W.shape[2])
     target = zarr.create_array(str(path), shape=W.shape, chunks=tile, dtype=W.dtype, compressors=None,
                                zarr_format=3)
     return da.store(W, target, lock=False, compute=False)

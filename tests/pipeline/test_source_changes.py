@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
-from _helpers import BIN, assert_one_error_line, env_with, hidden_siblings, low_rank_btf, run_cli, tree_hash
+from _helpers import (BIN_W_SCRATCH, assert_one_error_line, env_with, hidden_siblings, low_rank_btf, run_cli,
+                      tree_hash)
 
 from btfdist.io.stores import write_btf
 from btfdist.model.layout import make_dataset
@@ -45,7 +46,7 @@ SLOW = ["-k", "4", "--iters", "5000", "--tol", "0", "--block-cols", "80", "--wor
 
 
 def _start(raw, out, tmp_path, *extra):
-    return subprocess.Popen([str(BIN), "compress", str(raw), str(out), *SLOW, *extra], stdout=subprocess.PIPE,
+    return subprocess.Popen([*BIN_W_SCRATCH, "compress", str(raw), str(out), *SLOW, *extra], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=_env(tmp_path), start_new_session=True)
 
 
@@ -96,8 +97,8 @@ def long_raw(tmp_path_factory):
 def test_an_input_rewritten_in_pass_2_fails_the_run(tmp_path, long_raw):
     raw = write_btf(long_raw, tmp_path / "raw.zarr", tile=(1, 64))
     out = tmp_path / "out.zarr"
-    proc = subprocess.Popen([str(BIN), "compress", str(raw), str(out), "-k", "2", "--iters", "1", "--workers", "1",
-                             "--threads-per-worker", "1", "--block-cols", "64"], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([*BIN_W_SCRATCH, "compress", str(raw), str(out), "-k", "2", "--iters", "1", "--workers",
+                             "1", "--threads-per-worker", "1", "--block-cols", "64"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=_env(tmp_path), start_new_session=True)
     try:
         def in_pass_2():

@@ -3,6 +3,7 @@ delivers the smallest rank that meets it (or says by how much it missed), and ba
 work."""
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -37,15 +38,34 @@ def test_target_rmse_delivers_the_smallest_rank_that_meets_it(client, raw, tmp_p
     assert np.allclose(U.T @ U, np.eye(rank), atol=tol(np.float64, rounding_factor(*M.shape)))
 
 
-def test_prefix_errors_are_the_same_whether_w_stays_in_memory_or_goes_to_the_scratch_store(client, raw, tmp_path):
-    # Without an output W comes to this process and the prefix errors are summed here (same graph, same order);
-    # with one, W goes to the scratch store and the cluster sums them. The same numbers to the bit.
+def test_prefix_errors_are_the_same_whether_w_stays_in_memory_or_goes_to_the_scratch_store(client, raw, tmp_path,
+                                                                                           monkeypatch):
+    # W at most W_IN_MEMORY_BYTES comes to this process, output or not, and the prefix errors are summed here
+    # (same graph, same order); a larger one goes to the scratch store and the cluster sums them. The same
+    # numbers to the bit; the attrs say which it was.
+    import btfdist.pipeline.pca
+
     _, path = raw
-    in_memory = btfdist.compress(path, None, k=6, client=client, dtype="float64", block_cols=48)
-    on_disk = btfdist.compress(path, tmp_path / "c.zarr", k=6, client=client, dtype="float64", block_cols=48)
-    assert in_memory.attrs["parameters"]["n_blocks"] > 1
-    assert in_memory.attrs["error_report"]["abrdf_rmse_prefix"] == on_disk.attrs["error_report"]["abrdf_rmse_prefix"]
-    np.testing.assert_array_equal(in_memory["V"].values, on_disk["V"].values)
+    options = dict(k=6, client=client, dtype="float64", block_cols=48)
+    no_output = btfdist.compress(path, None, **options)
+    written = btfdist.compress(path, tmp_path / "a.zarr", **options)
+    monkeypatch.setattr(btfdist.pipeline.pca, "W_IN_MEMORY_BYTES", -1)
+    on_disk = btfdist.compress(path, tmp_path / "b.zarr", **options)
+    assert no_output.attrs["parameters"]["n_blocks"] > 1
+    assert [ds.attrs["parameters"]["projections_in"] for ds in (no_output, written, on_disk)] == \
+        ["memory", "memory", "scratch store"]
+    for ds in (written, on_disk):
+        assert ds.attrs["error_report"]["abrdf_rmse_prefix"] == no_output.attrs["error_report"]["abrdf_rmse_prefix"]
+        np.testing.assert_array_equal(ds["V"].values, no_output["V"].values)
+    assert sorted(os.listdir(tmp_path)) == ["a.zarr", "b.zarr"]   # no scratch folder left by either
+
+
+def test_the_rule_for_w_in_memory_is_its_bytes():
+    from btfdist.pipeline.pca import W_IN_MEMORY_BYTES, w_in_memory
+
+    texels = W_IN_MEMORY_BYTES // (120 * 4)
+    assert w_in_memory(texels, 120, "float32") and not w_in_memory(texels + 1, 120, "float32")
+    assert not w_in_memory(texels, 120, "float64")
 
 
 def test_energy_target(client, raw, tmp_path):

@@ -17,7 +17,9 @@ PREFIXES = {"read-block", "empca-block", "merge-one", "merge-two", "merge-three"
             "global-mean", "project", "w", "r", "terms", "res", "r-merge-one", "r-merge-two", "error-terms",
             "residual-map", "rotate-v", "checkpoint-block", "checkpoint-merge", "node",
             # the finish: W from the scratch store into V, the prefix errors
-            "array", "from-zarr", "original-from-zarr", "store-map", "prefix_task", "finalize-hlgfinalizecompute"}
+            "array", "from-zarr", "original-from-zarr", "store-map", "prefix_task", "finalize-hlgfinalizecompute",
+            # W kept in this process (btfdist.pipeline.pca.W_IN_MEMORY_BYTES): its tiles sent to V's rotation
+            "concatenate"}
 
 
 def test_an_eigenspace_weighs_its_arrays():
