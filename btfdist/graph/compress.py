@@ -58,17 +58,19 @@ def _load(data, block: Block, backend: str, dtype):
     fresh buffer it may overwrite, not a view of the caller's array).
 
     ``data`` is a :class:`~btfdist.io.chunks.ChunkStore` (read here), dask's (m, by, bx) slice of the cube,
-    or a block kept in the worker's memory by a ``read-block`` task (:func:`build_reads`): an (m, s) matrix
-    already in ``dtype`` on the device, which other tasks read too, so it is never owned.
+    or a block kept in the worker's memory by a ``read-block`` task (:func:`build_reads`): a
+    :class:`KeptBlock` whose (m, s) matrix is already in ``dtype`` on the device; other tasks read it too, so
+    it is never owned (pass 1 centres it in place through the holder, :func:`_eigenspace`).
     """
     if hasattr(data, "read_block"):   # a ChunkStore, or a CroppedStore over one
         matrix = data.read_block(block.y, block.x, device=backend == "cupy")
         return matrix.astype(dtype, copy=False), True
-    if getattr(data, "ndim", None) == 2:   # kept by read-block: the same matrix pass 2 projects
-        if (backend == "cupy") != is_cupy(data) or data.dtype != dtype:
-            raise TypeError(f"{block.label()}: a kept block of {type(data).__module__} {data.dtype}, expected "
+    if isinstance(data, KeptBlock):   # kept by read-block: the same matrix pass 2 projects
+        matrix = data.matrix
+        if (backend == "cupy") != is_cupy(matrix) or matrix.dtype != dtype:
+            raise TypeError(f"{block.label()}: a kept block of {type(matrix).__module__} {matrix.dtype}, expected "
                             f"{backend} {np.dtype(dtype)}")
-        return data, False
+        return matrix, False
     source = data.reshape(data.shape[0], -1)
     block_matrix = np.ascontiguousarray(source, dtype=dtype)
     if backend == "cupy":
@@ -80,18 +82,21 @@ def _load(data, block: Block, backend: str, dtype):
 
 def _reading(data):
     """The "read block" stage, except for a block kept in memory (nothing is read)."""
-    return contextlib.nullcontext() if getattr(data, "ndim", None) == 2 else stage("read block")
+    return contextlib.nullcontext() if isinstance(data, KeptBlock) else stage("read block")
 
 
 def _read_task(data, block, backend, dtype):
     with stage("read block", device=backend == "cupy"):
-        return _load(data, block, backend, dtype)[0]
+        matrix, owned = _load(data, block, backend, dtype)
+        # Pass 1 may centre a kept block in place: never a view of an array dask holds for other tasks.
+        return KeptBlock(matrix if owned else matrix.copy())
 
 
 def build_reads(cube, blocks: list[Block], *, backend: str = "numpy", dtype=np.float32,
                 store: ChunkStore | None = None) -> dict:
-    """One ``read-block`` task per block whose result, the block as an (m, s) matrix of ``dtype`` on the
-    backend's device, stays in its worker's memory: pass 1 and pass 2 both use it (one read of the store).
+    """One ``read-block`` task per block whose result, a :class:`KeptBlock` holding the block as an (m, s)
+    matrix of ``dtype`` on the backend's device, stays in its worker's memory: pass 1 and pass 2 both use it
+    (one read of the store).
 
     Parameters
     ----------
@@ -217,10 +222,17 @@ def _eigenspace(data, block, row_shape, k, iters, seed, backend, dtype, tf32, ov
     device = backend == "cupy"
     timer = partial(stage, device=device)
     if not coordinates and takes_row_sweeps(matrix):
-        # Checks, mean and energy in the centring's one sweep (linalg.empca.centre_rows).
+        # Checks, mean and energy in the centring's one sweep (linalg.empca.centre_rows); a kept block is
+        # centred in place, once, and pass 2 measures it so (KeptBlock).
         with stage("centre"):
-            centred = matrix if owned else np.empty_like(matrix)
-            moments = centre_rows(matrix, out=centred, limit=magnitude_limit(matrix.dtype, matrix.shape[0]))
+            kept = isinstance(data, KeptBlock)
+            if kept and data.moments is not None:
+                centred, moments = matrix, data.moments
+            else:
+                centred = matrix if owned or kept else np.empty_like(matrix)
+                moments = centre_rows(matrix, out=centred, limit=magnitude_limit(matrix.dtype, matrix.shape[0]))
+                if kept:
+                    data.moments = moments   # also when it stopped: pass 2 refuses a half-centred block
             if moments.stopped == "non-finite":   # the slabs before the first bad one are finite, centred or not
                 check_block_finite(matrix, block, row_shape)
             check_block_magnitude(moments.peak, matrix.dtype, matrix.shape[0], block)
@@ -243,6 +255,44 @@ def _eigenspace(data, block, row_shape, k, iters, seed, backend, dtype, tf32, ov
         centred = matrix if owned else matrix - space.mean.astype(matrix.dtype)[:, None]
         column_sq = column_sums_of_squares(centred, 2 * peak)   # centred values: at most twice the peak
         return space, (_to_host(space), to_numpy(coords), to_numpy(column_sq), data_sq, peak)
+
+
+class KeptBlock:
+    """A block a ``read-block`` task keeps in its worker's memory for both passes (one read), and what pass 1
+    made of it.
+
+    A C-ordered float32 host block is centred in place by its pass-1 task (a centred copy is a fresh
+    block-sized allocation, whose first-touch page faults cost more than the centring itself); ``moments``
+    then says so, and pass 2 measures the centred values (:func:`btfdist.linalg.project_and_measure`'s
+    ``centred``), which is what it makes of a block read again. Other blocks (CuPy, float64) stay as read.
+    A task that finds ``moments`` set never centres again, so a task run twice cannot centre twice.
+
+    Parameters
+    ----------
+    matrix : array of shape (m, s)
+        The block in the compute dtype on the backend's device.
+    """
+
+    __slots__ = ("matrix", "moments")
+
+    def __init__(self, matrix):
+        self.matrix = matrix
+        self.moments = None
+
+    def __reduce__(self):   # sent to another worker: the matrix and what pass 1 made of it
+        return _rebuild_kept, (self.matrix, self.moments)
+
+
+def _rebuild_kept(matrix, moments):
+    block = KeptBlock(matrix)
+    block.moments = moments
+    return block
+
+
+@sizeof.register(KeptBlock)
+def _sizeof_kept(block) -> int:
+    """The matrix's bytes: what the worker's memory accounting must see of a kept block."""
+    return int(getattr(block.matrix, "nbytes", 0)) + 64
 
 
 def _space_of(output):
@@ -394,7 +444,8 @@ def build_fit(cube, blocks: list[Block], row_shape, *, k: int, iters: int = defa
         (the tree merge order and V by projection only: a one-pass run keeps block coordinates in memory).
     kept : dict of int to distributed.Future, optional
         Blocks already read into the workers' memory (:func:`build_reads`), by block index: their tasks
-        take the kept matrix (and leave it as it is for pass 2) instead of reading the store.
+        take the kept matrix instead of reading the store (a float32 host block is centred in place, once:
+        :class:`KeptBlock`).
     blas_threads : int, optional
         BLAS threads of every task (:func:`btfdist.linalg.threads.limit_blas`): its share of its host's cores.
         None leaves the workers' setting as it is.
@@ -461,9 +512,10 @@ def _project(data, block, mean, U, backend, dtype, tf32, residuals):
     with _reading(data):
         m, _ = _load(data, block, backend, dtype)
     xp = namespace(m)
+    centred = data.moments if isinstance(data, KeptBlock) else None   # centred in place by pass 1
     with stage("projection", device=backend == "cupy"):
         W, terms, resid = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index,
-                                              return_residuals=True)
+                                              return_residuals=True, centred=centred)
         R = r_factor(W)
     shape = (block.y.stop - block.y.start, block.x.stop - block.x.start, W.shape[1])
     with stage("W to host"):

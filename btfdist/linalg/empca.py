@@ -239,6 +239,41 @@ class RowMoments:
     stopped: str | None = None
 
 
+def slab_sums(rows, wide):
+    """Copy a float32 slab of rows into the float64 buffer ``wide`` (exactly) and return its row sums.
+
+    With :func:`centre_slab`, the arithmetic of :func:`centre_rows`, shared by pass 2 so that a block it
+    centres again from the store is bit for bit the block pass 1 centred.
+
+    Parameters
+    ----------
+    rows : numpy.ndarray of shape (r, s), float32
+    wide : numpy.ndarray of shape (r, s), float64
+
+    Returns
+    -------
+    numpy.ndarray of shape (r,), float64
+    """
+    np.copyto(wide, rows)
+    return wide.sum(axis=1)
+
+
+def centre_slab(wide, sums, mu):
+    """Centre the float64 slab ``wide`` about its row means ``sums / s``, written into ``mu``.
+
+    Parameters
+    ----------
+    wide : numpy.ndarray of shape (r, s), float64
+        Changed in place.
+    sums : numpy.ndarray of shape (r,)
+        Its row sums (:func:`slab_sums`).
+    mu : numpy.ndarray of shape (r,), float64
+        Receives the row means.
+    """
+    np.divide(sums, wide.shape[1], out=mu)
+    wide -= mu[:, None]
+
+
 def centre_rows(block, out=None, limit: float = math.inf) -> RowMoments:
     """Centre a C-ordered float32 host block about its row means, in one sweep of slabs of rows
     (:func:`slab_rows`).
@@ -285,16 +320,13 @@ def centre_rows(block, out=None, limit: float = math.inf) -> RowMoments:
         rows = block[i:i + step]
         w = wide[:rows.shape[0]]
         slab_peak = max(abs(float(rows.max())), abs(float(rows.min()))) if rows.size else 0.0
-        np.copyto(w, rows)
-        sums = w.sum(axis=1)
+        sums = slab_sums(rows, w)
         if not np.isfinite(sums).all():   # NaN propagates; max/min above may have skipped it
             return RowMoments(mean, energy, peak_magnitude(block[i:]), "non-finite")
         if slab_peak > limit:
             return RowMoments(mean, energy, peak_magnitude(block[i:]), "too large")
         peak = max(peak, slab_peak)
-        mu = mean[i:i + step]
-        np.divide(sums, s, out=mu)
-        w -= mu[:, None]
+        centre_slab(w, sums, mean[i:i + step])
         energy += float(np.einsum("ij,ij->", w, w))
         np.copyto(out[i:i + step], w, casting="same_kind")
     return RowMoments(mean, energy, peak)

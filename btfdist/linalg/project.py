@@ -10,7 +10,8 @@ import numpy as np
 
 from ._backend import eps, namespace, svd_flip
 from ._validation import check_matrix
-from .empca import _squares, column_sums_of_squares, peak_magnitude, slab_rows, sum_of_squares, takes_row_sweeps
+from .empca import (RowMoments, _squares, centre_slab, column_sums_of_squares, peak_magnitude, slab_rows, slab_sums,
+                    sum_of_squares, takes_row_sweeps)
 from .metrics import ErrorTerms
 
 
@@ -71,7 +72,8 @@ def _centred(block, mean):
     return block - mean.astype(block.dtype)[:, None]
 
 
-def project_and_measure(block, mean, U, *, block_index: int = 0, return_residuals: bool = False):
+def project_and_measure(block, mean, U, *, block_index: int = 0, return_residuals: bool = False,
+                        centred: RowMoments | None = None):
     """:func:`project`, plus the block's :class:`~btfdist.linalg.metrics.ErrorTerms` for the approximation
     ``mean + U U^T (block - mean)``, which is what the final factors reconstruct.
 
@@ -94,6 +96,11 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
         As in :func:`project`.
     return_residuals : bool, default False
         Also return each column's squared residual.
+    centred : RowMoments, optional
+        ``block`` holds the block's columns centred about their own means ``centred.mean``, as pass 1's
+        :func:`~btfdist.linalg.empca.centre_rows` left them (a C-ordered float32 host block only): they are
+        measured against ``mean`` without the raw block. A raw float32 host block is centred the same way,
+        slab by slab, before it is measured, so both give the same bits.
 
     Returns
     -------
@@ -107,8 +114,12 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
     check_matrix(block, f"block {block_index}")
     xp = namespace(block, U)
     u = U.astype(block.dtype)
+    if centred is not None and (not takes_row_sweeps(block) or centred.stopped is not None
+                                or centred.mean.shape != (block.shape[0],)):
+        raise ValueError(f"block {block_index}: centred moments are for a whole, centred C-ordered float32 host "
+                         "block")
     if takes_row_sweeps(block):
-        W, col_sq, data_sq, resid, peak = _measure_float32_by_rows(block, np.asarray(mean, np.float64), u)
+        W, col_sq, data_sq, resid, peak = _measure_float32_by_rows(block, np.asarray(mean, np.float64), u, centred)
     elif xp is np and block.flags.c_contiguous:
         peak = peak_magnitude(block)
         W, col_sq, data_sq, resid = _measure_by_rows(block, mean.astype(block.dtype), u, peak)
@@ -183,19 +194,23 @@ def _measure_by_rows(block, mean, u, peak):
     return W, col_sq, data_sq, resid
 
 
-def _measure_float32_by_rows(block, mean, u):
+def _measure_float32_by_rows(block, mean, u, centred: RowMoments | None = None):
     """:func:`_measure_by_rows` for a C-ordered float32 host block, each slab squared in float64 once.
 
-    A slab of rows is copied into a float64 buffer (exact) and centred there about the float64 mean; the
-    centred columns' squares, the slab's peak and its row sums come from that buffer while it is in cache,
-    and the float32 slab the product needs is the buffer rounded once. The data's own squared norm follows
-    without a third squaring: with ``c = a - mu`` row by row, ``sum a^2 = sum c^2 + 2 mu . (c 1) + s mu . mu``
-    (every term a float64 sum of exact float64 values; float32 squares lie far inside float64's range, so
-    no scaling is needed for data near 1e-30 or 1e30). The residual is formed in float32, as the product's
-    inputs are, and squared in float64 the same way. Measured on one core of the laptop benchmark's machine
-    (19683 rows, interleaved with the float32 path it replaced, :func:`_measure_by_rows` in 64-row slabs,
-    medians of 7): 0.276 s against 0.299 s for 2560 columns, 0.974 s against 1.016 s for 8960; the slabs are
-    sized by :func:`~btfdist.linalg.empca.slab_rows` (in 128-row slabs 8960 columns took 1.559 s).
+    Pass 2 measures the block as pass 1 centred it: each slab of rows is the block's own centred values
+    ``c = fl32(a - mu_b)`` about its row means ``mu_b`` (:func:`~btfdist.linalg.empca.centre_rows`'s
+    arithmetic: given in ``block`` with ``centred``, else made from the raw slab while it is in cache), then
+    shifted to the global mean in float64, ``w = c - (mu - mu_b)``. So a block kept in memory, which pass 1
+    centred in place (no centred copy, whose fresh pages cost more than the centring), and the same block
+    read again from the store give the same bits. ``w`` is within one float32 rounding of the centred
+    columns ``a - mu``, below the products' own. The centred columns' squares, the slab's row sums and
+    (raw) its peak come from ``w`` while it is in cache, and the float32 slab the product needs is ``w``
+    rounded once. The data's own squared norm follows without a third squaring: row by row,
+    ``sum a^2 = sum w^2 + 2 mu . (w 1) + s mu . mu`` (float64 sums; float32 squares lie far inside float64's
+    range, so no scaling is needed for data near 1e-30 or 1e30). The residual is formed in float32, as the
+    product's inputs are, and squared in float64 the same way. Slabs are sized by
+    :func:`~btfdist.linalg.empca.slab_rows` (measured: 8960 columns in 128-row slabs took 1.559 s, in these
+    0.974 s).
 
     Returns
     -------
@@ -209,20 +224,37 @@ def _measure_float32_by_rows(block, mean, u):
     col_sq = np.zeros(s)
     resid = np.zeros(s)
     cross = 0.0
-    peak = 0.0
     wide = np.empty((rows_per, s))
     narrow = np.empty((rows_per, s), np.float32)
     product = np.empty_like(narrow)
     partial = np.empty((s, k), np.float32)
-    mean32 = mean.astype(np.float32)
-    for i in range(0, m, step):
+    if centred is None:
+        own = np.empty_like(narrow)
+        block_mean = np.empty(m)
+        peak = 0.0
+    else:
+        block_mean, peak = centred.mean, centred.peak
+
+    def centred_rows(i):
+        """The slab's centred values (float32) and their means, from the block or made as pass 1 made them."""
         rows = block[i:i + step]
-        n_rows = rows.shape[0]
-        w, c, mu = wide[:n_rows], narrow[:n_rows], mean[i:i + step]
-        if rows.size:
+        mu_b = block_mean[i:i + step]
+        if centred is not None:
+            return rows, mu_b
+        c_own, w = own[:rows.shape[0]], wide[:rows.shape[0]]
+        centre_slab(w, slab_sums(rows, w), mu_b)
+        np.copyto(c_own, w, casting="same_kind")
+        return c_own, mu_b
+
+    for i in range(0, m, step):
+        if centred is None and block[i:i + step].size:
+            rows = block[i:i + step]
             peak = max(peak, abs(float(rows.max())), abs(float(rows.min())))
-        np.copyto(w, rows)
-        w -= mu[:, None]
+        c_b, mu_b = centred_rows(i)
+        n_rows = c_b.shape[0]
+        w, c, mu = wide[:n_rows], narrow[:n_rows], mean[i:i + step]
+        np.copyto(w, c_b)
+        w -= (mu - mu_b)[:, None]
         col_sq += np.einsum("ij,ij->j", w, w)
         cross += float(mu @ w.sum(axis=1))
         np.copyto(c, w, casting="same_kind")
@@ -230,11 +262,12 @@ def _measure_float32_by_rows(block, mean, u):
         W += partial
     data_sq = float(col_sq.sum()) + 2 * cross + s * float(mean @ mean)
     W = W.astype(np.float32)
+    shift = (mean - block_mean).astype(np.float32)
     for i in range(0, m, step):
-        rows = block[i:i + step]
-        n_rows = rows.shape[0]
+        c_b, _ = centred_rows(i)
+        n_rows = c_b.shape[0]
         w, c, p = wide[:n_rows], narrow[:n_rows], product[:n_rows]
-        np.subtract(rows, mean32[i:i + step, None], out=c)
+        np.subtract(c_b, shift[i:i + step, None], out=c)
         np.matmul(u[i:i + step], W.T, out=p)
         c -= p
         np.copyto(w, c)

@@ -72,6 +72,42 @@ def test_project_and_measure_by_row_slabs_or_column_slabs_is_the_reference(rng, 
         assert getattr(terms, name) == pytest.approx(getattr(ref, name), rel=eps), name
 
 
+@pytest.mark.parametrize("scale", [1.0, 1e-30, 1e30])
+def test_a_block_pass_1_centred_measures_as_the_raw_block(rng, scale, monkeypatch):
+    """Pass 2 of a kept block takes the values pass 1 centred in place (``centred``): W, every error term
+    and every residual are the raw block's bits, and neither block is changed."""
+    m, s, k = 150, 70, 4
+    monkeypatch.setattr(empca, "SLAB_BYTES", 64 * 8 * s)   # 64-row slabs and a short last one
+    base = rng.uniform(0.5, 1.5, m)[:, None] + random_orthonormal(rng, m, 6) @ rng.standard_normal((6, s))
+    raw = np.asarray(base * scale, dtype=np.float32)
+    mean = raw.astype(np.float64).mean(axis=1) * (1 + 1e-3)   # the global mean: not this block's own
+    U = random_orthonormal(rng, m, k)
+    given = raw.copy()
+    W, terms, resid = project_and_measure(raw, mean, U, return_residuals=True)
+    np.testing.assert_array_equal(raw, given)
+    centred = raw.copy()
+    moments = empca.centre_rows(centred, out=centred)
+    kept = centred.copy()
+    W_c, terms_c, resid_c = project_and_measure(centred, mean, U, return_residuals=True, centred=moments)
+    np.testing.assert_array_equal(centred, kept)
+    np.testing.assert_array_equal(W_c, W)
+    np.testing.assert_array_equal(resid_c, resid)
+    assert terms_c == terms
+
+
+def test_centred_moments_are_refused_for_another_block(rng):
+    block = rng.standard_normal((30, 20)).astype(np.float32)
+    mean, U = np.zeros(30), random_orthonormal(rng, 30, 2)
+    moments = empca.centre_rows(block.copy())
+    with pytest.raises(ValueError, match="centred moments are for a whole, centred C-ordered float32 host block"):
+        project_and_measure(block.astype(np.float64), mean, U, centred=moments)
+    with pytest.raises(ValueError, match="centred moments"):
+        project_and_measure(block[:20], mean[:20], U[:20], centred=moments)
+    stopped = empca.RowMoments(moments.mean, moments.energy, moments.peak, "non-finite")
+    with pytest.raises(ValueError, match="centred moments"):
+        project_and_measure(block, mean, U, centred=stopped)
+
+
 def test_stacked_r_factors_are_the_r_factor_of_the_stack(xp, rng):
     """TSQR: R of the stacked blocks has R^T R = W^T W, whatever the split."""
     parts = [rng.standard_normal((n, 5)) for n in (7, 2, 30, 5)]

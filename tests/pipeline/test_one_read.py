@@ -1,10 +1,13 @@
 """One read when the data fits (issue 22): blocks kept in the workers' memory between pass 1 and pass 2.
 
 The kept path is the GPU's code path with NumPy blocks: a ``read-block`` task per block whose result stays in
-worker memory, the pass-1 task and the pass-2 task both taking it. Pass 1 then centres a copy instead of the
-block in place, the same arithmetic, and pass 2 projects the very matrix a second read would have produced,
-so the compressed BTF is bit-identical to the two-read run's at the same blocks.
+worker memory, the pass-1 task and the pass-2 task both taking it. Pass 1 centres a kept float32 block in
+place (no centred copy), as it centres a block it read itself, and pass 2 measures those centred values, which
+is what it makes of a block it reads again; so the compressed BTF is bit-identical to the two-read run's at the
+same blocks.
 """
+
+import tracemalloc
 
 import dask
 import numpy as np
@@ -15,7 +18,8 @@ from distributed import Client, LocalCluster
 import btfdist
 from _helpers import low_rank_btf
 from btfdist import profiling
-from btfdist.graph.blocks import KEEP_DEVICE_COPIES, KEEP_HOST_COPIES, keep_block_columns, plan_keep
+from btfdist.graph.blocks import KEEP_DEVICE_COPIES, KEEP_HOST_COPIES, Block, keep_block_columns, plan_keep
+from btfdist.graph.compress import KeptBlock, _eigenspace, _project
 from btfdist.io.stores import write_btf
 
 FIELDS = ("U", "S", "V", "mean")
@@ -96,6 +100,57 @@ def test_v_in_one_pass_keeps_nothing(tmp_path, raw_store):
     record = ds.attrs["parameters"]["one_read"]
     assert not record["kept"] and record["reason"].startswith("read once: V in one pass")
     assert reads == ds.attrs["parameters"]["n_blocks"]
+
+
+def _block_pass_1(data, block):
+    return _eigenspace(data, block, (10, 10, 3), 4, 3, 0, "numpy", np.dtype(np.float32), False, 20, None,
+                       "randomized", False)
+
+
+def test_a_kept_block_is_centred_in_place_once_and_projected_as_read_again(rng_seed=5):
+    rng = np.random.default_rng(rng_seed)
+    m, s = 2000, 4000   # 32 MB: the task's slab buffers (2.5 MiB) and c-column factors are far less
+    raw = (rng.uniform(0.5, 1.5, m)[:, None] + rng.standard_normal((m, 8)) @ rng.standard_normal((8, s))
+           ).astype(np.float32)
+    block = Block(0, slice(0, 40), slice(0, 100))
+    read = _block_pass_1(raw.copy(), block)            # a block the task read itself (owned)
+    kept = KeptBlock(raw.copy())
+    tracemalloc.start()
+    try:
+        first = _block_pass_1(kept, block)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    # In place: the task's memory stays far below the block's (a centred copy would be all of it).
+    assert peak < raw.nbytes / 4, peak
+    assert kept.moments is not None and kept.moments.stopped is None
+    np.testing.assert_array_equal(kept.moments.mean, read.mean)
+    assert not np.array_equal(kept.matrix, raw)        # centred
+    centred = kept.matrix.copy()
+    again = _block_pass_1(kept, block)                 # a task run twice does not centre twice
+    np.testing.assert_array_equal(kept.matrix, centred)
+    for space in (first, again):
+        for name in ("mean", "U", "S", "energy"):
+            np.testing.assert_array_equal(getattr(space, name), getattr(read, name), err_msg=name)
+    # Pass 2 of the kept block (centred values) is pass 2 of the block read again from the store.
+    mean = read.mean * (1 + 1e-4)
+    U = np.linalg.qr(rng.standard_normal((m, 4)))[0]
+    from_kept = _project(kept, block, mean, U, "numpy", np.dtype(np.float32), False, True)
+    from_store = _project(raw.copy(), block, mean, U, "numpy", np.dtype(np.float32), False, True)
+    for a, b in zip(from_kept, from_store):
+        np.testing.assert_array_equal(a, b) if isinstance(a, np.ndarray) else (a == b or pytest.fail(f"{a} != {b}"))
+
+
+def test_a_kept_block_that_stopped_pass_1_is_refused_by_pass_2():
+    raw = np.ones((50, 400), np.float32)
+    raw[30, 7] = np.nan
+    block = Block(0, slice(0, 4), slice(0, 100))
+    kept = KeptBlock(raw)
+    with pytest.raises(ValueError, match="NaN"):
+        _block_pass_1(kept, block)
+    assert kept.moments.stopped == "non-finite"
+    with pytest.raises(ValueError, match="centred moments"):
+        _project(kept, block, np.ones(50), np.eye(50, 2), "numpy", np.dtype(np.float32), False, True)
 
 
 GB = 10**9
