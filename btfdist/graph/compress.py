@@ -510,12 +510,12 @@ def _project(data, block, mean, U, backend, dtype, tf32, residuals):
     if backend == "cupy":
         set_tf32(tf32)
     with _reading(data):
-        m, _ = _load(data, block, backend, dtype)
+        m, owned = _load(data, block, backend, dtype)
     xp = namespace(m)
     centred = data.moments if isinstance(data, KeptBlock) else None   # centred in place by pass 1
     with stage("projection", device=backend == "cupy"):
         W, terms, resid = project_and_measure(m, xp.asarray(mean), xp.asarray(U), block_index=block.index,
-                                              return_residuals=True, centred=centred)
+                                              return_residuals=True, centred=centred, overwrite_block=owned)
         R = r_factor(W)
     shape = (block.y.stop - block.y.start, block.x.stop - block.x.start, W.shape[1])
     with stage("W to host"):

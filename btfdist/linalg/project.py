@@ -73,7 +73,7 @@ def _centred(block, mean):
 
 
 def project_and_measure(block, mean, U, *, block_index: int = 0, return_residuals: bool = False,
-                        centred: RowMoments | None = None):
+                        centred: RowMoments | None = None, overwrite_block: bool = False):
     """:func:`project`, plus the block's :class:`~btfdist.linalg.metrics.ErrorTerms` for the approximation
     ``mean + U U^T (block - mean)``, which is what the final factors reconstruct.
 
@@ -101,6 +101,9 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
         :func:`~btfdist.linalg.empca.centre_rows` left them (a C-ordered float32 host block only): they are
         measured against ``mean`` without the raw block. A raw float32 host block is centred the same way,
         slab by slab, before it is measured, so both give the same bits.
+    overwrite_block : bool, default False
+        A raw C-ordered float32 host block may be left holding its centred values (the caller owns it):
+        the second sweep then reads them instead of centring each slab again.
 
     Returns
     -------
@@ -119,7 +122,8 @@ def project_and_measure(block, mean, U, *, block_index: int = 0, return_residual
         raise ValueError(f"block {block_index}: centred moments are for a whole, centred C-ordered float32 host "
                          "block")
     if takes_row_sweeps(block):
-        W, col_sq, data_sq, resid, peak = _measure_float32_by_rows(block, np.asarray(mean, np.float64), u, centred)
+        W, col_sq, data_sq, resid, peak = _measure_float32_by_rows(block, np.asarray(mean, np.float64), u, centred,
+                                                                   overwrite_block)
     elif xp is np and block.flags.c_contiguous:
         peak = peak_magnitude(block)
         W, col_sq, data_sq, resid = _measure_by_rows(block, mean.astype(block.dtype), u, peak)
@@ -194,7 +198,7 @@ def _measure_by_rows(block, mean, u, peak):
     return W, col_sq, data_sq, resid
 
 
-def _measure_float32_by_rows(block, mean, u, centred: RowMoments | None = None):
+def _measure_float32_by_rows(block, mean, u, centred: RowMoments | None = None, overwrite: bool = False):
     """:func:`_measure_by_rows` for a C-ordered float32 host block, each slab squared in float64 once.
 
     Pass 2 measures the block as pass 1 centred it: each slab of rows is the block's own centred values
@@ -202,7 +206,8 @@ def _measure_float32_by_rows(block, mean, u, centred: RowMoments | None = None):
     arithmetic: given in ``block`` with ``centred``, else made from the raw slab while it is in cache), then
     shifted to the global mean in float64, ``w = c - (mu - mu_b)``. So a block kept in memory, which pass 1
     centred in place (no centred copy, whose fresh pages cost more than the centring), and the same block
-    read again from the store give the same bits. ``w`` is within one float32 rounding of the centred
+    read again from the store give the same bits (with ``overwrite`` a raw block keeps its centred slabs
+    for the second sweep). ``w`` is within one float32 rounding of the centred
     columns ``a - mu``, below the products' own. The centred columns' squares, the slab's row sums and
     (raw) its peak come from ``w`` while it is in cache, and the float32 slab the product needs is ``w``
     rounded once. The data's own squared norm follows without a third squaring: row by row,
@@ -229,28 +234,30 @@ def _measure_float32_by_rows(block, mean, u, centred: RowMoments | None = None):
     product = np.empty_like(narrow)
     partial = np.empty((s, k), np.float32)
     if centred is None:
-        own = np.empty_like(narrow)
+        own = None if overwrite else np.empty_like(narrow)
         block_mean = np.empty(m)
         peak = 0.0
     else:
         block_mean, peak = centred.mean, centred.peak
 
-    def centred_rows(i):
-        """The slab's centred values (float32) and their means, from the block or made as pass 1 made them."""
+    def centred_rows(i, given):
+        """The slab's centred values (float32) and their means: from the block where it holds them
+        (``given``), else made as pass 1 made them (into the block itself with ``overwrite``)."""
         rows = block[i:i + step]
         mu_b = block_mean[i:i + step]
-        if centred is not None:
+        if given:
             return rows, mu_b
-        c_own, w = own[:rows.shape[0]], wide[:rows.shape[0]]
+        w = wide[:rows.shape[0]]
+        c_b = rows if overwrite else own[:rows.shape[0]]
         centre_slab(w, slab_sums(rows, w), mu_b)
-        np.copyto(c_own, w, casting="same_kind")
-        return c_own, mu_b
+        np.copyto(c_b, w, casting="same_kind")
+        return c_b, mu_b
 
     for i in range(0, m, step):
         if centred is None and block[i:i + step].size:
             rows = block[i:i + step]
             peak = max(peak, abs(float(rows.max())), abs(float(rows.min())))
-        c_b, mu_b = centred_rows(i)
+        c_b, mu_b = centred_rows(i, centred is not None)
         n_rows = c_b.shape[0]
         w, c, mu = wide[:n_rows], narrow[:n_rows], mean[i:i + step]
         np.copyto(w, c_b)
@@ -264,7 +271,7 @@ def _measure_float32_by_rows(block, mean, u, centred: RowMoments | None = None):
     W = W.astype(np.float32)
     shift = (mean - block_mean).astype(np.float32)
     for i in range(0, m, step):
-        c_b, _ = centred_rows(i)
+        c_b, _ = centred_rows(i, centred is not None or overwrite)
         n_rows = c_b.shape[0]
         w, c, p = wide[:n_rows], narrow[:n_rows], product[:n_rows]
         np.subtract(c_b, shift[i:i + step, None], out=c)

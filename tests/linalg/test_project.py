@@ -74,8 +74,9 @@ def test_project_and_measure_by_row_slabs_or_column_slabs_is_the_reference(rng, 
 
 @pytest.mark.parametrize("scale", [1.0, 1e-30, 1e30])
 def test_a_block_pass_1_centred_measures_as_the_raw_block(rng, scale, monkeypatch):
-    """Pass 2 of a kept block takes the values pass 1 centred in place (``centred``): W, every error term
-    and every residual are the raw block's bits, and neither block is changed."""
+    """Pass 2 of a kept block takes the values pass 1 centred in place (``centred``), and a block read for
+    pass 2 alone may be centred in place (``overwrite_block``): W, every error term and every residual are
+    the raw block's bits; without ``overwrite_block`` neither block is changed."""
     m, s, k = 150, 70, 4
     monkeypatch.setattr(empca, "SLAB_BYTES", 64 * 8 * s)   # 64-row slabs and a short last one
     base = rng.uniform(0.5, 1.5, m)[:, None] + random_orthonormal(rng, m, 6) @ rng.standard_normal((6, s))
@@ -90,9 +91,13 @@ def test_a_block_pass_1_centred_measures_as_the_raw_block(rng, scale, monkeypatc
     kept = centred.copy()
     W_c, terms_c, resid_c = project_and_measure(centred, mean, U, return_residuals=True, centred=moments)
     np.testing.assert_array_equal(centred, kept)
-    np.testing.assert_array_equal(W_c, W)
-    np.testing.assert_array_equal(resid_c, resid)
-    assert terms_c == terms
+    owned = raw.copy()   # a block read for the task alone: left holding its centred values
+    W_o, terms_o, resid_o = project_and_measure(owned, mean, U, return_residuals=True, overwrite_block=True)
+    np.testing.assert_array_equal(owned, centred)
+    for W_x, terms_x, resid_x in ((W_c, terms_c, resid_c), (W_o, terms_o, resid_o)):
+        np.testing.assert_array_equal(W_x, W)
+        np.testing.assert_array_equal(resid_x, resid)
+        assert terms_x == terms
 
 
 def test_centred_moments_are_refused_for_another_block(rng):
