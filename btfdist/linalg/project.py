@@ -207,10 +207,10 @@ def _measure_float32_by_rows(block, mean, u, centred: RowMoments | None = None, 
     shifted to the global mean in float64, ``w = c - (mu - mu_b)``. So a block kept in memory, which pass 1
     centred in place (no centred copy, whose fresh pages cost more than the centring), and the same block
     read again from the store give the same bits (with ``overwrite`` a raw block keeps its centred slabs
-    for the second sweep). ``w`` is within one float32 rounding of the centred
-    columns ``a - mu``, below the products' own. The centred columns' squares, the slab's row sums and
-    (raw) its peak come from ``w`` while it is in cache, and the float32 slab the product needs is ``w``
-    rounded once. The data's own squared norm follows without a third squaring: row by row,
+    for the second sweep). ``w`` is within one float32 rounding of the centred columns ``a - mu``, below
+    the products' own. The centred columns' squares and the slab's row sums come from ``w`` while it is in
+    cache (the peak from the raw slab, or pass 1's), and the float32 slab the product needs is ``w`` rounded
+    once. The data's own squared norm follows without a third squaring: row by row,
     ``sum a^2 = sum w^2 + 2 mu . (w 1) + s mu . mu`` (float64 sums; float32 squares lie far inside float64's
     range, so no scaling is needed for data near 1e-30 or 1e30). The residual is formed in float32, as the
     product's inputs are, and squared in float64 the same way. Slabs are sized by
