@@ -291,8 +291,10 @@ def _rebuild_kept(matrix, moments):
 
 @sizeof.register(KeptBlock)
 def _sizeof_kept(block) -> int:
-    """The matrix's bytes: what the worker's memory accounting must see of a kept block."""
-    return int(getattr(block.matrix, "nbytes", 0)) + 64
+    """Bytes of the matrix and, once pass 1 centred it, its row means: what the worker's memory accounting
+    and the transfer logs must see of a kept block."""
+    means = block.moments.mean.nbytes if block.moments is not None else 0
+    return int(getattr(block.matrix, "nbytes", 0)) + int(means)
 
 
 def _space_of(output):

@@ -11,6 +11,7 @@ import tracemalloc
 
 import dask
 import numpy as np
+from dask.sizeof import sizeof
 import pytest
 import zarr
 from distributed import Client, LocalCluster
@@ -115,6 +116,7 @@ def test_a_kept_block_is_centred_in_place_once_and_projected_as_read_again(rng_s
     block = Block(0, slice(0, 40), slice(0, 100))
     read = _block_pass_1(raw.copy(), block)            # a block the task read itself (owned)
     kept = KeptBlock(raw.copy())
+    assert sizeof(kept) == raw.nbytes                  # what the worker's memory accounting sees
     tracemalloc.start()
     try:
         first = _block_pass_1(kept, block)
@@ -124,6 +126,7 @@ def test_a_kept_block_is_centred_in_place_once_and_projected_as_read_again(rng_s
     # In place: the task's memory stays far below the block's (a centred copy would be all of it).
     assert peak < raw.nbytes / 4, peak
     assert kept.moments is not None and kept.moments.stopped is None
+    assert sizeof(kept) == raw.nbytes + 8 * m          # and its row means
     np.testing.assert_array_equal(kept.moments.mean, read.mean)
     assert not np.array_equal(kept.matrix, raw)        # centred
     centred = kept.matrix.copy()

@@ -42,9 +42,11 @@ def test_transfers_by_prefix_on_two_workers(tmp_path):
         assert transfers_by_prefix(client) == {}          # cleared
     assert out.attrs["parameters"]["n_blocks"] == 6 and out.attrs["parameters"]["one_read"]["kept"]
     assert set(found) <= PREFIXES, set(found) - PREFIXES
-    # A kept block may move at this size (19 KB: the scheduler balances load instead); each counts its bytes.
+    # A kept block may move at this size (19 KB: the scheduler balances load instead); each counts its bytes,
+    # and its row means once pass 1 centred it.
     if "read-block" in found:
-        assert found["read-block"]["bytes"] == found["read-block"]["keys"] * m * 80 * 4
+        keys = found["read-block"]["keys"]
+        assert found["read-block"]["bytes"] in {keys * m * 80 * 4 + j * m * 8 for j in range(keys + 1)}
     def space_bytes(c):
         return 8 * (m + m * c + c + 1) + 64
 
