@@ -211,9 +211,14 @@ def test_a_store_opened_by_a_relative_path_reads_from_another_directory(raw_stor
     assert absolute(os.path.relpath(raw, elsewhere)) == raw
 
 
-def test_written_v_is_checked_against_pass_2(client, raw_store, tmp_path):
+@pytest.mark.parametrize("read_whole", [True, False])   # a small V read at once, a large one chunk by chunk
+def test_written_v_is_checked_against_pass_2(client, raw_store, tmp_path, read_whole, monkeypatch):
     from btfdist.errors import WrittenDataError
+    from btfdist.io import compressed
     from btfdist.io.compressed import check_written_v, v_norm_tolerance
+
+    if not read_whole:
+        monkeypatch.setattr(compressed, "V_READ_WHOLE_BYTES", -1)
 
     M, raw = raw_store
     out = tmp_path / "c.zarr"

@@ -154,6 +154,11 @@ def v_norm_tolerance(S, dtype) -> np.ndarray:
         return np.where(S > 0, 2 * (k + 1) * eps * w_norm / np.where(S > 0, S, 1.0), 0.0)
 
 
+#: V of at most this many bytes is read back whole by :func:`check_written_v` (0.007 s for 64 x 64 texels x 32
+#: against 0.023 s through a dask graph, warm); a larger one is summed chunk by chunk on this process's threads.
+V_READ_WHOLE_BYTES = 64 * 2**20
+
+
 def check_written_v(path, S, dtype) -> None:
     """Read V back from the store at ``path`` (in this process) and check it is what pass 2 computed.
 
@@ -177,11 +182,18 @@ def check_written_v(path, S, dtype) -> None:
     WrittenDataError
         Naming the first component whose norm does not match, and ``||V||_F^2`` read and expected.
     """
-    import dask.array as da
+    import zarr
 
     path = Path(path)
-    V = da.from_zarr(str(path / "V"))
-    sq = np.asarray((V.astype(np.float64) ** 2).sum(axis=(0, 1)).compute(scheduler="threads"))
+    stored = zarr.open_array(str(path / "V"), mode="r")
+    if stored.nbytes <= V_READ_WHOLE_BYTES:   # one read in this process: no graph for a small V
+        whole = stored[...].astype(np.float64)
+        sq = (whole * whole).sum(axis=(0, 1))
+    else:
+        import dask.array as da
+
+        V = da.from_zarr(stored)
+        sq = np.asarray((V.astype(np.float64) ** 2).sum(axis=(0, 1)).compute(scheduler="threads"))
     S = np.asarray(S, dtype=np.float64)
     expected = (S > 0).astype(np.float64)
     bound = v_norm_tolerance(S, dtype)
