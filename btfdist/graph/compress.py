@@ -58,15 +58,15 @@ def _load(data, block: Block, backend: str, dtype):
     fresh buffer it may overwrite, not a view of the caller's array).
 
     ``data`` is a :class:`~btfdist.io.chunks.ChunkStore` (read here), dask's (m, by, bx) slice of the cube,
-    or a block kept in the worker's memory by a ``read-block`` task (:func:`build_reads`): a
-    :class:`KeptBlock` whose (m, s) matrix is already in ``dtype`` on the device; other tasks read it too, so
-    it is never owned (pass 1 centres it in place through the holder, :func:`_eigenspace`).
+    or a block kept in the worker's memory by a ``read-block`` task (:func:`build_reads`): an (m, s) matrix
+    already in ``dtype`` on the device, or for a float32 host block a :class:`KeptBlock` holding one; other
+    tasks read it too, so it is never owned (pass 1 centres a KeptBlock in place, :func:`_eigenspace`).
     """
     if hasattr(data, "read_block"):   # a ChunkStore, or a CroppedStore over one
         matrix = data.read_block(block.y, block.x, device=backend == "cupy")
         return matrix.astype(dtype, copy=False), True
-    if isinstance(data, KeptBlock):   # kept by read-block: the same matrix pass 2 projects
-        matrix = data.matrix
+    if isinstance(data, KeptBlock) or getattr(data, "ndim", None) == 2:   # kept by read-block
+        matrix = data.matrix if isinstance(data, KeptBlock) else data
         if (backend == "cupy") != is_cupy(matrix) or matrix.dtype != dtype:
             raise TypeError(f"{block.label()}: a kept block of {type(matrix).__module__} {matrix.dtype}, expected "
                             f"{backend} {np.dtype(dtype)}")
@@ -82,21 +82,24 @@ def _load(data, block: Block, backend: str, dtype):
 
 def _reading(data):
     """The "read block" stage, except for a block kept in memory (nothing is read)."""
-    return contextlib.nullcontext() if isinstance(data, KeptBlock) else stage("read block")
+    kept = isinstance(data, KeptBlock) or getattr(data, "ndim", None) == 2
+    return contextlib.nullcontext() if kept else stage("read block")
 
 
 def _read_task(data, block, backend, dtype):
     with stage("read block", device=backend == "cupy"):
         matrix, owned = _load(data, block, backend, dtype)
-        # Pass 1 may centre a kept block in place: never a view of an array dask holds for other tasks.
+        if not takes_row_sweeps(matrix):   # CuPy and float64 blocks are kept as they are (and never changed)
+            return matrix
+        # Pass 1 centres a kept float32 host block in place: never a view of an array dask holds for others.
         return KeptBlock(matrix if owned else matrix.copy())
 
 
 def build_reads(cube, blocks: list[Block], *, backend: str = "numpy", dtype=np.float32,
                 store: ChunkStore | None = None) -> dict:
-    """One ``read-block`` task per block whose result, a :class:`KeptBlock` holding the block as an (m, s)
-    matrix of ``dtype`` on the backend's device, stays in its worker's memory: pass 1 and pass 2 both use it
-    (one read of the store).
+    """One ``read-block`` task per block whose result, the block as an (m, s) matrix of ``dtype`` on the
+    backend's device (a C-ordered float32 host block in a :class:`KeptBlock`, which pass 1 centres in place),
+    stays in its worker's memory: pass 1 and pass 2 both use it (one read of the store).
 
     Parameters
     ----------
@@ -264,8 +267,9 @@ class KeptBlock:
     A C-ordered float32 host block is centred in place by its pass-1 task (a centred copy is a fresh
     block-sized allocation, whose first-touch page faults cost more than the centring itself); ``moments``
     then says so, and pass 2 measures the centred values (:func:`btfdist.linalg.project_and_measure`'s
-    ``centred``), which is what it makes of a block read again. Other blocks (CuPy, float64) stay as read.
-    A task that finds ``moments`` set never centres again, so a task run twice cannot centre twice.
+    ``centred``), which is what it makes of a block read again. Other blocks (CuPy, float64) are kept as
+    plain arrays, as read: a GPU worker's spilling and memory accounting see the CuPy array itself. A task
+    that finds ``moments`` set never centres again, so a task run twice cannot centre twice.
 
     Parameters
     ----------

@@ -44,17 +44,19 @@ def raw_store(tmp_path_factory):
     return write_btf(ds, tmp_path_factory.mktemp("one-read") / "raw.zarr", tile=(4, 20))
 
 
-@pytest.mark.parametrize("workers, reader", [
-    (1, "auto"),    # one worker holds every block; chunk files read by the task itself
-    (2, "auto"),    # blocks spread over two workers: each project task runs where its block is
-    (2, "zarr"),    # zarr-python reads through dask's cube slices (the read task concatenates them)
+@pytest.mark.parametrize("workers, reader, dtype", [
+    (1, "auto", "float32"),    # one worker holds every block; chunk files read by the task itself
+    (2, "auto", "float32"),    # blocks spread over two workers: each project task runs where its block is
+    (2, "zarr", "float32"),    # zarr-python reads through dask's cube slices (the read task concatenates them)
+    (1, "auto", "float64"),    # float64 blocks are kept as plain arrays, centred into a copy
 ])
-def test_one_read_is_bit_identical_to_two_reads(tmp_path, raw_store, workers, reader):
+def test_one_read_is_bit_identical_to_two_reads(tmp_path, raw_store, workers, reader, dtype):
     with LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None) as cluster, \
             Client(cluster) as client:
         two, reads_two = _compress(client, raw_store, tmp_path / "two.zarr", block_cols=160, keep_blocks="never",
-                                   reader=reader)
-        one, reads_one = _compress(client, raw_store, tmp_path / "one.zarr", block_cols=160, reader=reader)
+                                   reader=reader, dtype=dtype)
+        one, reads_one = _compress(client, raw_store, tmp_path / "one.zarr", block_cols=160, reader=reader,
+                                   dtype=dtype)
     n_blocks = one.attrs["parameters"]["n_blocks"]
     assert n_blocks == 3
     assert (reads_two, reads_one) == (2 * n_blocks, n_blocks)        # every block read once, not twice
