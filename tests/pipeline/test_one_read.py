@@ -11,9 +11,9 @@ import tracemalloc
 
 import dask
 import numpy as np
-from dask.sizeof import sizeof
 import pytest
 import zarr
+from dask.sizeof import sizeof
 from distributed import Client, LocalCluster
 
 import btfdist
@@ -110,8 +110,8 @@ def _block_pass_1(data, block):
                        "randomized", False)
 
 
-def test_a_kept_block_is_centred_in_place_once_and_projected_as_read_again(rng_seed=5):
-    rng = np.random.default_rng(rng_seed)
+def test_a_kept_block_is_centred_in_place_once_and_projected_as_read_again():
+    rng = np.random.default_rng(5)
     m, s = 2000, 4000   # 32 MB: the task's slab buffers (2.5 MiB) and c-column factors are far less
     raw = (rng.uniform(0.5, 1.5, m)[:, None] + rng.standard_normal((m, 8)) @ rng.standard_normal((8, s))
            ).astype(np.float32)
@@ -142,8 +142,11 @@ def test_a_kept_block_is_centred_in_place_once_and_projected_as_read_again(rng_s
     U = np.linalg.qr(rng.standard_normal((m, 4)))[0]
     from_kept = _project(kept, block, mean, U, "numpy", np.dtype(np.float32), False, True)
     from_store = _project(raw.copy(), block, mean, U, "numpy", np.dtype(np.float32), False, True)
-    for a, b in zip(from_kept, from_store):
-        np.testing.assert_array_equal(a, b) if isinstance(a, np.ndarray) else (a == b or pytest.fail(f"{a} != {b}"))
+    W_k, R_k, terms_k, resid_k = from_kept
+    W_s, R_s, terms_s, resid_s = from_store
+    for a, b in ((W_k, W_s), (R_k, R_s), (resid_k, resid_s)):
+        np.testing.assert_array_equal(a, b)
+    assert terms_k == terms_s
 
 
 def test_a_kept_block_that_stopped_pass_1_is_refused_by_pass_2():
