@@ -404,9 +404,17 @@ def run(stores, workdir, repeats, log=print, skip=()):
         # btfdist and svd_compressed on two clusters of the same shape, each warmed up first (the workers import
         # btfdist and dask's array code on their first tasks; not timed): a peer whose workers die out of core
         # (svd_compressed's rechunk in 300 MiB workers) must not leave restarted workers to the other's rows.
+        # Both clusters are up together and each repeat runs btfdist's rows and then the peer's, so the
+        # machine's drift (20 % within an hour here) falls on both sides of each ratio alike.
         with LocalCluster(n_workers=WORKERS, threads_per_worker=THREADS, processes=True, memory_limit=memory,
-                          dashboard_address=None) as cluster, Client(cluster) as client:
+                          dashboard_address=None) as cluster, Client(cluster) as client, \
+                LocalCluster(n_workers=WORKERS, threads_per_worker=THREADS, processes=True, memory_limit=memory,
+                             dashboard_address=None) as peer_cluster, Client(peer_cluster) as peer:
             btfdist_api(store, client, out)
+            try:
+                svd_compressed(store, peer, 1)
+            except Exception:   # the timed rows record the failure
+                pass
             for rep in range(repeats):
                 for name, options in (("btfdist default", {}), ("btfdist --preset fast", {"preset": "fast"}),
                                       ("btfdist --preset exact", {"preset": "exact"})):
@@ -417,16 +425,9 @@ def run(stores, workdir, repeats, log=print, skip=()):
                                       (IN_MEMORY_RESULT["btfdist --preset fast"], {"preset": "fast"})):
                     add(name, cluster_where, rep, lambda: btfdist_api(store, client, None, **options), client,
                         "API, warm cluster, out=None")
-        with LocalCluster(n_workers=WORKERS, threads_per_worker=THREADS, processes=True, memory_limit=memory,
-                          dashboard_address=None) as cluster, Client(cluster) as client:
-            try:
-                svd_compressed(store, client, 1)
-            except Exception:   # the timed rows record the failure
-                pass
-            for rep in range(repeats):
                 for q in (1, 2, 4):
-                    add(f"dask svd_compressed q={q}", cluster_where, rep, lambda: svd_compressed(store, client, q),
-                        client)
+                    add(f"dask svd_compressed q={q}", cluster_where, rep, lambda: svd_compressed(store, peer, q),
+                        peer)
         if not store.worker_memory:   # an in-process client shares the client's memory: not the out-of-core case
             with LocalCluster(n_workers=1, threads_per_worker=WORKERS * THREADS, processes=False,
                               dashboard_address=None) as cluster, Client(cluster) as client:
