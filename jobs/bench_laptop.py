@@ -1,5 +1,6 @@
 """The laptop path (issue 20): btfdist default, --preset fast and exact against dask svd_compressed (q = 1, 2,
-4) on the same LocalCluster of 2 single-thread worker processes (btfdist's default and fast also with the
+4) on LocalClusters of 2 single-thread worker processes (one each, up together, their rows alternated repeat
+by repeat; btfdist's default and fast also with the
 result left in memory, out=None, as the peer leaves its own), an in-process client, the `btfdist compress`
 command as a whole process, and scikit-learn randomized_svd and IncrementalPCA, on three stores (0.3 GB,
 1.3 GB and 2.4 GB, the last with 2 workers of 300 MiB: four times their memory); every row with its time,
