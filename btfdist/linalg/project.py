@@ -254,8 +254,8 @@ def _measure_float32_by_rows(block, mean, u, centred: RowMoments | None = None, 
         return c_b, mu_b
 
     for i in range(0, m, step):
-        if centred is None and block[i:i + step].size:
-            rows = block[i:i + step]
+        rows = block[i:i + step]
+        if centred is None and rows.size:   # the raw values' peak (pass 1's is given with its centred block)
             peak = max(peak, abs(float(rows.max())), abs(float(rows.min())))
         c_b, mu_b = centred_rows(i, centred is not None)
         n_rows = c_b.shape[0]
