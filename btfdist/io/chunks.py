@@ -476,9 +476,12 @@ class _Staging(threading.local):
     def __init__(self):
         import cupy
 
+        # The codec first: when the thread ends, its attributes are released in this order, and an nvCOMP
+        # codec released after the stream it decodes on crashes the process (nvidia-nvcomp-cu13 6.0: SIGSEGV
+        # at the exit of a thread that decoded, seen on an H200 with CuPy 14.2).
+        self.codec = None
         self.stream = cupy.cuda.Stream(non_blocking=True)
         self.pinned = [None, None]
-        self.codec = None
 
     def buffer(self, slot: int, nbytes: int):
         import cupyx

@@ -195,3 +195,22 @@ def test_device_damaged_zstd_chunk(tmp_path, rng, damage):
     chunk.write_bytes(damage(chunk.read_bytes()))
     with pytest.raises(StoreReadError, match="the store is damaged"):
         ChunkStore.open(path).read_block(slice(6, 9), slice(0, 9), device=True)
+
+
+@pytest.mark.gpu
+def test_a_thread_that_decoded_zstd_on_the_gpu_ends_cleanly(tmp_path):
+    """Each reader thread holds its own stream and nvCOMP codec; when the thread ends both are released, and
+    the codec must go first (nvCOMP 6.0 crashed the process with SIGSEGV when its stream went before it)."""
+    import subprocess
+    import sys
+
+    code = ("import pathlib, sys, threading, cupy\n"
+            "from btfdist.runtime.gpu import _tiny_store\n"
+            "from btfdist.io.chunks import ChunkStore\n"
+            "store = ChunkStore.open(_tiny_store(pathlib.Path(sys.argv[1]), 'float32', 'zstd'))\n"
+            "out = []\n"
+            "t = threading.Thread(target=lambda: out.append(float(store.read_block(slice(0, 8), slice(0, 4), "
+            "device=True).sum())))\n"
+            "t.start(); t.join(); print(len(out))\n")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "1", (r.returncode, r.stdout, r.stderr[-2000:])
