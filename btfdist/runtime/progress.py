@@ -66,11 +66,13 @@ class PassProgress:
 
             from tqdm import tqdm
 
-            # A terminal that reports no size (a pty without one) would get no bar from tqdm at all.
+            # A terminal that reports no size (a pty without one) would get no bar from tqdm at all. The bar
+            # takes what the text leaves of the line (at most 100 columns in all): a fixed width would push
+            # "left" off an 80-column terminal, where tqdm cuts the line.
             size = shutil.get_terminal_size((120, 24))
             self._bar = tqdm(total=self.n_blocks, desc=label, unit="block", file=self.stream, leave=True,
-                             ncols=size.columns, nrows=size.lines,
-                             bar_format="{desc} [{bar:30}] {n_fmt}/{total_fmt} " + prefix
+                             ncols=min(size.columns, 100), nrows=size.lines,
+                             bar_format="{desc} [{bar}] {n_fmt}/{total_fmt} " + prefix
                                         + " | {postfix[0]} | {elapsed}, {remaining} left", postfix=["0.00 GB/s"])
 
     @property

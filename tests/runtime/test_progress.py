@@ -60,17 +60,20 @@ def test_the_last_block_line_says_done_not_zero_left():
                                                "pass 2 [2/2 project] 1.00 GB/s | 2.00 s | all done"]
 
 
-def test_a_terminal_gets_a_bar_with_rate_and_time_left():
+@pytest.mark.parametrize("columns", [80, 120, 200])
+def test_a_terminal_gets_a_bar_with_rate_and_time_left(columns, monkeypatch):
+    # 80 columns is a terminal's default size: a bar of fixed width once pushed "left" off its line there.
+    monkeypatch.setenv("COLUMNS", str(columns))
     out = io.StringIO()
-    p = progress.PassProgress("pass 2", "project", 3, 1e9, stream=out, live=True)
-    for _ in range(3):
-        time.sleep(0.01)
+    p = progress.PassProgress("pass 1", "empca-block", 120, 1e9, stream=out, live=True)
+    for _ in range(120):
         p.block_done()
     p.close()
     text = out.getvalue()
     assert "\r" in text, "the bar redraws in place"
-    last = text.split("\r")[-1]
-    assert re.search(r"pass 2 \[#+\] 3/3 project \| \d+\.\d\d GB/s \| 00:00, 00:00 left", last), repr(last)
+    last = text.split("\r")[-1].rstrip("\n")
+    assert re.fullmatch(r"pass 1 \[#+\] 120/120 empca-block \| \d+\.\d\d GB/s \| 00:00, 00:00 left", last), repr(last)
+    assert len(last) <= min(columns, 100)
 
 
 def _sleep_then(value, seconds):
