@@ -38,8 +38,9 @@ def test_the_slow_test_is_skipped_by_default():
 
 def test_ci_runs_the_readme_test_command_with_ci_set():
     run = (ROOT / ".ci" / "run").read_text()
-    assert "pip install -e '.[test]' && python -m pytest -q" in run
-    assert "pip install -e '.[test]' && python -m pytest -q" in (ROOT / "README.md").read_text()
+    command = "pip install -e '.[test]' && python -m pytest -q -n auto --dist loadfile"
+    assert command in run
+    assert command in (ROOT / "README.md").read_text()
     assert 'export CI="${CI:-true}"' in run.split("pip install -e")[0]
 
 
