@@ -2,7 +2,6 @@
 direction set and a store digest, one real LocalCluster for the session; the Hypothesis profile; the opt-in
 for tests marked ``slow``."""
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -24,12 +23,13 @@ def pytest_xdist_auto_num_workers(config):
     """``-n auto`` (the README's test command): one test process more than this machine's cores, at most 8.
 
     About half of a serial run waits on the subprocesses, worker processes and signals the tests start (115 % of
-    2 cores busy), so a process more than cores keeps them busy: on 2 cores 3 processes ran the suite in 640 s against 778 s
-    serially (466 s against 715 s without the browser tests), 4 no faster than 3. Each process holds its own
-    session LocalCluster, hence the cap.
+    2 cores busy), so a process more than cores keeps them busy: on 2 cores 3 processes ran the suite in 640 s
+    against 778 s serially (466 s against 715 s without the browser tests), 4 no faster than 3. Each process
+    holds its own session LocalCluster, hence the cap.
     """
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return min(8, cores + 1)
+    from btfdist.linalg.threads import available_cores
+
+    return min(8, available_cores() + 1)
 
 
 def pytest_addoption(parser):

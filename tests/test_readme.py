@@ -57,7 +57,8 @@ def test_the_quick_start_is_the_demo_and_the_command_ci_runs():
     block = re.search(r"## Quick start\n\n```bash\n(.*?)```", README.read_text(), re.S)
     assert block, "the README has a Quick start section with one bash block"
     commands = [line.split("#")[0].rstrip() for line in block.group(1).splitlines()]
-    assert commands == ["pip install -e . && btfdist demo", "pip install -e '.[test]' && python -m pytest -q -n auto --dist loadfile"]
+    assert commands == ["pip install -e . && btfdist demo",
+                        "pip install -e '.[test]' && python -m pytest -q -n auto --dist loadfile"]
     assert commands[1] in (ROOT / ".ci" / "run").read_text().splitlines()   # word for word
 
 
