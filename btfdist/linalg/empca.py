@@ -108,7 +108,8 @@ def sum_of_squares(a, width: int = 4096, peak: float | None = None):
     width : int
         Columns per slab.
     peak : float, optional
-        A bound on ``|a|``; default each slab's own (:func:`peak_magnitude`).
+        A bound on ``|a|``; default ``a``'s own (:func:`peak_magnitude`, taken once where a scale may be
+        needed: not for float32 NumPy arrays, whose squares are taken in float64).
 
     Returns
     -------
@@ -121,10 +122,29 @@ def sum_of_squares(a, width: int = 4096, peak: float | None = None):
     1.0
     """
     xp = namespace(a)
+    peak = _whole_peak(a, xp, peak)
     total = 0
     for j in range(0, a.shape[1], width):
         total = total + _squares(a[:, j:j + width], xp, peak, axis=None)
     return total
+
+
+def _whole_peak(a, xp, peak):
+    """``peak``, or where :func:`_squares` may scale and none is given, ``max |a|`` of the whole array.
+
+    Once for the whole (usually contiguous) array, not once per slab: a slab of columns is a strided view, and
+    CuPy hands only reductions over contiguous data to CUB (cupy/cupy#2562); a full reduction of a strided
+    view runs its generic reduction kernel, far slower for a single output value. Two of those per
+    4096-column slab (its max and min) ran in pass 1's "centre" stage, which took 11.4 of pass 1's 13.4 s on
+    an H200 (the 28.4 GB store, benchmarks/results/gpu-command.md), while pass 2, given the block's peak,
+    projected the same blocks in 1.0 s (2.0 s reading them again). One scale for every slab changes nothing
+    that matters: with the power of two chosen for the largest value, only squares below ``2**-126`` of the
+    largest square lose precision or flush to zero, far below float64 rounding of the total (a column of
+    nothing but such values reads 0).
+    """
+    if peak is not None or (xp is np and a.dtype.itemsize <= 4):
+        return peak
+    return peak_magnitude(a)
 
 
 def _squares(slab, xp, peak, axis):
@@ -151,8 +171,8 @@ def column_sums_of_squares(a, peak: float | None = None, width: int = 4096):
     a : array of shape (m, n)
         NumPy or CuPy.
     peak : float, optional
-        A bound on ``|a|`` (else each slab's :func:`peak_magnitude`, where a scale is needed at all); it picks
-        the power of two :func:`square_scale`.
+        A bound on ``|a|`` (else ``a``'s :func:`peak_magnitude`, taken once where a scale may be needed at
+        all); it picks the power of two :func:`square_scale`.
     width : int
         Columns per slab.
 
@@ -169,6 +189,7 @@ def column_sums_of_squares(a, peak: float | None = None, width: int = 4096):
     array([1.])
     """
     xp = namespace(a)
+    peak = _whole_peak(a, xp, peak)
     return xp.concatenate([_squares(a[:, j:j + width], xp, peak, axis=0) for j in range(0, a.shape[1], width)]
                           or [xp.zeros(0)])
 

@@ -68,6 +68,29 @@ def test_sums_of_squares_and_peak_against_float64(shape):
     assert peak_magnitude(-np.abs(a)) == (float(np.abs(ref).max()) if a.size else 0.0)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_squares_of_slabs_far_apart_in_magnitude_take_one_scale(xp, dtype):
+    # Slabs of 4096 columns at 1e30, 1, 1e-10 and 1e-30: the scale is the whole array's (a per-slab peak is two
+    # generic-kernel reductions per strided slab on CuPy, no CUB). Squares below 2**-126 of the largest are
+    # allowed to flush, nothing else to move: the total and every column to float32 rounding of its squares.
+    rng = np.random.default_rng(6)
+    magnitudes = np.repeat([1e30, 1.0, 1e-10, 1e-30], 4096)
+    host = (rng.uniform(0.5, 1.0, (40, magnitudes.size)) * magnitudes).astype(dtype)
+    a = xp.asarray(host)
+    ref = host.astype(np.float64)
+    exact_cols = np.sum(ref * ref, axis=0)
+    largest = float(np.max(ref * ref))
+    floor = 40 * 2.0**-126 * largest   # a column's squares that may flush
+    rounding = float(np.finfo(dtype).eps)   # a square of the dtype, then float64 sums: n eps64 per n terms
+    cols = empca.to_numpy(column_sums_of_squares(a))
+    assert cols.dtype == np.float64
+    np.testing.assert_allclose(cols, exact_cols, rtol=rounding + 40 * EPS, atol=floor)
+    assert np.all(cols[magnitudes >= 1e-10] > 0)   # far above the floor: kept, to rounding
+    total = float(sum_of_squares(a))
+    assert total == pytest.approx(exact_cols.sum(), rel=rounding + host.size * EPS)
+    assert float(sum_of_squares(a, peak=peak_magnitude(a))) == total
+
+
 @pytest.mark.parametrize("scale", [1.0, 1e-30, 1e30])
 @pytest.mark.parametrize("m", [1, 31, 32, 77])   # fewer rows than a slab, exactly one, a short last slab
 @pytest.mark.parametrize("in_place", [False, True])
