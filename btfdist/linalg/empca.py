@@ -626,7 +626,14 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
         if used == iters:
             break
         with timer("QR"):
-            qx, r = xp.linalg.qr(x.T.astype(xp.float64))   # rows of X orthonormal: s x c
+            # Rows of X orthonormal (s x c). Only the stopping rule needs R; without it CholeskyQR2 (Householder
+            # where X is ill conditioned) makes a basis of the same span, orthonormal to rounding: 4.5x faster
+            # at s = 65536, c = 140 on one core; Householder's s x c QRs were 23.6 of 33.6 s of EM-PCA on wide
+            # blocks (507 rows x 131072 texels, k = 120).
+            if tol:
+                qx, r = xp.linalg.qr(x.T.astype(xp.float64))
+            else:
+                qx = orthonormal_basis(x.T)
         if tol:
             # x = ur diag(.) (..): the Ritz vectors of q are q ur. The check works on c x c matrices on the host
             # (a GPU's solver is slow at that size and each result would be waited for anyway): one m x c x c
