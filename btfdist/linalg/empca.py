@@ -628,8 +628,8 @@ def block_eigenspace(block, k: int, iters: int = defaults.ITERS, seed: int = def
         with timer("QR"):
             # Rows of X orthonormal (s x c). Only the stopping rule needs R; without it CholeskyQR2 (Householder
             # where X is ill conditioned) makes a basis of the same span, orthonormal to rounding: 4.5x faster
-            # at s = 65536, c = 140 on one core; Householder's s x c QRs were 23.6 of 33.6 s of EM-PCA on wide
-            # blocks (507 rows x 131072 texels, k = 120).
+            # at s = 65536, c = 140 on one core; with Householder here the QR stage took 23.6 of EM-PCA's
+            # 33.6 s on wide blocks (507 rows x 131072 texels, k = 120).
             if tol:
                 qx, r = xp.linalg.qr(x.T.astype(xp.float64))
             else:

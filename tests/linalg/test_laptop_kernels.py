@@ -71,8 +71,8 @@ def test_sums_of_squares_and_peak_against_float64(shape):
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_squares_of_slabs_far_apart_in_magnitude_take_one_scale(xp, dtype):
     # Slabs of 4096 columns at 1e30, 1, 1e-10 and 1e-30: the scale is the whole array's (a per-slab peak is two
-    # generic-kernel reductions per strided slab on CuPy, no CUB). Squares below 2**-126 of the largest are
-    # allowed to flush, nothing else to move: the total and every column to float32 rounding of its squares.
+    # generic-kernel reductions per strided slab on CuPy, no CUB). Squares below 2**-126 of the largest may
+    # flush, nothing else may move: the total and every column to the dtype's rounding of its squares.
     rng = np.random.default_rng(6)
     magnitudes = np.repeat([1e30, 1.0, 1e-10, 1e-30], 4096)
     host = (rng.uniform(0.5, 1.0, (40, magnitudes.size)) * magnitudes).astype(dtype)
@@ -85,7 +85,9 @@ def test_squares_of_slabs_far_apart_in_magnitude_take_one_scale(xp, dtype):
     cols = empca.to_numpy(column_sums_of_squares(a))
     assert cols.dtype == np.float64
     np.testing.assert_allclose(cols, exact_cols, rtol=rounding + 40 * EPS, atol=floor)
-    assert np.all(cols[magnitudes >= 1e-10] > 0)   # far above the floor: kept, to rounding
+    # Columns well above the floor are kept (on CuPy float32 the slabs at 1, 1e-10 and 1e-30 are below it:
+    # their squares flush; NumPy's float32 squares are taken in float64 and keep every slab).
+    assert np.all(cols[exact_cols > 2 * floor] > 0)
     total = float(sum_of_squares(a))
     assert total == pytest.approx(exact_cols.sum(), rel=rounding + host.size * EPS)
     assert float(sum_of_squares(a, peak=peak_magnitude(a))) == total
