@@ -56,7 +56,8 @@ def main():
     def energy_per_slab():
         total = 0
         for j in range(0, block.shape[1], 4096):
-            total = total + empca._squares(block[:, j:j + 4096], xp, None, axis=None)
+            slab = block[:, j:j + 4096]
+            total = total + empca._squares(slab, xp, empca.peak_magnitude(slab), axis=None)
         return float(total)
 
     cases = {

@@ -148,11 +148,12 @@ def _whole_peak(a, xp, peak):
 
 
 def _squares(slab, xp, peak, axis):
-    """Sum of squares of ``slab`` (all of it, or by column with ``axis=0``) in float64."""
+    """Sum of squares of ``slab`` (all of it, or by column with ``axis=0``) in float64; ``peak`` bounds its
+    magnitude (:func:`_whole_peak`: None only for float32 NumPy slabs, which need no scale)."""
     if xp is np and slab.dtype.itemsize <= 4:
         # einsum casts to float64 as it multiplies: exact squares of float32 values, no squared copy
         return np.einsum("ij,ij->j" if axis == 0 else "ij,ij->", slab, slab, dtype=np.float64)
-    scale = square_scale(peak_magnitude(slab) if peak is None else peak)
+    scale = square_scale(peak)
     if scale != 1.0:
         slab = slab * slab.dtype.type(scale)
     if xp is np:
